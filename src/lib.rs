@@ -1,0 +1,1 @@
+//! hilo: integration tests and benchmarks live in `tests/` and `benches/`.
