@@ -1,1 +1,19 @@
-//! placeholder
+//! hilod: serves batched, command-conditioned Wayformer inference over iceoryx2 shared memory.
+//!
+//! The stages of a step, each in its own module:
+//! - [`scene`]: per-session map index, history rings and the featurizer (`hilo.features.v1`);
+//! - [`planner`]: ordering H, dependency levels and the command policy (rule-based for now);
+//! - [`motion`]: the ONNX motion model behind the [`motion::MotionModel`] seam, on its own thread;
+//! - [`expert`]: the rule-based expert (IDM + pure pursuit), last rung of the fallback ladder;
+//! - [`server`]: the serving loop, batching and the budget guard.
+#![warn(missing_docs)]
+
+pub mod config;
+pub mod expert;
+pub mod motion;
+pub mod planner;
+pub mod record;
+pub mod scene;
+pub mod schema;
+pub mod server;
+pub mod stats;

@@ -1,1 +1,16 @@
-fn main() {}
+use anyhow::Context;
+use clap::Parser;
+use hilo_daemon::config::Args;
+use hilo_daemon::server::Server;
+
+fn main() -> anyhow::Result<()> {
+    let args = Args::parse();
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::new(&args.log))
+        .with_target(false)
+        .init();
+    let cfg = args.config().map_err(anyhow::Error::msg)?;
+    let mut server = Server::start(cfg).context("hilod could not start")?;
+    server.run().context("hilod stopped")?;
+    Ok(())
+}

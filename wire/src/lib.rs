@@ -4,7 +4,7 @@
 //! ```no_run
 //! use hilo_wire::{service, types::*};
 //! # fn main() -> Result<(), Box<dyn std::error::Error>> {
-//! let node = service::node("my-client")?;
+//! let node = service::node("my-client", false)?;
 //! let names = service::ServiceNames::new("hilo");
 //! let step = service::step_service(&node, &names)?;
 //! let client = step.client_builder().initial_max_slice_len(1024).create()?;

@@ -106,12 +106,19 @@ pub fn wake_service(node: &Node<Ipc>, names: &ServiceNames) -> Result<WakeServic
         .map_err(|e| ServiceError::Open(name.to_string(), format!("{e:?}")))
 }
 
-/// Creates a node named `name` whose process handles no signals itself (the binaries install their own).
-pub fn node(name: &str) -> Result<Node<Ipc>, ServiceError> {
+/// Creates a node named `name`. With `handle_signals`, iceoryx2 catches SIGINT/SIGTERM and
+/// [`Node::wait`] reports them, so a server can shut down cleanly; without, the process keeps its
+/// own signal handling.
+pub fn node(name: &str, handle_signals: bool) -> Result<Node<Ipc>, ServiceError> {
     let node_name = NodeName::new(name).map_err(|e| ServiceError::Name(name.into(), format!("{e:?}")))?;
+    let mode = if handle_signals {
+        SignalHandlingMode::HandleTerminationRequests
+    } else {
+        SignalHandlingMode::Disabled
+    };
     NodeBuilder::new()
         .name(&node_name)
-        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .signal_handling_mode(mode)
         .create::<Ipc>()
         .map_err(|e| ServiceError::Open(name.into(), format!("{e:?}")))
 }

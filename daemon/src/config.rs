@@ -1,0 +1,135 @@
+//! `hilod`'s command line, turned at once into a typed [`Config`].
+
+use clap::Parser;
+use std::path::PathBuf;
+use std::time::Duration;
+
+/// hilod: serves batched command-conditioned Wayformer inference over iceoryx2 shared memory.
+#[derive(Debug, Clone, Parser)]
+#[command(name = "hilod", version, about)]
+pub struct Args {
+    /// Prefix of the iceoryx2 service names; clients must use the same one.
+    #[arg(long, env = "HILO_SERVICE_PREFIX", default_value = "hilo")]
+    pub service_prefix: String,
+    /// Hard budget per step, from request received to response sent, in milliseconds.
+    #[arg(long, env = "HILO_BUDGET_MS", default_value_t = 40.0)]
+    pub budget_ms: f64,
+    /// Time kept back from the budget for writing responses after the model deadline, in milliseconds.
+    #[arg(long, default_value_t = 2.0)]
+    pub guard_margin_ms: f64,
+    /// ONNX motion model (command-conditioned or passive Wayformer). Without one, the rule-based
+    /// expert drives.
+    #[arg(long, env = "HILO_MODEL")]
+    pub model: Option<PathBuf>,
+    /// Path of libonnxruntime.so (default: the project venv's onnxruntime wheel).
+    #[arg(long, env = "ORT_DYLIB_PATH")]
+    pub ort_lib: Option<PathBuf>,
+    /// ONNX Runtime intra-op threads.
+    #[arg(long, default_value_t = 2)]
+    pub threads: usize,
+    /// Largest `max_agents` a session may ask for.
+    #[arg(long, default_value_t = 4096)]
+    pub max_agents: u32,
+    /// Most sessions served at once.
+    #[arg(long, default_value_t = 32)]
+    pub max_sessions: usize,
+    /// Drop a session that sent nothing for this many seconds.
+    #[arg(long, default_value_t = 30.0)]
+    pub session_timeout_s: f64,
+    /// Write model inputs of steps flagged `STEP_RECORD` under this folder (as .npy).
+    #[arg(long)]
+    pub record_inputs: Option<PathBuf>,
+    /// Log filter (tracing `EnvFilter` syntax).
+    #[arg(long, env = "HILO_LOG", default_value = "info")]
+    pub log: String,
+}
+
+/// Typed configuration.
+#[derive(Debug, Clone)]
+pub struct Config {
+    /// Service prefix.
+    pub prefix: String,
+    /// Budget per step.
+    pub budget: Duration,
+    /// Margin kept for writing responses.
+    pub margin: Duration,
+    /// Motion model file.
+    pub model: Option<PathBuf>,
+    /// ONNX Runtime library.
+    pub ort_lib: Option<PathBuf>,
+    /// Intra-op threads.
+    pub threads: usize,
+    /// Largest session capacity.
+    pub max_agents: u32,
+    /// Most sessions.
+    pub max_sessions: usize,
+    /// Idle session timeout.
+    pub session_timeout: Duration,
+    /// Where to record inputs.
+    pub record_inputs: Option<PathBuf>,
+}
+
+impl Args {
+    /// The typed configuration; refuses values that cannot work.
+    pub fn config(&self) -> Result<Config, String> {
+        if !(self.budget_ms > 0.0 && self.budget_ms < 10_000.0) {
+            return Err(format!("--budget-ms {} is not in (0, 10000)", self.budget_ms));
+        }
+        if !(self.guard_margin_ms >= 0.0 && self.guard_margin_ms < self.budget_ms) {
+            return Err(format!(
+                "--guard-margin-ms {} must be in [0, budget {})",
+                self.guard_margin_ms, self.budget_ms
+            ));
+        }
+        if self.threads == 0 {
+            return Err("--threads must be at least 1".into());
+        }
+        Ok(Config {
+            prefix: self.service_prefix.clone(),
+            budget: Duration::from_secs_f64(self.budget_ms / 1000.0),
+            margin: Duration::from_secs_f64(self.guard_margin_ms / 1000.0),
+            model: self.model.clone(),
+            ort_lib: self.ort_lib.clone(),
+            threads: self.threads,
+            max_agents: self.max_agents,
+            max_sessions: self.max_sessions,
+            session_timeout: Duration::from_secs_f64(self.session_timeout_s),
+            record_inputs: self.record_inputs.clone(),
+        })
+    }
+}
+
+/// Finds `libonnxruntime.so*` of the project's venv: next to the executable's ancestors, or the
+/// current directory's, under `.venv/lib/python*/site-packages/onnxruntime/capi/`.
+pub fn find_ort_lib() -> Option<PathBuf> {
+    let mut roots: Vec<PathBuf> = Vec::new();
+    if let Ok(exe) = std::env::current_exe() {
+        roots.extend(exe.ancestors().skip(1).map(PathBuf::from));
+    }
+    if let Ok(cwd) = std::env::current_dir() {
+        roots.extend(cwd.ancestors().map(PathBuf::from));
+    }
+    for root in roots {
+        let lib = root.join(".venv/lib");
+        let Ok(entries) = std::fs::read_dir(&lib) else { continue };
+        for e in entries.flatten() {
+            let capi = e.path().join("site-packages/onnxruntime/capi");
+            if let Ok(files) = std::fs::read_dir(&capi) {
+                let mut libs: Vec<PathBuf> = files
+                    .flatten()
+                    .map(|f| f.path())
+                    .filter(|p| {
+                        p.file_name()
+                            .and_then(|n| n.to_str())
+                            .is_some_and(|n| n.starts_with("libonnxruntime.so"))
+                    })
+                    .collect();
+                libs.sort();
+                if let Some(l) = libs.pop() {
+                    return Some(l);
+                }
+            }
+        }
+    }
+    None
+}

@@ -1,0 +1,144 @@
+//! The rule-based expert, the last rung of the fallback ladder: IDM longitudinally (towards the
+//! command's target speed, behind the leader, stopping at red) and pure pursuit laterally along
+//! the command's path (the route centreline, or the target lane of a lane change).
+
+use crate::planner::Command;
+use crate::planner::situation::Situation;
+use crate::scene::map::MapIndex;
+use hilo_wire::kinematics::{MAX_STEER, clamp_control, wheelbase};
+use hilo_wire::types::{AgentState, Maneuver};
+use nalgebra::Vector2;
+
+/// IDM parameters.
+#[derive(Debug, Clone, Copy)]
+pub struct Idm {
+    /// Maximum acceleration, m/s².
+    pub a_max: f32,
+    /// Comfortable deceleration, m/s².
+    pub b: f32,
+    /// Standstill gap, m.
+    pub s0: f32,
+    /// Time headway, s.
+    pub headway: f32,
+}
+
+impl Default for Idm {
+    fn default() -> Self {
+        Self {
+            a_max: 1.8,
+            b: 2.5,
+            s0: 2.0,
+            headway: 1.2,
+        }
+    }
+}
+
+impl Idm {
+    /// Acceleration at speed `v` towards `v0`, with an obstacle `gap` metres ahead moving at `v_lead`.
+    pub fn accel(&self, v: f32, v0: f32, obstacle: Option<(f32, f32)>) -> f32 {
+        let v0 = v0.max(0.1);
+        let free = 1.0 - (v / v0).powi(4);
+        let interaction = match obstacle {
+            Some((gap, v_lead)) => {
+                let s_star = self.s0 + (v * self.headway + v * (v - v_lead) / (2.0 * (self.a_max * self.b).sqrt())).max(0.0);
+                (s_star / gap.max(0.1)).powi(2)
+            }
+            None => 0.0,
+        };
+        self.a_max * (free - interaction)
+    }
+}
+
+/// The expert's control for one agent: (acceleration, steering angle).
+pub fn control(map: &MapIndex, me: &AgentState, sit: &Situation, cmd: &Command, idm: &Idm) -> (f32, f32) {
+    let v = me.speed;
+    let v0 = if cmd.valid { cmd.target_speed.min(sit.speed_limit) } else { sit.speed_limit };
+    let mut obstacle = sit.leader.map(|l| (l.gap, l.speed));
+    if let Some(d) = sit.stop {
+        let line = ((d - 1.0).max(0.0), 0.0);
+        if obstacle.is_none_or(|(g, _)| line.0 < g) {
+            obstacle = Some(line);
+        }
+    }
+    let mut accel = idm.accel(v, v0.max(if cmd.maneuver == Maneuver::Stop { 0.1 } else { 0.5 }), obstacle);
+    // Stand still rather than creep when stopped at an obstacle.
+    if v < 0.2 && obstacle.is_some_and(|(g, _)| g < idm.s0) {
+        accel = accel.min(0.0);
+    }
+
+    // Pure pursuit from the rear axle to a point on the path at the look-ahead distance.
+    let path = if cmd.valid { &cmd.path } else { &sit.path };
+    let wb = wheelbase(me.length);
+    let heading = Vector2::new(me.heading.cos(), me.heading.sin());
+    let rear = Vector2::new(me.x, me.y) - heading * wb;
+    let look = (0.8 * v + 4.0).clamp(4.0, 18.0);
+    // Start the look-ahead from the agent's own projection on the path.
+    let (s_here, _) = path.locate(map, Vector2::new(me.x, me.y), 20.0, 1.0).unwrap_or((0.0, 0.0));
+    let (target, _, _) = path.at(map, s_here + look);
+    let to = target - rear;
+    let alpha = heading.y.atan2(heading.x);
+    let alpha = to.y.atan2(to.x) - alpha;
+    let ld = to.norm().max(1.0);
+    let steer = (2.0 * wb * alpha.sin() / ld).atan().clamp(-MAX_STEER, MAX_STEER);
+    clamp_control(accel, steer)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::planner::situation::Leader;
+    use crate::scene::map::tests::two_lane_road;
+    use crate::scene::path::Path;
+
+    fn setup(y: f32, heading: f32, speed: f32) -> (MapIndex, AgentState, Situation) {
+        let map = MapIndex::build(&two_lane_road(), 1).unwrap();
+        let me = AgentState {
+            lane: 0,
+            x: 20.0,
+            y,
+            heading,
+            speed,
+            ..AgentState::default()
+        };
+        let sit = Situation {
+            path: Path::follow(&map, 0, 20.0, &[2], 80.0),
+            leader: None,
+            stop: None,
+            speed_limit: 13.9,
+            change: None,
+        };
+        (map, me, sit)
+    }
+
+    #[test]
+    fn free_road_accelerates_and_holds_the_lane() {
+        let (map, me, sit) = setup(0.0, 0.0, 5.0);
+        let (a, d) = control(&map, &me, &sit, &Command::none(), &Idm::default());
+        assert!(a > 1.0, "accel {a}");
+        assert!(d.abs() < 1e-3, "steer {d}");
+    }
+
+    #[test]
+    fn brakes_for_a_slow_leader_close_ahead() {
+        let (map, me, mut sit) = setup(0.0, 0.0, 12.0);
+        sit.leader = Some(Leader { agent: 1, gap: 6.0, speed: 2.0 });
+        let (a, _) = control(&map, &me, &sit, &Command::none(), &Idm::default());
+        assert!(a < -3.0, "accel {a}");
+    }
+
+    #[test]
+    fn stops_at_red_and_stays_stopped() {
+        let (map, mut me, mut sit) = setup(0.0, 0.0, 0.0);
+        sit.stop = Some(1.5);
+        me.speed = 0.0;
+        let (a, _) = control(&map, &me, &sit, &Command::none(), &Idm::default());
+        assert!(a <= 0.0, "accel {a}");
+    }
+
+    #[test]
+    fn steers_back_towards_the_centreline() {
+        let (map, me, sit) = setup(1.0, 0.0, 8.0); // 1 m left of the lane centre
+        let (_, d) = control(&map, &me, &sit, &Command::none(), &Idm::default());
+        assert!(d < -0.01, "should steer right, got {d}");
+    }
+}

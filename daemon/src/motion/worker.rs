@@ -1,0 +1,271 @@
+//! Runs a motion model on its own thread, so that the serving thread can stop waiting at the
+//! budget's deadline: an overrunning run is terminated (ONNX Runtime's RunOptions terminate) and
+//! its result, if it still arrives, is discarded when collected.
+
+use super::{MotionError, MotionModel, Terminator, Variant};
+use crate::scene::featurizer::FeatureBatch;
+use std::sync::mpsc::{Receiver, RecvTimeoutError, Sender, channel};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+/// A batch and its output buffer travelling to and from the worker.
+pub struct Job {
+    /// Input tensors.
+    pub batch: Box<FeatureBatch>,
+    /// Output rollouts (B × T_F × 2).
+    pub out: Vec<f32>,
+    /// The result of the run (set by the worker).
+    pub result: Result<(), MotionError>,
+    /// How long the run took.
+    pub elapsed: Duration,
+}
+
+impl Job {
+    /// An empty job with buffers for later use.
+    pub fn new() -> Self {
+        Self {
+            batch: Box::default(),
+            out: Vec::new(),
+            result: Ok(()),
+            elapsed: Duration::ZERO,
+        }
+    }
+}
+
+impl Default for Job {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+/// Outcome of waiting for a run.
+pub enum Wait {
+    /// The run finished in time (successfully or not).
+    Done(Job),
+    /// The deadline passed; the run was asked to terminate and will be collected later.
+    Late,
+    /// Nothing was running.
+    Idle,
+}
+
+/// The model's thread and its channels.
+pub struct MotionWorker {
+    id: String,
+    variant: Variant,
+    tx: Option<Sender<Job>>,
+    rx: Receiver<Job>,
+    busy: bool,
+    terminator: Option<Box<dyn Terminator>>,
+    thread: Option<JoinHandle<()>>,
+}
+
+impl MotionWorker {
+    /// Moves `model` onto a new thread.
+    pub fn spawn(mut model: Box<dyn MotionModel>) -> Self {
+        let (tx, job_rx) = channel::<Job>();
+        let (done_tx, rx) = channel::<Job>();
+        let id = model.id().to_string();
+        let variant = model.variant();
+        let terminator = model.terminator();
+        let thread = std::thread::Builder::new()
+            .name("hilod-motion".into())
+            .spawn(move || {
+                while let Ok(mut job) = job_rx.recv() {
+                    let t = Instant::now();
+                    job.result = model.run(&job.batch, &mut job.out);
+                    job.elapsed = t.elapsed();
+                    if done_tx.send(job).is_err() {
+                        break;
+                    }
+                }
+            })
+            .expect("spawning the motion thread failed: the process is out of resources");
+        Self {
+            id,
+            variant,
+            tx: Some(tx),
+            rx,
+            busy: false,
+            terminator,
+            thread: Some(thread),
+        }
+    }
+
+    /// The model's id.
+    pub fn id(&self) -> &str {
+        &self.id
+    }
+
+    /// The model's variant.
+    pub fn variant(&self) -> Variant {
+        self.variant
+    }
+
+    /// Whether a run is in flight (possibly a late one).
+    pub fn busy(&self) -> bool {
+        self.busy
+    }
+
+    /// Starts a run. Returns the job back if a run is still in flight.
+    pub fn submit(&mut self, job: Job) -> Result<(), Job> {
+        if self.busy {
+            return Err(job);
+        }
+        if let Some(t) = &self.terminator {
+            t.reset();
+        }
+        match self.tx.as_ref().map(|tx| tx.send(job)) {
+            Some(Ok(())) => {
+                self.busy = true;
+                Ok(())
+            }
+            Some(Err(e)) => Err(e.0),
+            None => unreachable!("the sender lives until drop"),
+        }
+    }
+
+    /// Waits for the run in flight until `deadline`; past it, terminates the run.
+    pub fn wait_until(&mut self, deadline: Instant) -> Wait {
+        if !self.busy {
+            return Wait::Idle;
+        }
+        let timeout = deadline.saturating_duration_since(Instant::now());
+        match self.rx.recv_timeout(timeout) {
+            Ok(job) => {
+                self.busy = false;
+                Wait::Done(job)
+            }
+            Err(RecvTimeoutError::Timeout) => {
+                if let Some(t) = &self.terminator {
+                    t.terminate();
+                }
+                Wait::Late
+            }
+            Err(RecvTimeoutError::Disconnected) => {
+                self.busy = false;
+                Wait::Idle
+            }
+        }
+    }
+
+    /// Collects a finished late run without waiting (its buffers come back for reuse).
+    pub fn collect(&mut self) -> Option<Job> {
+        if !self.busy {
+            return None;
+        }
+        match self.rx.try_recv() {
+            Ok(job) => {
+                self.busy = false;
+                Some(job)
+            }
+            Err(_) => None,
+        }
+    }
+}
+
+impl Drop for MotionWorker {
+    fn drop(&mut self) {
+        if let Some(t) = &self.terminator {
+            t.terminate();
+        }
+        self.tx = None;
+        if let Some(h) = self.thread.take() {
+            let _ = h.join();
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicBool, Ordering};
+
+    /// A deterministic model double that sleeps for a fixed time unless terminated.
+    struct Slow {
+        delay: Duration,
+        stop: Arc<AtomicBool>,
+    }
+
+    struct Stop(Arc<AtomicBool>);
+
+    impl Terminator for Stop {
+        fn terminate(&self) {
+            self.0.store(true, Ordering::SeqCst);
+        }
+        fn reset(&self) {
+            self.0.store(false, Ordering::SeqCst);
+        }
+    }
+
+    impl MotionModel for Slow {
+        fn id(&self) -> &str {
+            "slow"
+        }
+        fn variant(&self) -> Variant {
+            Variant::Command
+        }
+        fn run(&mut self, batch: &FeatureBatch, out: &mut Vec<f32>) -> Result<(), MotionError> {
+            let t = Instant::now();
+            while t.elapsed() < self.delay {
+                if self.stop.load(Ordering::SeqCst) {
+                    return Err(MotionError::Run("terminated".into()));
+                }
+                std::thread::sleep(Duration::from_millis(1));
+            }
+            out.clear();
+            out.resize(batch.rows * crate::schema::T_F * 2, 0.5);
+            Ok(())
+        }
+        fn terminator(&self) -> Option<Box<dyn Terminator>> {
+            Some(Box::new(Stop(self.stop.clone())))
+        }
+    }
+
+    fn worker(delay_ms: u64) -> MotionWorker {
+        MotionWorker::spawn(Box::new(Slow {
+            delay: Duration::from_millis(delay_ms),
+            stop: Arc::new(AtomicBool::new(false)),
+        }))
+    }
+
+    fn job(rows: usize) -> Job {
+        Job {
+            batch: Box::new(FeatureBatch::zeros(rows)),
+            ..Job::new()
+        }
+    }
+
+    #[test]
+    fn a_run_within_the_deadline_returns_its_output() {
+        let mut w = worker(1);
+        w.submit(job(3)).ok().unwrap();
+        match w.wait_until(Instant::now() + Duration::from_secs(5)) {
+            Wait::Done(j) => {
+                assert!(j.result.is_ok());
+                assert_eq!(j.out.len(), 3 * crate::schema::T_F * 2);
+            }
+            _ => panic!("expected the run to finish"),
+        }
+    }
+
+    #[test]
+    fn an_overrunning_run_is_terminated_and_collected_later() {
+        let mut w = worker(10_000);
+        w.submit(job(1)).ok().unwrap();
+        assert!(matches!(w.wait_until(Instant::now() + Duration::from_millis(5)), Wait::Late));
+        assert!(w.busy());
+        // A second job is refused while the first is in flight.
+        assert!(w.submit(job(1)).is_err());
+        let t = Instant::now();
+        let late = loop {
+            if let Some(j) = w.collect() {
+                break j;
+            }
+            assert!(t.elapsed() < Duration::from_secs(5), "terminated run never came back");
+            std::thread::sleep(Duration::from_millis(1));
+        };
+        assert!(late.result.is_err());
+        assert!(!w.busy());
+    }
+}

@@ -1,0 +1,424 @@
+//! The map of one session: lanes as polylines with width, speed limit, successors (with the signal
+//! slot of each connection) and lateral neighbours, plus a uniform grid for nearest-lane queries.
+//!
+//! Built once at session open from the uploaded [`MapElement`] records; read-only afterwards.
+
+use hilo_wire::types::{
+    LANE_INTERNAL, LINK_PRIORITY, MapElement, MapElementKind, NEIGHBOUR_LEFT, NEIGHBOUR_RIGHT, NONE_U32, read_str,
+};
+use nalgebra::Vector2;
+use std::collections::HashMap;
+
+/// Side of a grid cell, metres.
+const CELL: f32 = 20.0;
+
+/// A connection from a lane to a successor lane.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Link {
+    /// Successor lane index.
+    pub lane: u32,
+    /// Signal slot of the connection, or [`NONE_U32`].
+    pub slot: u32,
+    /// The connection has right of way.
+    pub priority: bool,
+}
+
+/// One lane.
+#[derive(Debug, Clone)]
+pub struct Lane {
+    /// SUMO lane id.
+    pub name: String,
+    /// Centreline points.
+    pub pts: Vec<Vector2<f32>>,
+    /// Arc length at each point.
+    pub cum: Vec<f32>,
+    /// Speed limit, m/s.
+    pub speed_limit: f32,
+    /// Width, m.
+    pub width: f32,
+    /// Inside a junction.
+    pub internal: bool,
+    /// Outgoing connections.
+    pub succ: Vec<Link>,
+    /// Lane to the left, if any.
+    pub left: Option<u32>,
+    /// Lane to the right, if any.
+    pub right: Option<u32>,
+}
+
+impl Lane {
+    /// Length along the centreline, m.
+    pub fn length(&self) -> f32 {
+        *self.cum.last().expect("a lane has at least two points: checked at build")
+    }
+
+    /// Point and unit direction at arc length `s` (clamped to the lane).
+    pub fn at(&self, s: f32) -> (Vector2<f32>, Vector2<f32>) {
+        let s = s.clamp(0.0, self.length());
+        let i = match self.cum.binary_search_by(|c| c.total_cmp(&s)) {
+            Ok(i) => i.min(self.pts.len() - 2),
+            Err(i) => i.saturating_sub(1).min(self.pts.len() - 2),
+        };
+        let seg = self.pts[i + 1] - self.pts[i];
+        let len = self.cum[i + 1] - self.cum[i];
+        let dir = if len > 1e-6 { seg / len } else { Vector2::new(1.0, 0.0) };
+        (self.pts[i] + dir * (s - self.cum[i]), dir)
+    }
+
+    /// Projection of `p` on the centreline: (arc length, signed lateral offset (+ = left), distance).
+    pub fn project(&self, p: Vector2<f32>) -> (f32, f32, f32) {
+        let mut best = (0.0, 0.0, f32::INFINITY);
+        for i in 0..self.pts.len() - 1 {
+            let a = self.pts[i];
+            let seg = self.pts[i + 1] - a;
+            let len2 = seg.norm_squared();
+            let t = if len2 > 1e-9 { ((p - a).dot(&seg) / len2).clamp(0.0, 1.0) } else { 0.0 };
+            let q = a + seg * t;
+            let d = (p - q).norm();
+            if d < best.2 {
+                let cross = seg.x * (p - a).y - seg.y * (p - a).x;
+                let lat = if cross >= 0.0 { d } else { -d };
+                best = (self.cum[i] + t * len2.sqrt(), lat, d);
+            }
+        }
+        best
+    }
+
+    /// The connection to `next`, if the lane has one.
+    pub fn link_to(&self, next: u32) -> Option<&Link> {
+        self.succ.iter().find(|l| l.lane == next)
+    }
+}
+
+/// Why a map upload was refused.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum MapError {
+    /// The upload has no lanes.
+    #[error("map has no lanes")]
+    Empty,
+    /// A record of unknown kind.
+    #[error("map record {record}: unknown kind {kind}")]
+    UnknownKind {
+        /// Record index.
+        record: usize,
+        /// The kind value.
+        kind: u32,
+    },
+    /// A point, successor or neighbour before any lane.
+    #[error("map record {record}: {what} before the first lane")]
+    Orphan {
+        /// Record index.
+        record: usize,
+        /// Which record kind.
+        what: &'static str,
+    },
+    /// Lanes must come in index order 0, 1, 2 ….
+    #[error("map record {record}: lane index {got}, expected {expected}")]
+    LaneOrder {
+        /// Record index.
+        record: usize,
+        /// Index given.
+        got: u32,
+        /// Index expected.
+        expected: u32,
+    },
+    /// A non-finite or out-of-range number.
+    #[error("map record {record} (lane {lane}): field `{field}` is {value}")]
+    BadValue {
+        /// Record index.
+        record: usize,
+        /// Lane name.
+        lane: String,
+        /// Field name.
+        field: &'static str,
+        /// The value.
+        value: f32,
+    },
+    /// A lane with fewer than two centreline points.
+    #[error("lane {lane} has {points} centreline points; at least 2 are needed")]
+    ShortLane {
+        /// Lane name.
+        lane: String,
+        /// Number of points.
+        points: usize,
+    },
+    /// A successor or neighbour names a lane the map does not have.
+    #[error("lane {lane}: {what} refers to lane index {index}, but the map has {lanes} lanes")]
+    UnknownLane {
+        /// Lane name.
+        lane: String,
+        /// "successor" or "neighbour".
+        what: &'static str,
+        /// The index.
+        index: u32,
+        /// Number of lanes.
+        lanes: usize,
+    },
+    /// A signal slot beyond the session's declared slot count.
+    #[error("lane {lane}: signal slot {slot} ≥ declared signal_slots {slots}")]
+    BadSlot {
+        /// Lane name.
+        lane: String,
+        /// The slot.
+        slot: u32,
+        /// Declared slot count.
+        slots: u32,
+    },
+}
+
+/// A session's map with its spatial index.
+#[derive(Debug)]
+pub struct MapIndex {
+    /// Lanes by index.
+    pub lanes: Vec<Lane>,
+    grid: HashMap<(i32, i32), Vec<u32>>,
+}
+
+fn cell_of(p: Vector2<f32>) -> (i32, i32) {
+    ((p.x / CELL).floor() as i32, (p.y / CELL).floor() as i32)
+}
+
+impl MapIndex {
+    /// Builds the map from upload records; `signal_slots` is the session's declared slot count.
+    pub fn build(records: &[MapElement], signal_slots: u32) -> Result<Self, MapError> {
+        let mut lanes: Vec<Lane> = Vec::new();
+        let bad = |record: usize, lane: &str, field: &'static str, value: f32| MapError::BadValue {
+            record,
+            lane: lane.to_string(),
+            field,
+            value,
+        };
+        for (r, e) in records.iter().enumerate() {
+            let kind = match e.kind {
+                1 => MapElementKind::Lane,
+                2 => MapElementKind::Point,
+                3 => MapElementKind::Successor,
+                4 => MapElementKind::Neighbour,
+                k => return Err(MapError::UnknownKind { record: r, kind: k }),
+            };
+            if kind == MapElementKind::Lane {
+                if e.index as usize != lanes.len() {
+                    return Err(MapError::LaneOrder {
+                        record: r,
+                        got: e.index,
+                        expected: lanes.len() as u32,
+                    });
+                }
+                let name = read_str(&e.name);
+                if !(e.a.is_finite() && e.a >= 0.0 && e.a < 100.0) {
+                    return Err(bad(r, &name, "speed_limit", e.a));
+                }
+                if !(e.b.is_finite() && e.b > 0.0 && e.b < 50.0) {
+                    return Err(bad(r, &name, "width", e.b));
+                }
+                lanes.push(Lane {
+                    name,
+                    pts: Vec::new(),
+                    cum: Vec::new(),
+                    speed_limit: e.a,
+                    width: e.b,
+                    internal: e.flags & LANE_INTERNAL != 0,
+                    succ: Vec::new(),
+                    left: None,
+                    right: None,
+                });
+                continue;
+            }
+            let what = match kind {
+                MapElementKind::Point => "point",
+                MapElementKind::Successor => "successor",
+                _ => "neighbour",
+            };
+            let lane = lanes.last_mut().ok_or(MapError::Orphan { record: r, what })?;
+            match kind {
+                MapElementKind::Point => {
+                    if !e.a.is_finite() || e.a.abs() > 1e7 {
+                        return Err(bad(r, &lane.name, "x", e.a));
+                    }
+                    if !e.b.is_finite() || e.b.abs() > 1e7 {
+                        return Err(bad(r, &lane.name, "y", e.b));
+                    }
+                    let p = Vector2::new(e.a, e.b);
+                    // Drop repeated points: they carry no direction.
+                    if lane.pts.last().is_none_or(|q| (p - q).norm() > 1e-3) {
+                        lane.pts.push(p);
+                    }
+                }
+                MapElementKind::Successor => {
+                    if e.slot != NONE_U32 && e.slot >= signal_slots {
+                        return Err(MapError::BadSlot {
+                            lane: lane.name.clone(),
+                            slot: e.slot,
+                            slots: signal_slots,
+                        });
+                    }
+                    lane.succ.push(Link {
+                        lane: e.index,
+                        slot: e.slot,
+                        priority: e.flags & LINK_PRIORITY != 0,
+                    });
+                }
+                _ => {
+                    if e.flags & NEIGHBOUR_LEFT != 0 {
+                        lane.left = Some(e.index);
+                    } else if e.flags & NEIGHBOUR_RIGHT != 0 {
+                        lane.right = Some(e.index);
+                    }
+                }
+            }
+        }
+        if lanes.is_empty() {
+            return Err(MapError::Empty);
+        }
+        let n = lanes.len();
+        for lane in &mut lanes {
+            if lane.pts.len() < 2 {
+                return Err(MapError::ShortLane {
+                    lane: lane.name.clone(),
+                    points: lane.pts.len(),
+                });
+            }
+            let refs = lane
+                .succ
+                .iter()
+                .map(|l| ("successor", l.lane))
+                .chain(lane.left.map(|l| ("neighbour", l)))
+                .chain(lane.right.map(|l| ("neighbour", l)));
+            for (what, index) in refs {
+                if index as usize >= n {
+                    return Err(MapError::UnknownLane {
+                        lane: lane.name.clone(),
+                        what,
+                        index,
+                        lanes: n,
+                    });
+                }
+            }
+            let mut s = 0.0;
+            lane.cum.push(0.0);
+            for w in lane.pts.windows(2) {
+                s += (w[1] - w[0]).norm();
+                lane.cum.push(s);
+            }
+        }
+        let mut grid: HashMap<(i32, i32), Vec<u32>> = HashMap::new();
+        for (i, lane) in lanes.iter().enumerate() {
+            // Sample the lane every half cell so every cell it crosses knows it.
+            let steps = (lane.length() / (0.5 * CELL)).ceil() as usize + 1;
+            for k in 0..=steps {
+                let (p, _) = lane.at(lane.length() * k as f32 / steps as f32);
+                let cell = grid.entry(cell_of(p)).or_default();
+                if cell.last() != Some(&(i as u32)) && !cell.contains(&(i as u32)) {
+                    cell.push(i as u32);
+                }
+            }
+        }
+        Ok(Self { lanes, grid })
+    }
+
+    /// Number of lanes.
+    pub fn len(&self) -> usize {
+        self.lanes.len()
+    }
+
+    /// Whether the map has no lanes (never true for a built map).
+    pub fn is_empty(&self) -> bool {
+        self.lanes.is_empty()
+    }
+
+    /// Lane by index.
+    pub fn lane(&self, i: u32) -> &Lane {
+        &self.lanes[i as usize]
+    }
+
+    /// Appends to `out` the lanes with a grid cell within `radius` of `p` (each once, unordered).
+    pub fn lanes_near(&self, p: Vector2<f32>, radius: f32, out: &mut Vec<u32>) {
+        let (cx, cy) = cell_of(p);
+        let r = (radius / CELL).ceil() as i32;
+        let start = out.len();
+        for dx in -r..=r {
+            for dy in -r..=r {
+                if let Some(cell) = self.grid.get(&(cx + dx, cy + dy)) {
+                    for &l in cell {
+                        if !out[start..].contains(&l) {
+                            out.push(l);
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+
+    /// Two straight parallel lanes along +x (0 right, 1 left), 100 m, each followed by lane 2
+    /// (0 through signal slot 0), lane 2 continuing 50 m further.
+    pub fn two_lane_road() -> Vec<MapElement> {
+        vec![
+            MapElement::lane(0, "e_0", 13.9, 3.2, 100.0, 0),
+            MapElement::point(0.0, 0.0),
+            MapElement::point(100.0, 0.0),
+            MapElement::successor(2, 0, LINK_PRIORITY),
+            MapElement::neighbour(1, NEIGHBOUR_LEFT),
+            MapElement::lane(1, "e_1", 13.9, 3.2, 100.0, 0),
+            MapElement::point(0.0, 3.2),
+            MapElement::point(100.0, 3.2),
+            MapElement::neighbour(0, NEIGHBOUR_RIGHT),
+            MapElement::lane(2, "f_0", 13.9, 3.2, 50.0, 0),
+            MapElement::point(100.0, 0.0),
+            MapElement::point(150.0, 0.0),
+        ]
+    }
+
+    #[test]
+    fn builds_lanes_with_lengths_links_and_neighbours() {
+        let map = MapIndex::build(&two_lane_road(), 1).unwrap();
+        assert_eq!(map.len(), 3);
+        assert_eq!(map.lane(0).length(), 100.0);
+        assert_eq!(map.lane(0).link_to(2).map(|l| l.slot), Some(0));
+        assert_eq!(map.lane(0).left, Some(1));
+        assert_eq!(map.lane(1).right, Some(0));
+    }
+
+    #[test]
+    fn projection_gives_arc_length_and_signed_offset() {
+        let map = MapIndex::build(&two_lane_road(), 1).unwrap();
+        let (s, lat, d) = map.lane(0).project(Vector2::new(30.0, 1.0));
+        assert!((s - 30.0).abs() < 1e-4 && (lat - 1.0).abs() < 1e-4 && (d - 1.0).abs() < 1e-4);
+        let (_, lat, _) = map.lane(0).project(Vector2::new(30.0, -2.0));
+        assert!(lat < 0.0);
+    }
+
+    #[test]
+    fn nearby_lanes_are_found_through_the_grid() {
+        let map = MapIndex::build(&two_lane_road(), 1).unwrap();
+        let mut out = Vec::new();
+        map.lanes_near(Vector2::new(140.0, 0.0), 5.0, &mut out);
+        assert!(out.contains(&2));
+    }
+
+    #[test]
+    fn refuses_a_successor_to_a_lane_that_does_not_exist() {
+        let mut m = two_lane_road();
+        m[3] = MapElement::successor(9, NONE_U32, 0);
+        let err = MapIndex::build(&m, 1).unwrap_err();
+        assert!(matches!(err, MapError::UnknownLane { index: 9, .. }), "{err}");
+    }
+
+    #[test]
+    fn refuses_a_nan_point_naming_the_lane_and_field() {
+        let mut m = two_lane_road();
+        m[1] = MapElement::point(f32::NAN, 0.0);
+        let err = MapIndex::build(&m, 1).unwrap_err().to_string();
+        assert!(err.contains("e_0") && err.contains("`x`"), "{err}");
+    }
+
+    #[test]
+    fn refuses_a_signal_slot_beyond_the_declared_count() {
+        let err = MapIndex::build(&two_lane_road(), 0).unwrap_err();
+        assert!(matches!(err, MapError::BadSlot { slot: 0, slots: 0, .. }));
+    }
+}

@@ -1,0 +1,170 @@
+//! A path along lane centrelines: the lane an agent is on (from its projection) and the lanes that
+//! follow on its route. Commands' waypoints, the expert's pure pursuit and leader search all
+//! measure distance along a [`Path`].
+
+use super::map::{Lane, MapIndex};
+use hilo_wire::types::{AgentState, NONE_U32};
+use nalgebra::Vector2;
+
+/// Most lanes in a path.
+pub const MAX_PATH_LANES: usize = 8;
+
+/// Lanes to follow, starting `s0` metres into the first one.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Path {
+    lanes: [u32; MAX_PATH_LANES],
+    n: usize,
+    /// Arc length of the start point on the first lane.
+    pub s0: f32,
+}
+
+impl Path {
+    /// A path with only `lane`, starting at `s0`.
+    pub fn on(lane: u32, s0: f32) -> Self {
+        let mut lanes = [NONE_U32; MAX_PATH_LANES];
+        lanes[0] = lane;
+        Self { lanes, n: 1, s0 }
+    }
+
+    /// The lanes of the path.
+    pub fn lanes(&self) -> &[u32] {
+        &self.lanes[..self.n]
+    }
+
+    /// Appends a lane (ignored when full).
+    pub fn push(&mut self, lane: u32) {
+        if self.n < MAX_PATH_LANES {
+            self.lanes[self.n] = lane;
+            self.n += 1;
+        }
+    }
+
+    /// The path an agent follows on `lane` from arc length `s0`: its route lanes while each one is
+    /// reachable from the previous, then the first successor (priority first) until `min_len` is covered.
+    pub fn follow(map: &MapIndex, lane: u32, s0: f32, route: &[u32], min_len: f32) -> Self {
+        let mut path = Self::on(lane, s0);
+        let mut len = map.lane(lane).length() - s0;
+        let mut last = lane;
+        let mut route = route.iter().copied().filter(|&l| l != NONE_U32 && (l as usize) < map.len());
+        let mut on_route = true;
+        while path.n < MAX_PATH_LANES && len < min_len {
+            let here: &Lane = map.lane(last);
+            let next = if on_route {
+                match route.next() {
+                    Some(r) if here.link_to(r).is_some() => Some(r),
+                    _ => {
+                        on_route = false;
+                        None
+                    }
+                }
+            } else {
+                None
+            };
+            let next = next.or_else(|| {
+                here.succ
+                    .iter()
+                    .find(|l| l.priority)
+                    .or_else(|| here.succ.first())
+                    .map(|l| l.lane)
+            });
+            match next {
+                Some(n) => {
+                    path.push(n);
+                    len += map.lane(n).length();
+                    last = n;
+                }
+                None => break,
+            }
+        }
+        path
+    }
+
+    /// The path of an agent: its lane from its projection, then its route.
+    pub fn of_agent(map: &MapIndex, a: &AgentState, min_len: f32) -> Self {
+        let (s, _, _) = map.lane(a.lane).project(Vector2::new(a.x, a.y));
+        let n = (a.route_len as usize).min(a.route.len());
+        Self::follow(map, a.lane, s, &a.route[..n], min_len)
+    }
+
+    /// Total length ahead of the start point, m.
+    pub fn length(&self, map: &MapIndex) -> f32 {
+        self.lanes().iter().map(|&l| map.lane(l).length()).sum::<f32>() - self.s0
+    }
+
+    /// Point and direction `s` metres ahead of the start along the path (clamped to its end), and
+    /// the index in [`Self::lanes`] of the lane it lies on.
+    pub fn at(&self, map: &MapIndex, s: f32) -> (Vector2<f32>, Vector2<f32>, usize) {
+        let mut rest = s.max(0.0) + self.s0;
+        for (i, &l) in self.lanes().iter().enumerate() {
+            let lane = map.lane(l);
+            if rest <= lane.length() || i + 1 == self.n {
+                let (p, d) = lane.at(rest);
+                return (p, d, i);
+            }
+            rest -= lane.length();
+        }
+        unreachable!("a path has at least one lane")
+    }
+
+    /// Distance from the start to the end of path lane `i` (the stop line before lane `i + 1`).
+    pub fn end_of(&self, map: &MapIndex, i: usize) -> f32 {
+        self.lanes()[..=i].iter().map(|&l| map.lane(l).length()).sum::<f32>() - self.s0
+    }
+
+    /// Longitudinal position and lateral offset of `p` relative to the path, searched over the
+    /// first `horizon` metres at `step` spacing; `None` when `p` is behind the start or beyond.
+    pub fn locate(&self, map: &MapIndex, p: Vector2<f32>, horizon: f32, step: f32) -> Option<(f32, f32)> {
+        // (distance, along, lateral) of the nearest point of the sampled centreline.
+        let mut best: Option<(f32, f32, f32)> = None;
+        let (start, start_dir, _) = self.at(map, 0.0);
+        let mut prev = start;
+        let mut s = step;
+        let total = self.length(map).min(horizon);
+        while s <= total + 1e-3 {
+            let (q, _, _) = self.at(map, s);
+            let seg = q - prev;
+            let len2 = seg.norm_squared();
+            if len2 > 1e-6 {
+                let t = ((p - prev).dot(&seg) / len2).clamp(0.0, 1.0);
+                let d = (p - (prev + seg * t)).norm();
+                if best.is_none_or(|b| d < b.0) {
+                    let cross = seg.x * (p - prev).y - seg.y * (p - prev).x;
+                    best = Some((d, s - step + t * len2.sqrt(), if cross >= 0.0 { d } else { -d }));
+                }
+            }
+            prev = q;
+            s += step;
+        }
+        let (_, along, lat) = best?;
+        // Nearest to the start and behind it: not on the path ahead.
+        if along < 1e-3 && (p - start).dot(&start_dir) < 0.0 {
+            return None;
+        }
+        Some((along, lat))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::scene::map::tests::two_lane_road;
+
+    #[test]
+    fn follows_the_route_across_lanes() {
+        let map = MapIndex::build(&two_lane_road(), 1).unwrap();
+        let p = Path::follow(&map, 0, 90.0, &[2], 30.0);
+        assert_eq!(p.lanes(), &[0, 2]);
+        let (q, _, i) = p.at(&map, 20.0);
+        assert!((q.x - 110.0).abs() < 1e-3 && i == 1);
+        assert!((p.end_of(&map, 0) - 10.0).abs() < 1e-4);
+    }
+
+    #[test]
+    fn locates_points_ahead_and_ignores_points_behind() {
+        let map = MapIndex::build(&two_lane_road(), 1).unwrap();
+        let p = Path::follow(&map, 0, 10.0, &[2], 100.0);
+        let (s, lat) = p.locate(&map, Vector2::new(40.0, 0.5), 60.0, 2.0).unwrap();
+        assert!((s - 30.0).abs() < 1e-3 && (lat - 0.5).abs() < 1e-3);
+        assert!(p.locate(&map, Vector2::new(5.0, 0.0), 60.0, 2.0).is_none());
+    }
+}

@@ -1,0 +1,697 @@
+//! The serving loop: control requests (open, close, status), step requests batched across the
+//! sessions that are waiting, the planner and motion stages, the budget guard with its fallback
+//! ladder, and the responses.
+//!
+//! One thread owns all session state; the motion model runs on its own thread
+//! ([`MotionWorker`]) so that a late model never delays a response past the budget.
+
+use crate::config::Config;
+use crate::expert::{self, Idm};
+use crate::motion::onnx::{OnnxMotion, OrtSettings, init_runtime};
+use crate::motion::worker::{Job, MotionWorker, Wait};
+use crate::motion::MotionModel;
+use crate::planner::rules::RulePolicy;
+use crate::planner::situation::{self, Situation};
+use crate::planner::{Command, CommandPolicy, Planner};
+use crate::record;
+use crate::scene::featurizer::{Featurizer, SessionView};
+use crate::scene::map::MapIndex;
+use crate::scene::neighbors::AgentGrid;
+use crate::scene::path::Path;
+use crate::scene::session::{Plan, Refusal, Session};
+use crate::schema::T_F;
+use crate::stats::{Stats, Tally};
+use hilo_wire::service::{self, Ipc, ServiceNames};
+use hilo_wire::types::*;
+use iceoryx2::active_request::ActiveRequest;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::server::Server as IoxServer;
+use iceoryx2::prelude::*;
+use std::time::{Duration, Instant};
+use tracing::{debug, info, warn};
+
+type StepRequest = ActiveRequest<Ipc, [AgentState], StepHeader, [AgentControl], StepReplyHeader>;
+type ControlRequest = ActiveRequest<Ipc, [MapElement], ControlHeader, [u8], ControlReplyHeader>;
+
+/// Why the server could not start or stopped.
+#[derive(Debug, thiserror::Error)]
+pub enum ServeError {
+    /// iceoryx2 refused a service or port.
+    #[error("shared memory: {0}")]
+    Ipc(String),
+    /// The model could not be loaded.
+    #[error(transparent)]
+    Model(#[from] crate::motion::onnx::ModelError),
+    /// ONNX Runtime's library was not found.
+    #[error(
+        "no libonnxruntime.so found: pass --ort-lib or set ORT_DYLIB_PATH (the pinned onnxruntime wheel ships it under onnxruntime/capi/)"
+    )]
+    NoRuntime,
+}
+
+fn ipc<E: std::fmt::Debug>(what: &str) -> impl FnOnce(E) -> ServeError + '_ {
+    move |e| ServeError::Ipc(format!("{what}: {e:?}"))
+}
+
+/// A session and its per-step working buffers.
+struct Slot {
+    session: Session,
+    situations: Vec<Situation>,
+    commands: Vec<Command>,
+    grid: AgentGrid,
+    controls: Vec<AgentControl>,
+    pending: Option<(StepRequest, Instant)>,
+    refusal: Option<Refusal>,
+    times: StageTimes,
+}
+
+
+/// The daemon.
+pub struct Server {
+    cfg: Config,
+    node: Node<Ipc>,
+    control: IoxServer<Ipc, [MapElement], ControlHeader, [u8], ControlReplyHeader>,
+    step: IoxServer<Ipc, [AgentState], StepHeader, [AgentControl], StepReplyHeader>,
+    listener: Listener<Ipc>,
+    slots: Vec<Slot>,
+    next_session: u64,
+    planner: Planner,
+    policy: Box<dyn CommandPolicy>,
+    idm: Idm,
+    featurizer: Featurizer,
+    worker: Option<MotionWorker>,
+    spare: Option<Job>,
+    motion_id: [u8; MODEL_ID_LEN],
+    policy_id: [u8; MODEL_ID_LEN],
+    stats: Stats,
+    scratch: situation::Scratch,
+    batch_order: Vec<usize>,
+}
+
+impl Server {
+    /// Loads the model (if any), cleans up after dead peers and opens the services.
+    pub fn start(cfg: Config) -> Result<Self, ServeError> {
+        let worker = match &cfg.model {
+            Some(path) => {
+                let lib = cfg.ort_lib.clone().or_else(crate::config::find_ort_lib).ok_or(ServeError::NoRuntime)?;
+                let env = init_runtime(&lib)?;
+                let model = OnnxMotion::load(
+                    env,
+                    path,
+                    OrtSettings {
+                        intra_threads: cfg.threads,
+                        spinning: false,
+                    },
+                )?;
+                info!(model = model.id(), variant = ?model.variant(), "motion model loaded and warmed up");
+                Some(MotionWorker::spawn(Box::new(model) as Box<dyn MotionModel>))
+            }
+            None => {
+                info!("no --model: the rule-based expert drives every controlled vehicle");
+                None
+            }
+        };
+        let node = service::node("hilod", true).map_err(ipc("node"))?;
+        let cleaned = node.try_cleanup_dead_nodes();
+        debug!(?cleaned, "cleaned up dead nodes");
+        let names = ServiceNames::new(&cfg.prefix);
+        let control_svc = service::control_service(&node, &names).map_err(ipc("control service"))?;
+        let step_svc = service::step_service(&node, &names).map_err(ipc("step service"))?;
+        let wake_svc = service::wake_service(&node, &names).map_err(ipc("wake service"))?;
+        let control = control_svc
+            .server_builder()
+            .initial_max_slice_len(1)
+            .backpressure_strategy(BackpressureStrategy::DiscardData)
+            .create()
+            .map_err(|e| {
+                ServeError::Ipc(format!(
+                    "cannot serve prefix `{}` (is another hilod serving it?): {e:?}",
+                    cfg.prefix
+                ))
+            })?;
+        let step = step_svc
+            .server_builder()
+            .initial_max_slice_len(cfg.max_agents as usize)
+            .allocation_strategy(AllocationStrategy::Static)
+            .backpressure_strategy(BackpressureStrategy::DiscardData)
+            .create()
+            .map_err(ipc("step server"))?;
+        let listener = wake_svc.listener_builder().create().map_err(ipc("wake listener"))?;
+        let policy: Box<dyn CommandPolicy> = Box::new(RulePolicy);
+        let mut motion_id = [0u8; MODEL_ID_LEN];
+        write_str(&mut motion_id, worker.as_ref().map_or("expert", |w| w.id()));
+        let mut policy_id = [0u8; MODEL_ID_LEN];
+        write_str(&mut policy_id, policy.id());
+        info!(prefix = %cfg.prefix, budget_ms = cfg.budget.as_secs_f64() * 1e3, "hilod serving");
+        Ok(Self {
+            stats: Stats::new(cfg.budget),
+            cfg,
+            node,
+            control,
+            step,
+            listener,
+            slots: Vec::new(),
+            next_session: 1,
+            planner: Planner::default(),
+            policy,
+            idm: Idm::default(),
+            featurizer: Featurizer::default(),
+            worker,
+            spare: Some(Job::new()),
+            motion_id,
+            policy_id,
+            scratch: situation::Scratch::default(),
+            batch_order: Vec::new(),
+        })
+    }
+
+    /// Serves until SIGINT/SIGTERM.
+    pub fn run(&mut self) -> Result<(), ServeError> {
+        let mut last_housekeeping = Instant::now();
+        loop {
+            if self.node.wait(Duration::ZERO).is_err() {
+                info!("termination requested: shutting down");
+                return Ok(());
+            }
+            // Sleep until a client notifies (or briefly, for housekeeping).
+            let _ = self.listener.timed_wait(|_| {}, Duration::from_millis(5));
+            self.serve_control();
+            self.receive_steps();
+            if self.slots.iter().any(|s| s.pending.is_some()) {
+                self.serve_batch();
+            }
+            if let Some(w) = self.worker.as_mut()
+                && let Some(job) = w.collect()
+            {
+                self.spare = Some(job);
+            }
+            if last_housekeeping.elapsed() > Duration::from_secs(1) {
+                self.housekeeping();
+                last_housekeeping = Instant::now();
+            }
+        }
+    }
+
+    fn housekeeping(&mut self) {
+        let timeout = self.cfg.session_timeout;
+        let before = self.slots.len();
+        self.slots.retain(|s| {
+            let keep = s.pending.is_some() || s.session.last_seen.elapsed() < timeout;
+            if !keep {
+                warn!(session = s.session.id, name = %s.session.name, "session timed out: peer gone, resources freed");
+            }
+            keep
+        });
+        if self.slots.len() != before {
+            let _ = self.node.try_cleanup_dead_nodes();
+        }
+        self.stats.log_if_due();
+    }
+
+    fn reply_control(&self, req: ControlRequest, fill: impl FnOnce(&mut ControlReplyHeader)) {
+        let mut h = ControlReplyHeader {
+            sessions: self.slots.len() as u32,
+            budget_us: self.cfg.budget.as_micros() as u32,
+            motion_model: self.motion_id,
+            policy_model: self.policy_id,
+            ..ControlReplyHeader::default()
+        };
+        fill(&mut h);
+        match req.loan_slice_uninit(0) {
+            Ok(mut r) => {
+                *r.user_header_mut() = h;
+                let r = r.write_from_fn(|_| 0u8);
+                if let Err(e) = r.send() {
+                    warn!("control reply not delivered: {e:?}");
+                }
+            }
+            Err(e) => warn!("cannot loan a control reply: {e:?}"),
+        }
+    }
+
+    fn serve_control(&mut self) {
+        loop {
+            let req = match self.control.receive() {
+                Ok(Some(r)) => r,
+                Ok(None) => return,
+                Err(e) => {
+                    warn!("control receive failed: {e:?}");
+                    return;
+                }
+            };
+            let h = *req.user_header();
+            let refuse = |h: &mut ControlReplyHeader, code: ErrorCode, msg: &str| {
+                h.status = Status::Error as u32;
+                h.error = code as u32;
+                write_str(&mut h.message, msg);
+            };
+            if h.layout_version != LAYOUT_VERSION {
+                let msg = format!(
+                    "layout version {} does not match the daemon's {LAYOUT_VERSION}",
+                    h.layout_version
+                );
+                warn!("{msg}");
+                self.reply_control(req, |r| refuse(r, ErrorCode::WrongVersion, &msg));
+                continue;
+            }
+            match ControlKind::from_u32(h.kind) {
+                Some(ControlKind::Open) => {
+                    let result = self.open_session(&h, req.payload());
+                    match result {
+                        Ok((id, max)) => self.reply_control(req, |r| {
+                            r.session = id;
+                            r.max_agents = max;
+                            r.sessions += 1;
+                            write_str(&mut r.message, "session open");
+                        }),
+                        Err((code, msg)) => {
+                            warn!(name = %read_str(&h.name), "session refused: {msg}");
+                            self.reply_control(req, |r| refuse(r, code, &msg));
+                        }
+                    }
+                }
+                Some(ControlKind::Close) => {
+                    let before = self.slots.len();
+                    self.slots.retain(|s| s.session.id != h.session);
+                    if self.slots.len() < before {
+                        info!(session = h.session, "session closed");
+                        self.reply_control(req, |r| write_str(&mut r.message, "session closed"));
+                    } else {
+                        let msg = format!("session {} is not open", h.session);
+                        self.reply_control(req, |r| refuse(r, ErrorCode::UnknownSession, &msg));
+                    }
+                }
+                Some(ControlKind::Status) => {
+                    let msg = self.stats.summary(self.slots.len());
+                    self.reply_control(req, |r| write_str(&mut r.message, &msg));
+                }
+                None => {
+                    let msg = format!("header field `kind` = {} is not a control request", h.kind);
+                    self.reply_control(req, |r| refuse(r, ErrorCode::BadHeader, &msg));
+                }
+            }
+        }
+    }
+
+    fn open_session(&mut self, h: &ControlHeader, map: &[MapElement]) -> Result<(u64, u32), (ErrorCode, String)> {
+        let c = h.config;
+        if self.slots.len() >= self.cfg.max_sessions {
+            return Err((ErrorCode::NoCapacity, format!("{} sessions already open", self.slots.len())));
+        }
+        if c.max_agents == 0 || c.max_agents > self.cfg.max_agents {
+            return Err((
+                ErrorCode::BadHeader,
+                format!("config field `max_agents` = {} is not in 1..={}", c.max_agents, self.cfg.max_agents),
+            ));
+        }
+        if c.signal_slots as usize > MAX_SIGNAL_SLOTS {
+            return Err((
+                ErrorCode::BadHeader,
+                format!("config field `signal_slots` = {} exceeds {MAX_SIGNAL_SLOTS}", c.signal_slots),
+            ));
+        }
+        if !(c.dt.is_finite() && (c.dt - crate::schema::DT).abs() < 1e-4) {
+            return Err((
+                ErrorCode::BadHeader,
+                format!("config field `dt` = {} s; the models are trained for {} s steps", c.dt, crate::schema::DT),
+            ));
+        }
+        let index = MapIndex::build(map, c.signal_slots).map_err(|e| (ErrorCode::BadMap, e.to_string()))?;
+        let id = self.next_session;
+        self.next_session += 1;
+        let name = read_str(&h.name);
+        info!(session = id, %name, lanes = index.len(), max_agents = c.max_agents, "session open");
+        let n = c.max_agents as usize;
+        self.slots.push(Slot {
+            session: Session::new(id, name, index, n, c.signal_slots as usize, c.dt),
+            situations: Vec::with_capacity(n),
+            commands: vec![Command::none(); n],
+            grid: AgentGrid::default(),
+            controls: Vec::with_capacity(n),
+            pending: None,
+            refusal: None,
+            times: StageTimes::default(),
+        });
+        Ok((id, c.max_agents))
+    }
+
+    fn refuse_step(&self, req: StepRequest, code: ErrorCode, message: &str, arrival: Instant) {
+        let h = req.user_header();
+        let n = req.payload().len();
+        let mut r = StepReplyHeader {
+            status: Status::Error as u32,
+            session: h.session,
+            step: h.step,
+            error: code as u32,
+            errors: n as u32,
+            motion_model: self.motion_id,
+            policy_model: self.policy_id,
+            ..StepReplyHeader::default()
+        };
+        write_str(&mut r.message, message);
+        debug!(session = h.session, step = h.step, "step refused: {message}");
+        // A reply too large for the response pool carries no agents; the header says why.
+        let n = if n <= self.cfg.max_agents as usize { n } else { 0 };
+        match req.loan_slice_uninit(n) {
+            Ok(mut resp) => {
+                r.times.total_us = arrival.elapsed().as_micros() as u32;
+                *resp.user_header_mut() = r;
+                let ids: Vec<u64> = req.payload().iter().take(n).map(|a| a.id).collect();
+                let resp = resp.write_from_fn(|i| AgentControl {
+                    id: ids[i],
+                    error: code as u32,
+                    ..AgentControl::default()
+                });
+                if let Err(e) = resp.send() {
+                    warn!("error reply not delivered: {e:?}");
+                }
+            }
+            Err(e) => warn!("cannot loan an error reply: {e:?}"),
+        }
+    }
+
+    fn receive_steps(&mut self) {
+        loop {
+            let req = match self.step.receive() {
+                Ok(Some(r)) => r,
+                Ok(None) => return,
+                Err(e) => {
+                    warn!("step receive failed: {e:?}");
+                    return;
+                }
+            };
+            let arrival = Instant::now();
+            let h = *req.user_header();
+            if h.layout_version != LAYOUT_VERSION {
+                let msg = format!(
+                    "header field `layout_version` = {} does not match the daemon's {LAYOUT_VERSION}",
+                    h.layout_version
+                );
+                self.refuse_step(req, ErrorCode::WrongVersion, &msg, arrival);
+                self.stats.refused += 1;
+                continue;
+            }
+            let Some(k) = self.slots.iter().position(|s| s.session.id == h.session) else {
+                let msg = format!("header field `session` = {} is not an open session", h.session);
+                self.refuse_step(req, ErrorCode::UnknownSession, &msg, arrival);
+                self.stats.refused += 1;
+                continue;
+            };
+            if let Err(r) = self.slots[k].session.check_header(&h, req.payload().len()) {
+                self.refuse_step(req, r.code, &r.message, arrival);
+                self.stats.refused += 1;
+                continue;
+            }
+            if let Some((old, old_arrival)) = self.slots[k].pending.take() {
+                // A client sent a new step before this one was served: the newer one wins.
+                self.refuse_step(old, ErrorCode::OutOfOrderStep, "superseded by a newer step of the session", old_arrival);
+            }
+            self.slots[k].pending = Some((req, arrival));
+        }
+    }
+
+    /// Serves every session with a pending step in one batch.
+    fn serve_batch(&mut self) {
+        self.batch_order.clear();
+        self.batch_order
+            .extend((0..self.slots.len()).filter(|&k| self.slots[k].pending.is_some()));
+        let first_arrival = self
+            .batch_order
+            .iter()
+            .filter_map(|&k| self.slots[k].pending.as_ref().map(|p| p.1))
+            .min()
+            .expect("serve_batch is called with at least one pending step: this is a bug");
+        let model_deadline = first_arrival + self.cfg.budget.saturating_sub(self.cfg.margin);
+        let batch_agents: u32 = self
+            .batch_order
+            .iter()
+            .filter_map(|&k| self.slots[k].pending.as_ref().map(|p| p.0.payload().len() as u32))
+            .sum();
+        let batch_sessions = self.batch_order.len() as u32;
+
+        // Ingest, situations, commands and the expert's controls, per session.
+        for &k in &self.batch_order {
+            let slot = &mut self.slots[k];
+            let (req, arrival) = slot.pending.as_ref().expect("pending checked above: this is a bug");
+            let t0 = Instant::now();
+            slot.times = StageTimes {
+                queue_us: t0.duration_since(*arrival).as_micros() as u32,
+                batch_sessions,
+                batch_agents,
+                ..StageTimes::default()
+            };
+            slot.refusal = slot.session.ingest(req.user_header(), req.payload(), t0);
+            let t1 = Instant::now();
+            slot.times.ingest_us = t1.duration_since(t0).as_micros() as u32;
+
+            let sess = &slot.session;
+            slot.grid.rebuild(
+                sess.agents
+                    .iter()
+                    .map(|a| (a.error == ErrorCode::None).then(|| nalgebra::Vector2::new(a.state.x, a.state.y))),
+            );
+            slot.situations.clear();
+            for i in 0..sess.agents.len() {
+                let sit = if sess.agents[i].error == ErrorCode::None {
+                    situation::assess(&sess.map, &sess.agents, &slot.grid, &sess.signals, i, &mut self.scratch)
+                } else {
+                    Situation {
+                        path: Path::on(0, 0.0),
+                        leader: None,
+                        stop: None,
+                        speed_limit: 1.0,
+                        change: None,
+                    }
+                };
+                slot.situations.push(sit);
+            }
+            slot.commands.resize(sess.agents.len(), Command::none());
+            if let Err(e) = self.planner.plan(
+                &sess.map,
+                &sess.agents,
+                &slot.situations,
+                &slot.grid,
+                self.policy.as_mut(),
+                &mut slot.commands,
+            ) {
+                warn!(session = sess.id, "command policy failed, the expert plans alone: {e}");
+            }
+            slot.controls.clear();
+            for (i, a) in sess.agents.iter().enumerate() {
+                let cmd = &slot.commands[i];
+                let mut c = AgentControl {
+                    id: a.state.id,
+                    maneuver: cmd.maneuver as u32,
+                    target_speed: cmd.target_speed,
+                    error: a.error as u32,
+                    ..AgentControl::default()
+                };
+                if a.error == ErrorCode::None && a.controlled {
+                    let (acc, steer) = expert::control(&sess.map, &a.state, &slot.situations[i], cmd, &self.idm);
+                    c.accel = acc;
+                    c.steer = steer;
+                    c.source = Source::Expert as u32;
+                }
+                slot.controls.push(c);
+            }
+            slot.times.planner_us = t1.elapsed().as_micros() as u32;
+        }
+
+        // Motion: one batched model run for every session in the batch, within the deadline.
+        self.run_motion(model_deadline);
+
+        // Responses.
+        for idx in 0..self.batch_order.len() {
+            let k = self.batch_order[idx];
+            self.respond(k);
+        }
+    }
+
+    fn run_motion(&mut self, deadline: Instant) {
+        let Some(worker) = self.worker.as_mut() else { return };
+        let t0 = Instant::now();
+        let order = &self.batch_order;
+        let Some(mut job) = self.spare.take() else {
+            // The last run is still in flight (late): shifted plans and the expert answer.
+            self.fallback_shifted();
+            return;
+        };
+        {
+            let views: Vec<SessionView<'_>> = order
+                .iter()
+                .map(|&k| {
+                    let s = &self.slots[k];
+                    SessionView {
+                        session: &s.session,
+                        situations: &s.situations,
+                        commands: &s.commands,
+                        grid: &s.grid,
+                    }
+                })
+                .collect();
+            self.featurizer.build(&views, &mut job.batch);
+        }
+        let featurize_us = t0.elapsed().as_micros() as u32;
+        for &k in order {
+            self.slots[k].times.featurize_us = featurize_us;
+        }
+        if job.batch.rows == 0 || Instant::now() >= deadline {
+            self.spare = Some(job);
+            self.fallback_shifted();
+            return;
+        }
+        let t1 = Instant::now();
+        if let Err(job) = worker.submit(job) {
+            self.spare = Some(job);
+            self.fallback_shifted();
+            return;
+        }
+        let outcome = worker.wait_until(deadline);
+        let motion_us = t1.elapsed().as_micros() as u32;
+        for &k in order {
+            self.slots[k].times.motion_us = motion_us;
+        }
+        match outcome {
+            Wait::Done(job) => {
+                if let Err(e) = &job.result {
+                    warn!("model run failed, falling back: {e}");
+                    self.spare = Some(job);
+                    self.fallback_shifted();
+                    return;
+                }
+                self.apply_model(&job);
+                self.spare = Some(job);
+            }
+            Wait::Late => {
+                self.stats.model_late += 1;
+                self.fallback_shifted();
+            }
+            Wait::Idle => self.fallback_shifted(),
+        }
+    }
+
+    /// Takes the model's rollouts: U[t] is applied, the whole rollout kept for the shifted rung.
+    fn apply_model(&mut self, job: &Job) {
+        let per = T_F * 2;
+        let batch = &job.batch;
+        for (row, &(v, i)) in batch.owner.iter().enumerate() {
+            let k = self.batch_order[v as usize];
+            let slot = &mut self.slots[k];
+            let agent = slot.session.agents[i as usize];
+            if !agent.controlled {
+                continue;
+            }
+            let r = &job.out[row * per..(row + 1) * per];
+            if r.iter().any(|x| !x.is_finite()) {
+                continue; // keep the expert's answer for this agent
+            }
+            let mut controls = [[0.0f32; 2]; T_F];
+            for t in 0..T_F {
+                controls[t] = [r[2 * t], r[2 * t + 1]];
+            }
+            let (acc, steer) = hilo_wire::kinematics::clamp_control(controls[0][0], controls[0][1]);
+            let c = &mut slot.controls[i as usize];
+            c.accel = acc;
+            c.steer = steer;
+            c.source = Source::Model as u32;
+            let step = slot.session.step;
+            slot.session.set_plan(agent.slot, Some(Plan { step, controls }));
+        }
+        if self.cfg.record_inputs.is_some() {
+            self.record(job);
+        }
+    }
+
+    /// The second rung: the previous rollout shifted by the steps since it was made.
+    fn fallback_shifted(&mut self) {
+        for &k in &self.batch_order {
+            let slot = &mut self.slots[k];
+            let step = slot.session.step;
+            for (i, a) in slot.session.agents.iter().enumerate() {
+                if !a.controlled || a.error != ErrorCode::None {
+                    continue;
+                }
+                if let Some(plan) = slot.session.plan(a.slot) {
+                    let age = step.saturating_sub(plan.step) as usize;
+                    if (1..T_F).contains(&age) {
+                        let c = &mut slot.controls[i];
+                        c.accel = plan.controls[age][0];
+                        c.steer = plan.controls[age][1];
+                        c.source = Source::Shifted as u32;
+                    }
+                }
+            }
+        }
+    }
+
+    fn record(&self, job: &Job) {
+        let Some(dir) = &self.cfg.record_inputs else { return };
+        let mut start = 0usize;
+        let owner = &job.batch.owner;
+        while start < owner.len() {
+            let v = owner[start].0;
+            let end = start + owner[start..].iter().take_while(|o| o.0 == v).count();
+            let slot = &self.slots[self.batch_order[v as usize]];
+            if slot.session.record {
+                let d = dir.join(format!("step_{}_{}", slot.session.id, slot.session.step));
+                if let Err(e) = record::write_session_rows(&d, &job.batch, start..end, Some(&job.out)) {
+                    warn!("recording to {} failed: {e}", d.display());
+                }
+            }
+            start = end;
+        }
+    }
+
+    fn respond(&mut self, k: usize) {
+        let slot = &mut self.slots[k];
+        let Some((req, arrival)) = slot.pending.take() else { return };
+        let mut tally = Tally::default();
+        for (c, a) in slot.controls.iter().zip(&slot.session.agents) {
+            if a.error != ErrorCode::None {
+                tally.errors += 1;
+            } else if a.controlled {
+                match Source::from_u32(c.source) {
+                    Some(Source::Model) => tally.model += 1,
+                    Some(Source::Shifted) => tally.shifted += 1,
+                    Some(Source::Expert) => tally.expert += 1,
+                    _ => {}
+                }
+            }
+        }
+        let mut h = StepReplyHeader {
+            status: Status::Ok as u32,
+            session: slot.session.id,
+            step: slot.session.step,
+            from_model: tally.model,
+            from_shifted: tally.shifted,
+            from_expert: tally.expert,
+            errors: tally.errors,
+            times: slot.times,
+            motion_model: self.motion_id,
+            policy_model: self.policy_id,
+            ..StepReplyHeader::default()
+        };
+        if let Some(r) = &slot.refusal {
+            h.status = Status::Partial as u32;
+            h.error = r.code as u32;
+            h.error_agent = r.agent;
+            write_str(&mut h.message, &r.message);
+        }
+        let n = slot.controls.len();
+        match req.loan_slice_uninit(n) {
+            Ok(mut resp) => {
+                let controls = &slot.controls;
+                let total = arrival.elapsed();
+                h.times.total_us = total.as_micros() as u32;
+                *resp.user_header_mut() = h;
+                let resp = resp.write_from_fn(|i| controls[i]);
+                if let Err(e) = resp.send() {
+                    warn!(session = slot.session.id, "response not delivered (peer gone?): {e:?}");
+                }
+                let sent = arrival.elapsed();
+                self.stats.record_step(sent, &tally, self.worker.is_some());
+            }
+            Err(e) => warn!(session = slot.session.id, "cannot loan a response: {e:?}"),
+        }
+    }
+}
