@@ -73,7 +73,10 @@ impl Args {
     /// The typed configuration; refuses values that cannot work.
     pub fn config(&self) -> Result<Config, String> {
         if !(self.budget_ms > 0.0 && self.budget_ms < 10_000.0) {
-            return Err(format!("--budget-ms {} is not in (0, 10000)", self.budget_ms));
+            return Err(format!(
+                "--budget-ms {} is not in (0, 10000)",
+                self.budget_ms
+            ));
         }
         if !(self.guard_margin_ms >= 0.0 && self.guard_margin_ms < self.budget_ms) {
             return Err(format!(
@@ -111,7 +114,9 @@ pub fn find_ort_lib() -> Option<PathBuf> {
     }
     for root in roots {
         let lib = root.join(".venv/lib");
-        let Ok(entries) = std::fs::read_dir(&lib) else { continue };
+        let Ok(entries) = std::fs::read_dir(&lib) else {
+            continue;
+        };
         for e in entries.flatten() {
             let capi = e.path().join("site-packages/onnxruntime/capi");
             if let Ok(files) = std::fs::read_dir(&capi) {

@@ -40,7 +40,9 @@ impl Idm {
         let free = 1.0 - (v / v0).powi(4);
         let interaction = match obstacle {
             Some((gap, v_lead)) => {
-                let s_star = self.s0 + (v * self.headway + v * (v - v_lead) / (2.0 * (self.a_max * self.b).sqrt())).max(0.0);
+                let s_star = self.s0
+                    + (v * self.headway + v * (v - v_lead) / (2.0 * (self.a_max * self.b).sqrt()))
+                        .max(0.0);
                 (s_star / gap.max(0.1)).powi(2)
             }
             None => 0.0,
@@ -50,9 +52,19 @@ impl Idm {
 }
 
 /// The expert's control for one agent: (acceleration, steering angle).
-pub fn control(map: &MapIndex, me: &AgentState, sit: &Situation, cmd: &Command, idm: &Idm) -> (f32, f32) {
+pub fn control(
+    map: &MapIndex,
+    me: &AgentState,
+    sit: &Situation,
+    cmd: &Command,
+    idm: &Idm,
+) -> (f32, f32) {
     let v = me.speed;
-    let v0 = if cmd.valid { cmd.target_speed.min(sit.speed_limit) } else { sit.speed_limit };
+    let v0 = if cmd.valid {
+        cmd.target_speed.min(sit.speed_limit)
+    } else {
+        sit.speed_limit
+    };
     let mut obstacle = sit.leader.map(|l| (l.gap, l.speed));
     if let Some(d) = sit.stop {
         let line = ((d - 1.0).max(0.0), 0.0);
@@ -60,7 +72,15 @@ pub fn control(map: &MapIndex, me: &AgentState, sit: &Situation, cmd: &Command, 
             obstacle = Some(line);
         }
     }
-    let mut accel = idm.accel(v, v0.max(if cmd.maneuver == Maneuver::Stop { 0.1 } else { 0.5 }), obstacle);
+    let mut accel = idm.accel(
+        v,
+        v0.max(if cmd.maneuver == Maneuver::Stop {
+            0.1
+        } else {
+            0.5
+        }),
+        obstacle,
+    );
     // Stand still rather than creep when stopped at an obstacle.
     if v < 0.2 && obstacle.is_some_and(|(g, _)| g < idm.s0) {
         accel = accel.min(0.0);
@@ -73,13 +93,17 @@ pub fn control(map: &MapIndex, me: &AgentState, sit: &Situation, cmd: &Command, 
     let rear = Vector2::new(me.x, me.y) - heading * wb;
     let look = (0.8 * v + 4.0).clamp(4.0, 18.0);
     // Start the look-ahead from the agent's own projection on the path.
-    let (s_here, _) = path.locate(map, Vector2::new(me.x, me.y), 20.0, 1.0).unwrap_or((0.0, 0.0));
+    let (s_here, _) = path
+        .locate(map, Vector2::new(me.x, me.y), 20.0, 1.0)
+        .unwrap_or((0.0, 0.0));
     let (target, _, _) = path.at(map, s_here + look);
     let to = target - rear;
     let alpha = heading.y.atan2(heading.x);
     let alpha = to.y.atan2(to.x) - alpha;
     let ld = to.norm().max(1.0);
-    let steer = (2.0 * wb * alpha.sin() / ld).atan().clamp(-MAX_STEER, MAX_STEER);
+    let steer = (2.0 * wb * alpha.sin() / ld)
+        .atan()
+        .clamp(-MAX_STEER, MAX_STEER);
     clamp_control(accel, steer)
 }
 
@@ -121,7 +145,11 @@ mod tests {
     #[test]
     fn brakes_for_a_slow_leader_close_ahead() {
         let (map, me, mut sit) = setup(0.0, 0.0, 12.0);
-        sit.leader = Some(Leader { agent: 1, gap: 6.0, speed: 2.0 });
+        sit.leader = Some(Leader {
+            agent: 1,
+            gap: 6.0,
+            speed: 2.0,
+        });
         let (a, _) = control(&map, &me, &sit, &Command::none(), &Idm::default());
         assert!(a < -3.0, "accel {a}");
     }

@@ -30,10 +30,22 @@ impl NpyElem for i64 {
 
 /// Encodes an array as `.npy` version 1.0 bytes.
 pub fn npy_bytes<T: NpyElem>(shape: &[usize], data: &[T]) -> Vec<u8> {
-    assert_eq!(shape.iter().product::<usize>(), data.len(), "npy shape does not match data: this is a bug");
+    assert_eq!(
+        shape.iter().product::<usize>(),
+        data.len(),
+        "npy shape does not match data: this is a bug"
+    );
     let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
-    let shape_txt = if dims.len() == 1 { format!("({},)", dims[0]) } else { format!("({})", dims.join(", ")) };
-    let mut header = format!("{{'descr': '{}', 'fortran_order': False, 'shape': {}, }}", T::DESCR, shape_txt);
+    let shape_txt = if dims.len() == 1 {
+        format!("({},)", dims[0])
+    } else {
+        format!("({})", dims.join(", "))
+    };
+    let mut header = format!(
+        "{{'descr': '{}', 'fortran_order': False, 'shape': {}, }}",
+        T::DESCR,
+        shape_txt
+    );
     // Pad so that magic (6) + version (2) + len (2) + header is a multiple of 64, ending in '\n'.
     let total = 10 + header.len() + 1;
     header.push_str(&" ".repeat((64 - total % 64) % 64));
@@ -68,7 +80,9 @@ pub fn write_session_rows(
         let mut shape = vec![n];
         shape.extend_from_slice(spec.dims);
         let bytes = if spec.int64 {
-            let data = &batch.i64_input(spec.name).expect("schema names are batch inputs: this is a bug")
+            let data = &batch
+                .i64_input(spec.name)
+                .expect("schema names are batch inputs: this is a bug")
                 [rows.start * per..rows.end * per];
             if spec.name == "nbr_idx" {
                 let shifted: Vec<i64> = data.iter().map(|&v| v - rows.start as i64).collect();
@@ -78,7 +92,9 @@ pub fn write_session_rows(
                 npy_bytes(&shape, data)
             }
         } else {
-            let data = &batch.f32_input(spec.name).expect("schema names are batch inputs: this is a bug")
+            let data = &batch
+                .f32_input(spec.name)
+                .expect("schema names are batch inputs: this is a bug")
                 [rows.start * per..rows.end * per];
             npy_bytes(&shape, data)
         };
@@ -105,15 +121,25 @@ mod tests {
         let hlen = u16::from_le_bytes([b[8], b[9]]) as usize;
         assert_eq!((10 + hlen) % 64, 0);
         let header = std::str::from_utf8(&b[10..10 + hlen]).unwrap();
-        assert!(header.contains("'shape': (2, 3)") && header.contains("<f4"), "{header}");
+        assert!(
+            header.contains("'shape': (2, 3)") && header.contains("<f4"),
+            "{header}"
+        );
         assert_eq!(b.len(), 10 + hlen + 24);
-        assert_eq!(f32::from_le_bytes(b[10 + hlen..14 + hlen].try_into().unwrap()), 1.0);
+        assert_eq!(
+            f32::from_le_bytes(b[10 + hlen..14 + hlen].try_into().unwrap()),
+            1.0
+        );
     }
 
     #[test]
     fn one_dimensional_shapes_get_a_trailing_comma() {
         let b = npy_bytes(&[3], &[1i64, 2, 3]);
         let hlen = u16::from_le_bytes([b[8], b[9]]) as usize;
-        assert!(std::str::from_utf8(&b[10..10 + hlen]).unwrap().contains("(3,)"));
+        assert!(
+            std::str::from_utf8(&b[10..10 + hlen])
+                .unwrap()
+                .contains("(3,)")
+        );
     }
 }

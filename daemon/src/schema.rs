@@ -49,15 +49,51 @@ pub struct InputSpec {
 
 /// Inputs of the command-conditioned model, in order; the passive model takes the first six.
 pub const INPUTS: [InputSpec; 9] = [
-    InputSpec { name: "agent_hist", int64: false, dims: &[T_H, D_HIST] },
-    InputSpec { name: "agent_attr", int64: false, dims: &[D_ATTR] },
-    InputSpec { name: "nbr_idx", int64: true, dims: &[K] },
-    InputSpec { name: "nbr_feat", int64: false, dims: &[K, D_NBR] },
-    InputSpec { name: "map_pts", int64: false, dims: &[M, L, D_PT] },
-    InputSpec { name: "map_attr", int64: false, dims: &[M, D_MAP] },
-    InputSpec { name: "cmd_maneuver", int64: true, dims: &[] },
-    InputSpec { name: "cmd_waypoints", int64: false, dims: &[W, 2] },
-    InputSpec { name: "cmd_attr", int64: false, dims: &[2] },
+    InputSpec {
+        name: "agent_hist",
+        int64: false,
+        dims: &[T_H, D_HIST],
+    },
+    InputSpec {
+        name: "agent_attr",
+        int64: false,
+        dims: &[D_ATTR],
+    },
+    InputSpec {
+        name: "nbr_idx",
+        int64: true,
+        dims: &[K],
+    },
+    InputSpec {
+        name: "nbr_feat",
+        int64: false,
+        dims: &[K, D_NBR],
+    },
+    InputSpec {
+        name: "map_pts",
+        int64: false,
+        dims: &[M, L, D_PT],
+    },
+    InputSpec {
+        name: "map_attr",
+        int64: false,
+        dims: &[M, D_MAP],
+    },
+    InputSpec {
+        name: "cmd_maneuver",
+        int64: true,
+        dims: &[],
+    },
+    InputSpec {
+        name: "cmd_waypoints",
+        int64: false,
+        dims: &[W, 2],
+    },
+    InputSpec {
+        name: "cmd_attr",
+        int64: false,
+        dims: &[2],
+    },
 ];
 
 /// Number of inputs of the passive model.

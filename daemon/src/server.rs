@@ -7,9 +7,9 @@
 
 use crate::config::Config;
 use crate::expert::{self, Idm};
+use crate::motion::MotionModel;
 use crate::motion::onnx::{OnnxMotion, OrtSettings, init_runtime};
 use crate::motion::worker::{Job, MotionWorker, Wait};
-use crate::motion::MotionModel;
 use crate::planner::rules::RulePolicy;
 use crate::planner::situation::{self, Situation};
 use crate::planner::{Command, CommandPolicy, Planner};
@@ -65,7 +65,6 @@ struct Slot {
     times: StageTimes,
 }
 
-
 /// The daemon.
 pub struct Server {
     cfg: Config,
@@ -93,7 +92,11 @@ impl Server {
     pub fn start(cfg: Config) -> Result<Self, ServeError> {
         let worker = match &cfg.model {
             Some(path) => {
-                let lib = cfg.ort_lib.clone().or_else(crate::config::find_ort_lib).ok_or(ServeError::NoRuntime)?;
+                let lib = cfg
+                    .ort_lib
+                    .clone()
+                    .or_else(crate::config::find_ort_lib)
+                    .ok_or(ServeError::NoRuntime)?;
                 let env = init_runtime(&lib)?;
                 let model = OnnxMotion::load(
                     env,
@@ -115,7 +118,8 @@ impl Server {
         let cleaned = node.try_cleanup_dead_nodes();
         debug!(?cleaned, "cleaned up dead nodes");
         let names = ServiceNames::new(&cfg.prefix);
-        let control_svc = service::control_service(&node, &names).map_err(ipc("control service"))?;
+        let control_svc =
+            service::control_service(&node, &names).map_err(ipc("control service"))?;
         let step_svc = service::step_service(&node, &names).map_err(ipc("step service"))?;
         let wake_svc = service::wake_service(&node, &names).map_err(ipc("wake service"))?;
         let control = control_svc
@@ -136,7 +140,10 @@ impl Server {
             .backpressure_strategy(BackpressureStrategy::DiscardData)
             .create()
             .map_err(ipc("step server"))?;
-        let listener = wake_svc.listener_builder().create().map_err(ipc("wake listener"))?;
+        let listener = wake_svc
+            .listener_builder()
+            .create()
+            .map_err(ipc("wake listener"))?;
         let policy: Box<dyn CommandPolicy> = Box::new(RulePolicy);
         let mut motion_id = [0u8; MODEL_ID_LEN];
         write_str(&mut motion_id, worker.as_ref().map_or("expert", |w| w.id()));
@@ -293,30 +300,48 @@ impl Server {
         }
     }
 
-    fn open_session(&mut self, h: &ControlHeader, map: &[MapElement]) -> Result<(u64, u32), (ErrorCode, String)> {
+    fn open_session(
+        &mut self,
+        h: &ControlHeader,
+        map: &[MapElement],
+    ) -> Result<(u64, u32), (ErrorCode, String)> {
         let c = h.config;
         if self.slots.len() >= self.cfg.max_sessions {
-            return Err((ErrorCode::NoCapacity, format!("{} sessions already open", self.slots.len())));
+            return Err((
+                ErrorCode::NoCapacity,
+                format!("{} sessions already open", self.slots.len()),
+            ));
         }
         if c.max_agents == 0 || c.max_agents > self.cfg.max_agents {
             return Err((
                 ErrorCode::BadHeader,
-                format!("config field `max_agents` = {} is not in 1..={}", c.max_agents, self.cfg.max_agents),
+                format!(
+                    "config field `max_agents` = {} is not in 1..={}",
+                    c.max_agents, self.cfg.max_agents
+                ),
             ));
         }
         if c.signal_slots as usize > MAX_SIGNAL_SLOTS {
             return Err((
                 ErrorCode::BadHeader,
-                format!("config field `signal_slots` = {} exceeds {MAX_SIGNAL_SLOTS}", c.signal_slots),
+                format!(
+                    "config field `signal_slots` = {} exceeds {MAX_SIGNAL_SLOTS}",
+                    c.signal_slots
+                ),
             ));
         }
         if !(c.dt.is_finite() && (c.dt - crate::schema::DT).abs() < 1e-4) {
             return Err((
                 ErrorCode::BadHeader,
-                format!("config field `dt` = {} s; the models are trained for {} s steps", c.dt, crate::schema::DT),
+                format!(
+                    "config field `dt` = {} s; the models are trained for {} s steps",
+                    c.dt,
+                    crate::schema::DT
+                ),
             ));
         }
-        let index = MapIndex::build(map, c.signal_slots).map_err(|e| (ErrorCode::BadMap, e.to_string()))?;
+        let index =
+            MapIndex::build(map, c.signal_slots).map_err(|e| (ErrorCode::BadMap, e.to_string()))?;
         let id = self.next_session;
         self.next_session += 1;
         let name = read_str(&h.name);
@@ -349,9 +374,17 @@ impl Server {
             ..StepReplyHeader::default()
         };
         write_str(&mut r.message, message);
-        debug!(session = h.session, step = h.step, "step refused: {message}");
+        debug!(
+            session = h.session,
+            step = h.step,
+            "step refused: {message}"
+        );
         // A reply too large for the response pool carries no agents; the header says why.
-        let n = if n <= self.cfg.max_agents as usize { n } else { 0 };
+        let n = if n <= self.cfg.max_agents as usize {
+            n
+        } else {
+            0
+        };
         match req.loan_slice_uninit(n) {
             Ok(mut resp) => {
                 r.times.total_us = arrival.elapsed().as_micros() as u32;
@@ -392,7 +425,10 @@ impl Server {
                 continue;
             }
             let Some(k) = self.slots.iter().position(|s| s.session.id == h.session) else {
-                let msg = format!("header field `session` = {} is not an open session", h.session);
+                let msg = format!(
+                    "header field `session` = {} is not an open session",
+                    h.session
+                );
                 self.refuse_step(req, ErrorCode::UnknownSession, &msg, arrival);
                 self.stats.refused += 1;
                 continue;
@@ -404,7 +440,12 @@ impl Server {
             }
             if let Some((old, old_arrival)) = self.slots[k].pending.take() {
                 // A client sent a new step before this one was served: the newer one wins.
-                self.refuse_step(old, ErrorCode::OutOfOrderStep, "superseded by a newer step of the session", old_arrival);
+                self.refuse_step(
+                    old,
+                    ErrorCode::OutOfOrderStep,
+                    "superseded by a newer step of the session",
+                    old_arrival,
+                );
             }
             self.slots[k].pending = Some((req, arrival));
         }
@@ -425,14 +466,22 @@ impl Server {
         let batch_agents: u32 = self
             .batch_order
             .iter()
-            .filter_map(|&k| self.slots[k].pending.as_ref().map(|p| p.0.payload().len() as u32))
+            .filter_map(|&k| {
+                self.slots[k]
+                    .pending
+                    .as_ref()
+                    .map(|p| p.0.payload().len() as u32)
+            })
             .sum();
         let batch_sessions = self.batch_order.len() as u32;
 
         // Ingest, situations, commands and the expert's controls, per session.
         for &k in &self.batch_order {
             let slot = &mut self.slots[k];
-            let (req, arrival) = slot.pending.as_ref().expect("pending checked above: this is a bug");
+            let (req, arrival) = slot
+                .pending
+                .as_ref()
+                .expect("pending checked above: this is a bug");
             let t0 = Instant::now();
             slot.times = StageTimes {
                 queue_us: t0.duration_since(*arrival).as_micros() as u32,
@@ -445,15 +494,20 @@ impl Server {
             slot.times.ingest_us = t1.duration_since(t0).as_micros() as u32;
 
             let sess = &slot.session;
-            slot.grid.rebuild(
-                sess.agents
-                    .iter()
-                    .map(|a| (a.error == ErrorCode::None).then(|| nalgebra::Vector2::new(a.state.x, a.state.y))),
-            );
+            slot.grid.rebuild(sess.agents.iter().map(|a| {
+                (a.error == ErrorCode::None).then(|| nalgebra::Vector2::new(a.state.x, a.state.y))
+            }));
             slot.situations.clear();
             for i in 0..sess.agents.len() {
                 let sit = if sess.agents[i].error == ErrorCode::None {
-                    situation::assess(&sess.map, &sess.agents, &slot.grid, &sess.signals, i, &mut self.scratch)
+                    situation::assess(
+                        &sess.map,
+                        &sess.agents,
+                        &slot.grid,
+                        &sess.signals,
+                        i,
+                        &mut self.scratch,
+                    )
                 } else {
                     Situation {
                         path: Path::on(0, 0.0),
@@ -474,7 +528,10 @@ impl Server {
                 self.policy.as_mut(),
                 &mut slot.commands,
             ) {
-                warn!(session = sess.id, "command policy failed, the expert plans alone: {e}");
+                warn!(
+                    session = sess.id,
+                    "command policy failed, the expert plans alone: {e}"
+                );
             }
             slot.controls.clear();
             for (i, a) in sess.agents.iter().enumerate() {
@@ -487,7 +544,8 @@ impl Server {
                     ..AgentControl::default()
                 };
                 if a.error == ErrorCode::None && a.controlled {
-                    let (acc, steer) = expert::control(&sess.map, &a.state, &slot.situations[i], cmd, &self.idm);
+                    let (acc, steer) =
+                        expert::control(&sess.map, &a.state, &slot.situations[i], cmd, &self.idm);
                     c.accel = acc;
                     c.steer = steer;
                     c.source = Source::Expert as u32;
@@ -508,7 +566,9 @@ impl Server {
     }
 
     fn run_motion(&mut self, deadline: Instant) {
-        let Some(worker) = self.worker.as_mut() else { return };
+        let Some(worker) = self.worker.as_mut() else {
+            return;
+        };
         let t0 = Instant::now();
         let order = &self.batch_order;
         let Some(mut job) = self.spare.take() else {
@@ -595,7 +655,8 @@ impl Server {
             c.steer = steer;
             c.source = Source::Model as u32;
             let step = slot.session.step;
-            slot.session.set_plan(agent.slot, Some(Plan { step, controls }));
+            slot.session
+                .set_plan(agent.slot, Some(Plan { step, controls }));
         }
         if self.cfg.record_inputs.is_some() {
             self.record(job);
@@ -625,7 +686,9 @@ impl Server {
     }
 
     fn record(&self, job: &Job) {
-        let Some(dir) = &self.cfg.record_inputs else { return };
+        let Some(dir) = &self.cfg.record_inputs else {
+            return;
+        };
         let mut start = 0usize;
         let owner = &job.batch.owner;
         while start < owner.len() {
@@ -634,7 +697,9 @@ impl Server {
             let slot = &self.slots[self.batch_order[v as usize]];
             if slot.session.record {
                 let d = dir.join(format!("step_{}_{}", slot.session.id, slot.session.step));
-                if let Err(e) = record::write_session_rows(&d, &job.batch, start..end, Some(&job.out)) {
+                if let Err(e) =
+                    record::write_session_rows(&d, &job.batch, start..end, Some(&job.out))
+                {
                     warn!("recording to {} failed: {e}", d.display());
                 }
             }
@@ -644,7 +709,9 @@ impl Server {
 
     fn respond(&mut self, k: usize) {
         let slot = &mut self.slots[k];
-        let Some((req, arrival)) = slot.pending.take() else { return };
+        let Some((req, arrival)) = slot.pending.take() else {
+            return;
+        };
         let mut tally = Tally::default();
         for (c, a) in slot.controls.iter().zip(&slot.session.agents) {
             if a.error != ErrorCode::None {
@@ -686,7 +753,10 @@ impl Server {
                 *resp.user_header_mut() = h;
                 let resp = resp.write_from_fn(|i| controls[i]);
                 if let Err(e) = resp.send() {
-                    warn!(session = slot.session.id, "response not delivered (peer gone?): {e:?}");
+                    warn!(
+                        session = slot.session.id,
+                        "response not delivered (peer gone?): {e:?}"
+                    );
                 }
                 let sent = arrival.elapsed();
                 self.stats.record_step(sent, &tally, self.worker.is_some());

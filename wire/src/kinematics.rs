@@ -43,7 +43,10 @@ pub fn wrap_angle(a: f32) -> f32 {
 
 /// Clamps a control to the physical limits.
 pub fn clamp_control(accel: f32, steer: f32) -> (f32, f32) {
-    (accel.clamp(MIN_ACCEL, MAX_ACCEL), steer.clamp(-MAX_STEER, MAX_STEER))
+    (
+        accel.clamp(MIN_ACCEL, MAX_ACCEL),
+        steer.clamp(-MAX_STEER, MAX_STEER),
+    )
 }
 
 /// Advances `pose` by `dt` seconds under (`accel`, `steer`) for a vehicle with `wheelbase`.
@@ -85,7 +88,12 @@ mod tests {
 
     #[test]
     fn straight_acceleration_moves_along_the_heading() {
-        let p = Pose { x: 0.0, y: 0.0, heading: 0.0, speed: 10.0 };
+        let p = Pose {
+            x: 0.0,
+            y: 0.0,
+            heading: 0.0,
+            speed: 10.0,
+        };
         let q = step(p, 2.0, 0.0, 2.7, 0.1);
         assert!((q.speed - 10.2).abs() < 1e-5);
         assert!((q.x - 1.01).abs() < 1e-5);
@@ -94,7 +102,12 @@ mod tests {
 
     #[test]
     fn braking_stops_and_never_reverses() {
-        let p = Pose { x: 0.0, y: 0.0, heading: 1.0, speed: 0.3 };
+        let p = Pose {
+            x: 0.0,
+            y: 0.0,
+            heading: 1.0,
+            speed: 0.3,
+        };
         let q = step(p, -9.0, 0.0, 2.7, 0.1);
         assert_eq!(q.speed, 0.0);
         assert!(q.x >= 0.0 && q.y >= 0.0);
@@ -102,14 +115,24 @@ mod tests {
 
     #[test]
     fn left_steer_turns_left() {
-        let p = Pose { x: 0.0, y: 0.0, heading: 0.0, speed: 8.0 };
+        let p = Pose {
+            x: 0.0,
+            y: 0.0,
+            heading: 0.0,
+            speed: 8.0,
+        };
         let q = step(p, 0.0, 0.2, 2.7, 0.1);
         assert!(q.heading > 0.0 && q.y > 0.0);
     }
 
     #[test]
     fn inverse_recovers_the_control() {
-        let p = Pose { x: 3.0, y: -1.0, heading: 0.4, speed: 7.0 };
+        let p = Pose {
+            x: 3.0,
+            y: -1.0,
+            heading: 0.4,
+            speed: 7.0,
+        };
         for &(a, d) in &[(1.5f32, 0.1f32), (-3.0, -0.25), (0.0, 0.0)] {
             let q = step(p, a, d, 2.9, 0.1);
             let (a2, d2) = inverse(p, q, 2.9, 0.1);

@@ -4,7 +4,8 @@
 //! Non-Rust peers must use the same names and settings (see `docs/protocol.md`).
 
 use crate::types::{
-    AgentControl, AgentState, ControlHeader, ControlReplyHeader, MapElement, StepHeader, StepReplyHeader,
+    AgentControl, AgentState, ControlHeader, ControlReplyHeader, MapElement, StepHeader,
+    StepReplyHeader,
 };
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::{event, request_response};
@@ -13,10 +14,12 @@ use iceoryx2::service::port_factory::{event, request_response};
 pub type Ipc = ipc::Service;
 
 /// Control service: `ControlHeader` + `[MapElement]` → `ControlReplyHeader` + `[u8]`.
-pub type ControlService = request_response::PortFactory<Ipc, [MapElement], ControlHeader, [u8], ControlReplyHeader>;
+pub type ControlService =
+    request_response::PortFactory<Ipc, [MapElement], ControlHeader, [u8], ControlReplyHeader>;
 
 /// Step service: `StepHeader` + `[AgentState]` → `StepReplyHeader` + `[AgentControl]`.
-pub type StepService = request_response::PortFactory<Ipc, [AgentState], StepHeader, [AgentControl], StepReplyHeader>;
+pub type StepService =
+    request_response::PortFactory<Ipc, [AgentState], StepHeader, [AgentControl], StepReplyHeader>;
 
 /// Wake-up event service (clients notify the daemon after sending a request).
 pub type WakeService = event::PortFactory<Ipc>;
@@ -62,7 +65,10 @@ pub enum ServiceError {
 }
 
 /// Opens (or creates) the control service.
-pub fn control_service(node: &Node<Ipc>, names: &ServiceNames) -> Result<ControlService, ServiceError> {
+pub fn control_service(
+    node: &Node<Ipc>,
+    names: &ServiceNames,
+) -> Result<ControlService, ServiceError> {
     let name = names.name("control")?;
     node.service_builder(&name)
         .request_response::<[MapElement], [u8]>()
@@ -110,7 +116,8 @@ pub fn wake_service(node: &Node<Ipc>, names: &ServiceNames) -> Result<WakeServic
 /// [`Node::wait`] reports them, so a server can shut down cleanly; without, the process keeps its
 /// own signal handling.
 pub fn node(name: &str, handle_signals: bool) -> Result<Node<Ipc>, ServiceError> {
-    let node_name = NodeName::new(name).map_err(|e| ServiceError::Name(name.into(), format!("{e:?}")))?;
+    let node_name =
+        NodeName::new(name).map_err(|e| ServiceError::Name(name.into(), format!("{e:?}")))?;
     let mode = if handle_signals {
         SignalHandlingMode::HandleTerminationRequests
     } else {

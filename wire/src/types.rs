@@ -192,7 +192,14 @@ impl MapElement {
     }
 
     /// A lane record.
-    pub fn lane(index: u32, name: &str, speed_limit: f32, width: f32, length: f32, flags: u32) -> Self {
+    pub fn lane(
+        index: u32,
+        name: &str,
+        speed_limit: f32,
+        width: f32,
+        length: f32,
+        flags: u32,
+    ) -> Self {
         let mut e = Self::blank(MapElementKind::Lane);
         e.index = index;
         e.a = speed_limit;
@@ -579,7 +586,14 @@ impl Maneuver {
     ];
 
     /// The names, in code order, as written into model metadata (`hilo.maneuvers`).
-    pub const NAMES: [&'static str; 6] = ["keep", "accelerate", "yield", "stop", "change_left", "change_right"];
+    pub const NAMES: [&'static str; 6] = [
+        "keep",
+        "accelerate",
+        "yield",
+        "stop",
+        "change_left",
+        "change_right",
+    ];
 
     /// Decodes a manoeuvre code.
     pub fn from_u32(v: u32) -> Option<Self> {
@@ -661,15 +675,36 @@ mod tests {
 
     #[test]
     fn layouts_are_pinned() {
-        assert_eq!((size_of::<SessionConfig>(), align_of::<SessionConfig>()), (16, 4));
-        assert_eq!((size_of::<ControlHeader>(), align_of::<ControlHeader>()), (96, 8));
+        assert_eq!(
+            (size_of::<SessionConfig>(), align_of::<SessionConfig>()),
+            (16, 4)
+        );
+        assert_eq!(
+            (size_of::<ControlHeader>(), align_of::<ControlHeader>()),
+            (96, 8)
+        );
         assert_eq!((size_of::<MapElement>(), align_of::<MapElement>()), (64, 4));
-        assert_eq!((size_of::<ControlReplyHeader>(), align_of::<ControlReplyHeader>()), (368, 8));
-        assert_eq!((size_of::<StepHeader>(), align_of::<StepHeader>()), (48 + MAX_SIGNAL_SLOTS, 8));
+        assert_eq!(
+            (
+                size_of::<ControlReplyHeader>(),
+                align_of::<ControlReplyHeader>()
+            ),
+            (368, 8)
+        );
+        assert_eq!(
+            (size_of::<StepHeader>(), align_of::<StepHeader>()),
+            (48 + MAX_SIGNAL_SLOTS, 8)
+        );
         assert_eq!((size_of::<AgentState>(), align_of::<AgentState>()), (80, 8));
         assert_eq!((size_of::<StageTimes>(), align_of::<StageTimes>()), (32, 4));
-        assert_eq!((size_of::<StepReplyHeader>(), align_of::<StepReplyHeader>()), (416, 8));
-        assert_eq!((size_of::<AgentControl>(), align_of::<AgentControl>()), (32, 8));
+        assert_eq!(
+            (size_of::<StepReplyHeader>(), align_of::<StepReplyHeader>()),
+            (416, 8)
+        );
+        assert_eq!(
+            (size_of::<AgentControl>(), align_of::<AgentControl>()),
+            (32, 8)
+        );
     }
 
     #[test]

@@ -124,20 +124,36 @@ fn short_hash(bytes: &[u8]) -> String {
 
 impl OnnxMotion {
     /// Loads `path`, checks it against the feature schema and warms it up.
-    pub fn load(env: &ort::environment::Environment, path: &Path, settings: OrtSettings) -> Result<Self, ModelError> {
+    pub fn load(
+        env: &ort::environment::Environment,
+        path: &Path,
+        settings: OrtSettings,
+    ) -> Result<Self, ModelError> {
         let p = path.display().to_string();
-        let load = |msg: String| ModelError::Load { path: p.clone(), msg };
+        let load = |msg: String| ModelError::Load {
+            path: p.clone(),
+            msg,
+        };
         let bytes = std::fs::read(path).map_err(|e| load(e.to_string()))?;
         let session = Session::builder(env)
-            .and_then(|b| b.with_intra_threads(settings.intra_threads).map_err(Into::into))
+            .and_then(|b| {
+                b.with_intra_threads(settings.intra_threads)
+                    .map_err(Into::into)
+            })
             .and_then(|b| b.with_inter_threads(1).map_err(Into::into))
-            .and_then(|b| b.with_intra_op_spinning(settings.spinning).map_err(Into::into))
+            .and_then(|b| {
+                b.with_intra_op_spinning(settings.spinning)
+                    .map_err(Into::into)
+            })
             .and_then(|b| b.with_memory_pattern(false).map_err(Into::into))
             .map_err(|e: ort::Error| load(e.to_string()))?
             .commit_from_memory(&bytes)
             .map_err(|e| load(e.to_string()))?;
         let variant = validate(&session, &p)?;
-        let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+        let stem = path
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default();
         let id = format!("{}@{}", stem, short_hash(&bytes));
         let n_inputs = match variant {
             Variant::Command => INPUTS.len(),
@@ -151,7 +167,10 @@ impl OnnxMotion {
             options,
             names: INPUTS[..n_inputs].iter().map(|i| i.name).collect(),
         };
-        model.warm_up().map_err(|e| ModelError::Warmup { path: p, msg: e.to_string() })?;
+        model.warm_up().map_err(|e| ModelError::Warmup {
+            path: p,
+            msg: e.to_string(),
+        })?;
         Ok(model)
     }
 
@@ -167,12 +186,13 @@ impl OnnxMotion {
 
 /// Checks metadata and signature; returns the variant.
 fn validate(session: &Session, path: &str) -> Result<Variant, ModelError> {
-    let meta_err = |key: &'static str, found: Option<String>, expected: &str| ModelError::Metadata {
-        path: path.to_string(),
-        key,
-        found: found.map_or("missing".into(), |f| format!("{f:?}")),
-        expected: format!("{expected:?}"),
-    };
+    let meta_err =
+        |key: &'static str, found: Option<String>, expected: &str| ModelError::Metadata {
+            path: path.to_string(),
+            key,
+            found: found.map_or("missing".into(), |f| format!("{f:?}")),
+            expected: format!("{expected:?}"),
+        };
     let meta = session.metadata().map_err(|e| ModelError::Load {
         path: path.into(),
         msg: e.to_string(),
@@ -195,7 +215,13 @@ fn validate(session: &Session, path: &str) -> Result<Variant, ModelError> {
     let variant = match get("hilo.variant").as_deref() {
         Some("command") => Variant::Command,
         Some("passive") => Variant::Passive,
-        other => return Err(meta_err("hilo.variant", other.map(String::from), "command|passive")),
+        other => {
+            return Err(meta_err(
+                "hilo.variant",
+                other.map(String::from),
+                "command|passive",
+            ));
+        }
     };
     let sig = |msg: String| ModelError::Signature {
         path: path.to_string(),
@@ -221,29 +247,51 @@ fn validate(session: &Session, path: &str) -> Result<Variant, ModelError> {
         let Some((ty, dims)) = dims_of(input.dtype()) else {
             return Err(sig(format!("input `{}` is not a tensor", spec.name)));
         };
-        let want_ty = if spec.int64 { TensorElementType::Int64 } else { TensorElementType::Float32 };
+        let want_ty = if spec.int64 {
+            TensorElementType::Int64
+        } else {
+            TensorElementType::Float32
+        };
         if ty != want_ty {
-            return Err(sig(format!("input `{}` has element type {ty:?}, expected {want_ty:?}", spec.name)));
+            return Err(sig(format!(
+                "input `{}` has element type {ty:?}, expected {want_ty:?}",
+                spec.name
+            )));
         }
-        let want: Vec<i64> = std::iter::once(-1).chain(spec.dims.iter().map(|&d| d as i64)).collect();
-        if dims.len() != want.len() || dims[1..] != want[1..] || dims[0] >= 0 && dims[0] != 1 && dims[0] != -1 {
+        let want: Vec<i64> = std::iter::once(-1)
+            .chain(spec.dims.iter().map(|&d| d as i64))
+            .collect();
+        if dims.len() != want.len()
+            || dims[1..] != want[1..]
+            || dims[0] >= 0 && dims[0] != 1 && dims[0] != -1
+        {
             return Err(sig(format!(
                 "input `{}` has shape {dims:?}, expected {want:?} (-1 = dynamic batch)",
                 spec.name
             )));
         }
         if dims[0] != -1 {
-            return Err(sig(format!("input `{}` has a fixed batch axis {}; it must be dynamic", spec.name, dims[0])));
+            return Err(sig(format!(
+                "input `{}` has a fixed batch axis {}; it must be dynamic",
+                spec.name, dims[0]
+            )));
         }
     }
     let outputs = session.outputs();
     let Some(out) = outputs.iter().find(|o| o.name() == OUTPUT) else {
         let names: Vec<_> = outputs.iter().map(|o| o.name()).collect();
-        return Err(sig(format!("output `{OUTPUT}` is missing (outputs: {names:?})")));
+        return Err(sig(format!(
+            "output `{OUTPUT}` is missing (outputs: {names:?})"
+        )));
     };
     match dims_of(out.dtype()) {
-        Some((TensorElementType::Float32, d)) if d.len() == 3 && d[1] == T_F as i64 && d[2] == 2 => {}
-        other => return Err(sig(format!("output `{OUTPUT}` is {other:?}, expected Float32 [-1, {T_F}, 2]"))),
+        Some((TensorElementType::Float32, d))
+            if d.len() == 3 && d[1] == T_F as i64 && d[2] == 2 => {}
+        other => {
+            return Err(sig(format!(
+                "output `{OUTPUT}` is {other:?}, expected Float32 [-1, {T_F}, 2]"
+            )));
+        }
     }
     Ok(variant)
 }
@@ -260,21 +308,33 @@ impl MotionModel for OnnxMotion {
     fn run(&mut self, batch: &FeatureBatch, out: &mut Vec<f32>) -> Result<(), MotionError> {
         let b = batch.rows;
         let err = |e: ort::Error| MotionError::Run(e.to_string());
-        let mut inputs: Vec<(&str, ort::session::SessionInputValue<'_>)> = Vec::with_capacity(self.names.len());
+        let mut inputs: Vec<(&str, ort::session::SessionInputValue<'_>)> =
+            Vec::with_capacity(self.names.len());
         for spec in INPUTS.iter().filter(|s| self.names.contains(&s.name)) {
             let mut shape = Vec::with_capacity(1 + spec.dims.len());
             shape.push(b as i64);
             shape.extend(spec.dims.iter().map(|&d| d as i64));
             let value: ort::session::SessionInputValue<'_> = if spec.int64 {
-                let data = batch.i64_input(spec.name).expect("schema input names are the batch's: this is a bug");
-                TensorRef::from_array_view((shape, data)).map_err(err)?.into()
+                let data = batch
+                    .i64_input(spec.name)
+                    .expect("schema input names are the batch's: this is a bug");
+                TensorRef::from_array_view((shape, data))
+                    .map_err(err)?
+                    .into()
             } else {
-                let data = batch.f32_input(spec.name).expect("schema input names are the batch's: this is a bug");
-                TensorRef::from_array_view((shape, data)).map_err(err)?.into()
+                let data = batch
+                    .f32_input(spec.name)
+                    .expect("schema input names are the batch's: this is a bug");
+                TensorRef::from_array_view((shape, data))
+                    .map_err(err)?
+                    .into()
             };
             inputs.push((spec.name, value));
         }
-        let outputs = self.session.run_with_options(inputs, &*self.options).map_err(err)?;
+        let outputs = self
+            .session
+            .run_with_options(inputs, &*self.options)
+            .map_err(err)?;
         let (shape, data) = outputs[OUTPUT].try_extract_tensor::<f32>().map_err(err)?;
         if shape.len() != 3 || shape[0] as usize != b || shape[1] as usize != T_F || shape[2] != 2 {
             return Err(MotionError::OutputShape(shape.iter().copied().collect()));

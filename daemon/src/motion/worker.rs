@@ -253,7 +253,10 @@ mod tests {
     fn an_overrunning_run_is_terminated_and_collected_later() {
         let mut w = worker(10_000);
         w.submit(job(1)).ok().unwrap();
-        assert!(matches!(w.wait_until(Instant::now() + Duration::from_millis(5)), Wait::Late));
+        assert!(matches!(
+            w.wait_until(Instant::now() + Duration::from_millis(5)),
+            Wait::Late
+        ));
         assert!(w.busy());
         // A second job is refused while the first is in flight.
         assert!(w.submit(job(1)).is_err());
@@ -262,7 +265,10 @@ mod tests {
             if let Some(j) = w.collect() {
                 break j;
             }
-            assert!(t.elapsed() < Duration::from_secs(5), "terminated run never came back");
+            assert!(
+                t.elapsed() < Duration::from_secs(5),
+                "terminated run never came back"
+            );
             std::thread::sleep(Duration::from_millis(1));
         };
         assert!(late.result.is_err());

@@ -5,10 +5,10 @@
 pub mod rules;
 pub mod situation;
 
-use crate::schema::W;
 use crate::scene::map::MapIndex;
 use crate::scene::path::Path;
 use crate::scene::session::Agent;
+use crate::schema::W;
 use hilo_wire::types::{ErrorCode, Maneuver};
 use situation::Situation;
 
@@ -73,7 +73,12 @@ pub trait CommandPolicy: Send {
     /// Identifier reported in responses.
     fn id(&self) -> &str;
     /// Writes `commands[i]` for each `i` in `level`.
-    fn choose(&mut self, ctx: &LevelContext<'_>, level: &[u32], commands: &mut [Command]) -> Result<(), PolicyError>;
+    fn choose(
+        &mut self,
+        ctx: &LevelContext<'_>,
+        level: &[u32],
+        commands: &mut [Command],
+    ) -> Result<(), PolicyError>;
 }
 
 /// Ordering and levels, with buffers kept across steps.
@@ -111,9 +116,9 @@ impl Planner {
         let n = agents.len();
         commands.iter_mut().for_each(|c| *c = Command::none());
         self.order.clear();
-        self.order.extend(
-            (0..n as u32).filter(|&i| agents[i as usize].controlled && agents[i as usize].error == ErrorCode::None),
-        );
+        self.order.extend((0..n as u32).filter(|&i| {
+            agents[i as usize].controlled && agents[i as usize].error == ErrorCode::None
+        }));
         // H: agents closer to the end of their lane decide first (a leader precedes its followers),
         // ties by id for determinism.
         let remaining = |i: u32| {
@@ -121,9 +126,12 @@ impl Planner {
             s.path.end_of(map, 0)
         };
         self.order.sort_by(|&a, &b| {
-            remaining(a)
-                .total_cmp(&remaining(b))
-                .then(agents[a as usize].state.id.cmp(&agents[b as usize].state.id))
+            remaining(a).total_cmp(&remaining(b)).then(
+                agents[a as usize]
+                    .state
+                    .id
+                    .cmp(&agents[b as usize].state.id),
+            )
         });
         self.rank.clear();
         self.rank.resize(n, u32::MAX);

@@ -26,7 +26,13 @@ fn stopping_distance(v: f32) -> f32 {
 
 /// Waypoints along `path` for an agent at speed `v0` heading for `target`, not beyond `stop_at`.
 /// This is the one definition of `W_ref`, used at run time and when labelling training data.
-pub fn waypoints(map: &MapIndex, path: &Path, v0: f32, target: f32, stop_at: Option<f32>) -> [[f32; 2]; W] {
+pub fn waypoints(
+    map: &MapIndex,
+    path: &Path,
+    v0: f32,
+    target: f32,
+    stop_at: Option<f32>,
+) -> [[f32; 2]; W] {
     let mut out = [[0.0; 2]; W];
     let mut v = v0;
     let mut s = 0.0;
@@ -35,7 +41,11 @@ pub fn waypoints(map: &MapIndex, path: &Path, v0: f32, target: f32, stop_at: Opt
     for wp in out.iter_mut() {
         for _ in 0..sub {
             let dv = target - v;
-            let a = if dv >= 0.0 { dv.min(RAMP_UP * dt) } else { dv.max(-RAMP_DOWN * dt) };
+            let a = if dv >= 0.0 {
+                dv.min(RAMP_UP * dt)
+            } else {
+                dv.max(-RAMP_DOWN * dt)
+            };
             let v1 = (v + a).max(0.0);
             s += 0.5 * (v + v1) * dt;
             v = v1;
@@ -52,7 +62,12 @@ pub fn waypoints(map: &MapIndex, path: &Path, v0: f32, target: f32, stop_at: Opt
 
 /// The command the rules give one agent, seeing the command of its leader when the leader was
 /// planned before it.
-pub fn decide(map: &MapIndex, me: &AgentState, sit: &Situation, leader_cmd: Option<&Command>) -> Command {
+pub fn decide(
+    map: &MapIndex,
+    me: &AgentState,
+    sit: &Situation,
+    leader_cmd: Option<&Command>,
+) -> Command {
     let v = me.speed;
     let limit = sit.speed_limit;
     let mut target = limit;
@@ -60,7 +75,7 @@ pub fn decide(map: &MapIndex, me: &AgentState, sit: &Situation, leader_cmd: Opti
     let mut path = sit.path;
     let mut stop_at = None;
     if let Some(d) = sit.stop
-        && (d < 2.0 * stopping_distance(v) + 8.0 || d < 30.0)
+        && d < (2.0 * stopping_distance(v) + 10.0).max(40.0)
     {
         maneuver = Maneuver::Stop;
         target = 0.0;
@@ -69,9 +84,15 @@ pub fn decide(map: &MapIndex, me: &AgentState, sit: &Situation, leader_cmd: Opti
         && l.gap < (2.0 * v).max(10.0)
         && l.speed < target
     {
-        maneuver = if l.speed < 0.5 && l.gap < 8.0 { Maneuver::Stop } else { Maneuver::Yield };
+        maneuver = if l.speed < 0.5 && l.gap < 8.0 {
+            Maneuver::Stop
+        } else {
+            Maneuver::Yield
+        };
         // Stackelberg: the follower sees its leader's command and plans for its target speed.
-        let leader_target = leader_cmd.filter(|c| c.valid).map_or(l.speed, |c| c.target_speed.min(l.speed + 1.0));
+        let leader_target = leader_cmd
+            .filter(|c| c.valid)
+            .map_or(l.speed, |c| c.target_speed.min(l.speed + 1.0));
         target = leader_target.min(limit);
         if maneuver == Maneuver::Stop {
             target = 0.0;
@@ -85,7 +106,13 @@ pub fn decide(map: &MapIndex, me: &AgentState, sit: &Situation, leader_cmd: Opti
         let target_lane = map.lane(lane);
         let (s, _, _) = target_lane.project(Vector2::new(me.x, me.y));
         // Move over within a few seconds: start the waypoints a little ahead on the target lane.
-        path = Path::follow(map, lane, s, &me.route[..(me.route_len as usize).min(me.route.len())], 60.0);
+        path = Path::follow(
+            map,
+            lane,
+            s,
+            &me.route[..(me.route_len as usize).min(me.route.len())],
+            60.0,
+        );
     } else if v < 0.85 * target {
         maneuver = Maneuver::Accelerate;
     }
@@ -103,7 +130,12 @@ impl CommandPolicy for RulePolicy {
         "rules-v1"
     }
 
-    fn choose(&mut self, ctx: &LevelContext<'_>, level: &[u32], commands: &mut [Command]) -> Result<(), PolicyError> {
+    fn choose(
+        &mut self,
+        ctx: &LevelContext<'_>,
+        level: &[u32],
+        commands: &mut [Command],
+    ) -> Result<(), PolicyError> {
         for &i in level {
             let i = i as usize;
             let sit = &ctx.situations[i];
@@ -167,7 +199,11 @@ mod tests {
     fn a_follower_takes_its_leaders_commanded_speed() {
         let map = MapIndex::build(&two_lane_road(), 1).unwrap();
         let mut s = sit(&map);
-        s.leader = Some(Leader { agent: 1, gap: 12.0, speed: 6.0 });
+        s.leader = Some(Leader {
+            agent: 1,
+            gap: 12.0,
+            speed: 6.0,
+        });
         let mut leader = Command::none();
         leader.valid = true;
         leader.target_speed = 4.0;

@@ -190,15 +190,30 @@ mod tests {
 
     fn grid(agents: &[Agent]) -> AgentGrid {
         let mut g = AgentGrid::default();
-        g.rebuild(agents.iter().map(|a| Some(Vector2::new(a.state.x, a.state.y))));
+        g.rebuild(
+            agents
+                .iter()
+                .map(|a| Some(Vector2::new(a.state.x, a.state.y))),
+        );
         g
     }
 
     #[test]
     fn finds_the_leader_on_the_same_lane_not_the_one_beside() {
         let map = MapIndex::build(&two_lane_road(), 1).unwrap();
-        let agents = [agent(10.0, 0, 0.0, 10.0), agent(30.0, 0, 0.0, 5.0), agent(20.0, 1, 3.2, 5.0)];
-        let s = assess(&map, &agents, &grid(&agents), &[SIGNAL_GREEN], 0, &mut Scratch::default());
+        let agents = [
+            agent(10.0, 0, 0.0, 10.0),
+            agent(30.0, 0, 0.0, 5.0),
+            agent(20.0, 1, 3.2, 5.0),
+        ];
+        let s = assess(
+            &map,
+            &agents,
+            &grid(&agents),
+            &[SIGNAL_GREEN],
+            0,
+            &mut Scratch::default(),
+        );
         let l = s.leader.unwrap();
         assert_eq!(l.agent, 1);
         assert!((l.gap - 15.5).abs() < 0.1, "gap {}", l.gap); // 30 − 10 − 4.5 m length
@@ -209,7 +224,14 @@ mod tests {
     fn a_red_signal_puts_a_stop_line_at_the_lane_end() {
         let map = MapIndex::build(&two_lane_road(), 1).unwrap();
         let agents = [agent(80.0, 0, 0.0, 10.0)];
-        let s = assess(&map, &agents, &grid(&agents), &[SIGNAL_RED], 0, &mut Scratch::default());
+        let s = assess(
+            &map,
+            &agents,
+            &grid(&agents),
+            &[SIGNAL_RED],
+            0,
+            &mut Scratch::default(),
+        );
         assert!((s.stop.unwrap() - 20.0).abs() < 1e-3);
     }
 
@@ -218,7 +240,14 @@ mod tests {
         let map = MapIndex::build(&two_lane_road(), 1).unwrap();
         // On lane 1 (left), but the route continues on lane 2, reachable only from lane 0.
         let agents = [agent(10.0, 1, 3.2, 10.0)];
-        let s = assess(&map, &agents, &grid(&agents), &[SIGNAL_GREEN], 0, &mut Scratch::default());
+        let s = assess(
+            &map,
+            &agents,
+            &grid(&agents),
+            &[SIGNAL_GREEN],
+            0,
+            &mut Scratch::default(),
+        );
         assert_eq!(s.change, Some((Side::Right, 0)));
     }
 }

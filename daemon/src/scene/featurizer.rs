@@ -7,7 +7,9 @@ use super::session::Session;
 use crate::planner::Command;
 use crate::planner::situation::Situation;
 use crate::schema::*;
-use hilo_wire::types::{ErrorCode, NONE_U32, SIGNAL_GREEN, SIGNAL_GREEN_MINOR, SIGNAL_RED, SIGNAL_YELLOW};
+use hilo_wire::types::{
+    ErrorCode, NONE_U32, SIGNAL_GREEN, SIGNAL_GREEN_MINOR, SIGNAL_RED, SIGNAL_YELLOW,
+};
 use nalgebra::Vector2;
 
 /// Input tensors of one batched model run, flat in C order, plus which agent each row is.
@@ -157,7 +159,13 @@ impl Featurizer {
     pub fn build(&mut self, views: &[SessionView<'_>], out: &mut FeatureBatch) {
         let total: usize = views
             .iter()
-            .map(|v| v.session.agents.iter().filter(|a| a.error == ErrorCode::None).count())
+            .map(|v| {
+                v.session
+                    .agents
+                    .iter()
+                    .filter(|a| a.error == ErrorCode::None)
+                    .count()
+            })
             .sum();
         out.resize(total);
         out.owner.clear();
@@ -206,8 +214,16 @@ impl Featurizer {
             if let Some(s) = hist.ago(T_H - 1 - t) {
                 let p = f.point(Vector2::new(s.x, s.y));
                 let dh = s.heading - f.h;
-                out.agent_hist[hb + t * D_HIST..hb + (t + 1) * D_HIST]
-                    .copy_from_slice(&[p[0], p[1], dh.cos(), dh.sin(), s.speed, s.accel, s.yaw_rate, 1.0]);
+                out.agent_hist[hb + t * D_HIST..hb + (t + 1) * D_HIST].copy_from_slice(&[
+                    p[0],
+                    p[1],
+                    dh.cos(),
+                    dh.sin(),
+                    s.speed,
+                    s.accel,
+                    s.yaw_rate,
+                    1.0,
+                ]);
             }
         }
         let lane = map.lane(me.lane);
@@ -220,10 +236,16 @@ impl Featurizer {
 
         // Neighbours, nearest first; padding points at the agent itself.
         self.near.clear();
-        view.grid.near(Vector2::new(me.x, me.y), NBR_RADIUS, i as u32, &mut self.near);
+        view.grid.near(
+            Vector2::new(me.x, me.y),
+            NBR_RADIUS,
+            i as u32,
+            &mut self.near,
+        );
         let kk = self.near.len().min(K);
         if self.near.len() > K {
-            self.near.select_nth_unstable_by(K - 1, |a, b| a.0.total_cmp(&b.0));
+            self.near
+                .select_nth_unstable_by(K - 1, |a, b| a.0.total_cmp(&b.0));
         }
         self.near[..kk].sort_by(|a, b| a.0.total_cmp(&b.0));
         for k in 0..K {
@@ -268,7 +290,8 @@ impl Featurizer {
         }
         let mm = self.ranked.len().min(M);
         if self.ranked.len() > M {
-            self.ranked.select_nth_unstable_by(M - 1, |a, b| a.0.total_cmp(&b.0));
+            self.ranked
+                .select_nth_unstable_by(M - 1, |a, b| a.0.total_cmp(&b.0));
         }
         self.ranked[..mm].sort_by(|a, b| a.0.total_cmp(&b.0));
         for (m, &(_, l, s0)) in self.ranked[..mm].iter().enumerate() {
@@ -278,7 +301,8 @@ impl Featurizer {
                 let (p, d) = lane.at(s0 + k as f32 * L_SPACING);
                 let p = f.point(p);
                 let d = f.dir(d);
-                out.map_pts[pb + k * D_PT..pb + (k + 1) * D_PT].copy_from_slice(&[p[0], p[1], d[0], d[1]]);
+                out.map_pts[pb + k * D_PT..pb + (k + 1) * D_PT]
+                    .copy_from_slice(&[p[0], p[1], d[0], d[1]]);
             }
             let pos = path.iter().position(|&x| x == l);
             let next = pos.and_then(|k| path.get(k + 1).copied());

@@ -4,7 +4,8 @@
 //! Built once at session open from the uploaded [`MapElement`] records; read-only afterwards.
 
 use hilo_wire::types::{
-    LANE_INTERNAL, LINK_PRIORITY, MapElement, MapElementKind, NEIGHBOUR_LEFT, NEIGHBOUR_RIGHT, NONE_U32, read_str,
+    LANE_INTERNAL, LINK_PRIORITY, MapElement, MapElementKind, NEIGHBOUR_LEFT, NEIGHBOUR_RIGHT,
+    NONE_U32, read_str,
 };
 use nalgebra::Vector2;
 use std::collections::HashMap;
@@ -49,7 +50,10 @@ pub struct Lane {
 impl Lane {
     /// Length along the centreline, m.
     pub fn length(&self) -> f32 {
-        *self.cum.last().expect("a lane has at least two points: checked at build")
+        *self
+            .cum
+            .last()
+            .expect("a lane has at least two points: checked at build")
     }
 
     /// Point and unit direction at arc length `s` (clamped to the lane).
@@ -61,7 +65,11 @@ impl Lane {
         };
         let seg = self.pts[i + 1] - self.pts[i];
         let len = self.cum[i + 1] - self.cum[i];
-        let dir = if len > 1e-6 { seg / len } else { Vector2::new(1.0, 0.0) };
+        let dir = if len > 1e-6 {
+            seg / len
+        } else {
+            Vector2::new(1.0, 0.0)
+        };
         (self.pts[i] + dir * (s - self.cum[i]), dir)
     }
 
@@ -72,7 +80,11 @@ impl Lane {
             let a = self.pts[i];
             let seg = self.pts[i + 1] - a;
             let len2 = seg.norm_squared();
-            let t = if len2 > 1e-9 { ((p - a).dot(&seg) / len2).clamp(0.0, 1.0) } else { 0.0 };
+            let t = if len2 > 1e-9 {
+                ((p - a).dot(&seg) / len2).clamp(0.0, 1.0)
+            } else {
+                0.0
+            };
             let q = a + seg * t;
             let d = (p - q).norm();
             if d < best.2 {
@@ -229,7 +241,9 @@ impl MapIndex {
                 MapElementKind::Successor => "successor",
                 _ => "neighbour",
             };
-            let lane = lanes.last_mut().ok_or(MapError::Orphan { record: r, what })?;
+            let lane = lanes
+                .last_mut()
+                .ok_or(MapError::Orphan { record: r, what })?;
             match kind {
                 MapElementKind::Point => {
                     if !e.a.is_finite() || e.a.abs() > 1e7 {
@@ -405,7 +419,10 @@ pub(crate) mod tests {
         let mut m = two_lane_road();
         m[3] = MapElement::successor(9, NONE_U32, 0);
         let err = MapIndex::build(&m, 1).unwrap_err();
-        assert!(matches!(err, MapError::UnknownLane { index: 9, .. }), "{err}");
+        assert!(
+            matches!(err, MapError::UnknownLane { index: 9, .. }),
+            "{err}"
+        );
     }
 
     #[test]
@@ -419,6 +436,13 @@ pub(crate) mod tests {
     #[test]
     fn refuses_a_signal_slot_beyond_the_declared_count() {
         let err = MapIndex::build(&two_lane_road(), 0).unwrap_err();
-        assert!(matches!(err, MapError::BadSlot { slot: 0, slots: 0, .. }));
+        assert!(matches!(
+            err,
+            MapError::BadSlot {
+                slot: 0,
+                slots: 0,
+                ..
+            }
+        ));
     }
 }

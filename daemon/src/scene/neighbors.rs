@@ -62,7 +62,12 @@ mod tests {
     #[test]
     fn finds_agents_within_the_radius_across_cells_but_not_itself() {
         let mut g = AgentGrid::default();
-        let pts = [Vector2::new(0.0, 0.0), Vector2::new(24.0, 1.0), Vector2::new(26.0, 0.0), Vector2::new(90.0, 0.0)];
+        let pts = [
+            Vector2::new(0.0, 0.0),
+            Vector2::new(24.0, 1.0),
+            Vector2::new(26.0, 0.0),
+            Vector2::new(90.0, 0.0),
+        ];
         g.rebuild(pts.iter().map(|p| Some(*p)));
         let mut out = Vec::new();
         g.near(pts[0], 30.0, 0, &mut out);

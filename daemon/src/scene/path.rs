@@ -45,7 +45,10 @@ impl Path {
         let mut path = Self::on(lane, s0);
         let mut len = map.lane(lane).length() - s0;
         let mut last = lane;
-        let mut route = route.iter().copied().filter(|&l| l != NONE_U32 && (l as usize) < map.len());
+        let mut route = route
+            .iter()
+            .copied()
+            .filter(|&l| l != NONE_U32 && (l as usize) < map.len());
         let mut on_route = true;
         while path.n < MAX_PATH_LANES && len < min_len {
             let here: &Lane = map.lane(last);
@@ -88,7 +91,11 @@ impl Path {
 
     /// Total length ahead of the start point, m.
     pub fn length(&self, map: &MapIndex) -> f32 {
-        self.lanes().iter().map(|&l| map.lane(l).length()).sum::<f32>() - self.s0
+        self.lanes()
+            .iter()
+            .map(|&l| map.lane(l).length())
+            .sum::<f32>()
+            - self.s0
     }
 
     /// Point and direction `s` metres ahead of the start along the path (clamped to its end), and
@@ -108,12 +115,22 @@ impl Path {
 
     /// Distance from the start to the end of path lane `i` (the stop line before lane `i + 1`).
     pub fn end_of(&self, map: &MapIndex, i: usize) -> f32 {
-        self.lanes()[..=i].iter().map(|&l| map.lane(l).length()).sum::<f32>() - self.s0
+        self.lanes()[..=i]
+            .iter()
+            .map(|&l| map.lane(l).length())
+            .sum::<f32>()
+            - self.s0
     }
 
     /// Longitudinal position and lateral offset of `p` relative to the path, searched over the
     /// first `horizon` metres at `step` spacing; `None` when `p` is behind the start or beyond.
-    pub fn locate(&self, map: &MapIndex, p: Vector2<f32>, horizon: f32, step: f32) -> Option<(f32, f32)> {
+    pub fn locate(
+        &self,
+        map: &MapIndex,
+        p: Vector2<f32>,
+        horizon: f32,
+        step: f32,
+    ) -> Option<(f32, f32)> {
         // (distance, along, lateral) of the nearest point of the sampled centreline.
         let mut best: Option<(f32, f32, f32)> = None;
         let (start, start_dir, _) = self.at(map, 0.0);
@@ -129,7 +146,11 @@ impl Path {
                 let d = (p - (prev + seg * t)).norm();
                 if best.is_none_or(|b| d < b.0) {
                     let cross = seg.x * (p - prev).y - seg.y * (p - prev).x;
-                    best = Some((d, s - step + t * len2.sqrt(), if cross >= 0.0 { d } else { -d }));
+                    best = Some((
+                        d,
+                        s - step + t * len2.sqrt(),
+                        if cross >= 0.0 { d } else { -d },
+                    ));
                 }
             }
             prev = q;

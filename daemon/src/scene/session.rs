@@ -99,7 +99,11 @@ pub struct Refusal {
 
 impl Refusal {
     fn new(code: ErrorCode, agent: u32, message: String) -> Self {
-        Self { code, agent, message }
+        Self {
+            code,
+            agent,
+            message,
+        }
     }
 }
 
@@ -139,7 +143,14 @@ pub struct Session {
 
 impl Session {
     /// A new session with capacity for `max_agents` agents per step.
-    pub fn new(id: u64, name: String, map: MapIndex, max_agents: usize, signal_slots: usize, dt: f32) -> Self {
+    pub fn new(
+        id: u64,
+        name: String,
+        map: MapIndex,
+        max_agents: usize,
+        signal_slots: usize,
+        dt: f32,
+    ) -> Self {
         // Agents come and go: twice the capacity of slots keeps departed agents' slots reusable.
         let slots = 2 * max_agents;
         Self {
@@ -185,14 +196,20 @@ impl Session {
             return Err(Refusal::new(
                 ErrorCode::BadHeader,
                 none,
-                format!("header field `agents` = {} but the payload has {n} agents", h.agents),
+                format!(
+                    "header field `agents` = {} but the payload has {n} agents",
+                    h.agents
+                ),
             ));
         }
         if n > self.max_agents {
             return Err(Refusal::new(
                 ErrorCode::TooManyAgents,
                 none,
-                format!("{n} agents exceed the session's capacity of {}", self.max_agents),
+                format!(
+                    "{n} agents exceed the session's capacity of {}",
+                    self.max_agents
+                ),
             ));
         }
         if let Some(last) = self.last_step
@@ -201,7 +218,10 @@ impl Session {
             return Err(Refusal::new(
                 ErrorCode::OutOfOrderStep,
                 none,
-                format!("header field `step` = {} is not after the last step {last}", h.step),
+                format!(
+                    "header field `step` = {} is not after the last step {last}",
+                    h.step
+                ),
             ));
         }
         if !(h.dt.is_finite() && h.dt > 0.0 && h.dt <= 1.0) {
@@ -212,7 +232,11 @@ impl Session {
             ));
         }
         if !h.sim_time.is_finite() {
-            return Err(Refusal::new(ErrorCode::NotFinite, none, "header field `sim_time` is not finite".into()));
+            return Err(Refusal::new(
+                ErrorCode::NotFinite,
+                none,
+                "header field `sim_time` is not finite".into(),
+            ));
         }
         if h.signal_count as usize > self.signal_slots {
             return Err(Refusal::new(
@@ -230,7 +254,12 @@ impl Session {
     /// Takes in one step: validates each agent, updates histories, and frees the slots of agents
     /// that left. Returns the first agent-level refusal, if any (those agents get an error code
     /// and are left out of the scene; the others are served).
-    pub fn ingest(&mut self, h: &StepHeader, agents: &[AgentState], now: Instant) -> Option<Refusal> {
+    pub fn ingest(
+        &mut self,
+        h: &StepHeader,
+        agents: &[AgentState],
+        now: Instant,
+    ) -> Option<Refusal> {
         self.last_step = Some(h.step);
         self.last_seen = now;
         self.step = h.step;
@@ -254,7 +283,10 @@ impl Session {
                             first = Some(Refusal::new(
                                 ErrorCode::DuplicateAgent,
                                 i as u32,
-                                format!("agent {i} (id {}): field `id` appears twice in the step", a.id),
+                                format!(
+                                    "agent {i} (id {}): field `id` appears twice in the step",
+                                    a.id
+                                ),
                             ));
                         }
                         self.agents.push(Agent {
@@ -270,7 +302,11 @@ impl Session {
                 }
             } else if first.is_none() {
                 let (_, msg) = check.unwrap_err();
-                first = Some(Refusal::new(error, i as u32, format!("agent {i} (id {}): {msg}", a.id)));
+                first = Some(Refusal::new(
+                    error,
+                    i as u32,
+                    format!("agent {i} (id {}): {msg}", a.id),
+                ));
             }
             if slot != NONE_U32 {
                 self.seen[slot as usize] = h.step;
@@ -341,10 +377,16 @@ fn validate(a: &AgentState, lanes: usize) -> Result<(), (ErrorCode, String)> {
         }
     }
     if a.x.abs() > 1e7 || a.y.abs() > 1e7 {
-        return Err((ErrorCode::OutOfRange, format!("position ({}, {}) is beyond 1e7 m", a.x, a.y)));
+        return Err((
+            ErrorCode::OutOfRange,
+            format!("position ({}, {}) is beyond 1e7 m", a.x, a.y),
+        ));
     }
     if !(0.0..=100.0).contains(&a.speed) {
-        return Err((ErrorCode::OutOfRange, format!("field `speed` = {} is not in [0, 100] m/s", a.speed)));
+        return Err((
+            ErrorCode::OutOfRange,
+            format!("field `speed` = {} is not in [0, 100] m/s", a.speed),
+        ));
     }
     if !(a.length > 0.0 && a.length < 50.0 && a.width > 0.0 && a.width < 10.0) {
         return Err((
@@ -355,14 +397,22 @@ fn validate(a: &AgentState, lanes: usize) -> Result<(), (ErrorCode, String)> {
     if a.lane as usize >= lanes {
         return Err((
             ErrorCode::UnknownLane,
-            format!("field `lane` = {} is not a lane of the session's map ({lanes} lanes)", a.lane),
+            format!(
+                "field `lane` = {} is not a lane of the session's map ({lanes} lanes)",
+                a.lane
+            ),
         ));
     }
-    for (k, &r) in a.route[..(a.route_len as usize).min(a.route.len())].iter().enumerate() {
+    for (k, &r) in a.route[..(a.route_len as usize).min(a.route.len())]
+        .iter()
+        .enumerate()
+    {
         if r as usize >= lanes {
             return Err((
                 ErrorCode::UnknownLane,
-                format!("field `route[{k}]` = {r} is not a lane of the session's map ({lanes} lanes)"),
+                format!(
+                    "field `route[{k}]` = {r} is not a lane of the session's map ({lanes} lanes)"
+                ),
             ));
         }
     }
@@ -375,7 +425,14 @@ mod tests {
     use crate::scene::map::tests::two_lane_road;
 
     fn session() -> Session {
-        Session::new(1, "t".into(), MapIndex::build(&two_lane_road(), 1).unwrap(), 4, 1, 0.1)
+        Session::new(
+            1,
+            "t".into(),
+            MapIndex::build(&two_lane_road(), 1).unwrap(),
+            4,
+            1,
+            0.1,
+        )
     }
 
     fn agent(id: u64, x: f32) -> AgentState {
@@ -401,7 +458,13 @@ mod tests {
     fn history_keeps_the_newest_states_and_restarts_after_a_gap() {
         let mut h = History::default();
         for s in 0..15u64 {
-            h.push(s, Snapshot { x: s as f32, ..Snapshot::default() });
+            h.push(
+                s,
+                Snapshot {
+                    x: s as f32,
+                    ..Snapshot::default()
+                },
+            );
         }
         assert_eq!(h.len(), T_H);
         assert_eq!(h.ago(0).unwrap().x, 14.0);
@@ -415,10 +478,16 @@ mod tests {
         let mut s = session();
         let mut bad = agent(7, 10.0);
         bad.y = f32::NAN;
-        let r = s.ingest(&header(1, 2), &[agent(1, 0.0), bad], Instant::now()).unwrap();
+        let r = s
+            .ingest(&header(1, 2), &[agent(1, 0.0), bad], Instant::now())
+            .unwrap();
         assert_eq!(r.code, ErrorCode::NotFinite);
         assert_eq!(r.agent, 1);
-        assert!(r.message.contains("`y`") && r.message.contains("id 7"), "{}", r.message);
+        assert!(
+            r.message.contains("`y`") && r.message.contains("id 7"),
+            "{}",
+            r.message
+        );
         assert_eq!(s.agents[0].error, ErrorCode::None);
     }
 
@@ -435,10 +504,22 @@ mod tests {
     #[test]
     fn steps_must_increase_and_capacity_holds() {
         let mut s = session();
-        assert!(s.ingest(&header(5, 1), &[agent(1, 0.0)], Instant::now()).is_none());
-        assert_eq!(s.check_header(&header(5, 1), 1).unwrap_err().code, ErrorCode::OutOfOrderStep);
-        assert_eq!(s.check_header(&header(6, 5), 5).unwrap_err().code, ErrorCode::TooManyAgents);
-        assert_eq!(s.check_header(&header(6, 2), 1).unwrap_err().code, ErrorCode::BadHeader);
+        assert!(
+            s.ingest(&header(5, 1), &[agent(1, 0.0)], Instant::now())
+                .is_none()
+        );
+        assert_eq!(
+            s.check_header(&header(5, 1), 1).unwrap_err().code,
+            ErrorCode::OutOfOrderStep
+        );
+        assert_eq!(
+            s.check_header(&header(6, 5), 5).unwrap_err().code,
+            ErrorCode::TooManyAgents
+        );
+        assert_eq!(
+            s.check_header(&header(6, 2), 1).unwrap_err().code,
+            ErrorCode::BadHeader
+        );
     }
 
     #[test]
@@ -454,7 +535,13 @@ mod tests {
     #[test]
     fn a_duplicate_id_is_refused() {
         let mut s = session();
-        let r = s.ingest(&header(1, 2), &[agent(1, 0.0), agent(1, 5.0)], Instant::now()).unwrap();
+        let r = s
+            .ingest(
+                &header(1, 2),
+                &[agent(1, 0.0), agent(1, 5.0)],
+                Instant::now(),
+            )
+            .unwrap();
         assert_eq!(r.code, ErrorCode::DuplicateAgent);
         assert_eq!(r.agent, 1);
     }

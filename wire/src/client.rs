@@ -1,0 +1,312 @@
+//! A blocking client for `hilod`: probe, open a session with its map, send steps written in place
+//! into shared memory, wait for answers with a deadline, close.
+//!
+//! Used by the SUMO bridge, the benchmark and the integration tests; any other simulator can use
+//! it the same way. Waiting is a short spin followed by sleeps of [`POLL_SLEEP`]: on a small
+//! machine a spinning waiter would take a core away from the daemon's inference.
+//!
+//! ```no_run
+//! use hilo_wire::client::{Client, ClientConfig};
+//! use hilo_wire::types::*;
+//! use std::time::{Duration, Instant};
+//! # fn main() -> Result<(), Box<dyn std::error::Error>> {
+//! let client = Client::connect(&ClientConfig::new("hilo", "example", 16))?;
+//! let map = [MapElement::lane(0, "a_0", 13.9, 3.2, 100.0, 0), MapElement::point(0.0, 0.0), MapElement::point(100.0, 0.0)];
+//! let cfg = SessionConfig { max_agents: 16, signal_slots: 0, dt: 0.1, seed: 1 };
+//! let session = client.open(cfg, &map, Duration::from_secs(2))?.session;
+//! let pending = client.send_step(1, |h, agents| {
+//!     h.session = session;
+//!     h.step = 1;
+//!     agents[0].write(AgentState { id: 1, flags: AGENT_CONTROLLED, lane: 0, x: 10.0, speed: 5.0, ..AgentState::default() });
+//! })?;
+//! let mut controls = Vec::new();
+//! let reply = pending.wait(Instant::now() + Duration::from_millis(50), &mut controls)?;
+//! println!("{} controls, status {}", controls.len(), reply.status);
+//! # Ok(())
+//! # }
+//! ```
+
+use crate::service::{self, Ipc, ServiceNames};
+use crate::types::*;
+use core::mem::MaybeUninit;
+use iceoryx2::pending_response::PendingResponse;
+use iceoryx2::port::client::Client as IoxClient;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::prelude::*;
+use std::time::{Duration, Instant};
+
+/// Sleep between polls once the initial spin is over.
+pub const POLL_SLEEP: Duration = Duration::from_micros(50);
+/// Initial busy-wait before sleeping.
+pub const POLL_SPIN: Duration = Duration::from_micros(20);
+
+/// Client settings.
+#[derive(Debug, Clone)]
+pub struct ClientConfig {
+    /// Service prefix of the daemon.
+    pub prefix: String,
+    /// Node and session name.
+    pub name: String,
+    /// Most agents per step (sizes the request pool up front).
+    pub max_agents: usize,
+}
+
+impl ClientConfig {
+    /// Settings for `name` talking to the daemon under `prefix`, with room for `max_agents` per step.
+    pub fn new(prefix: &str, name: &str, max_agents: usize) -> Self {
+        Self {
+            prefix: prefix.into(),
+            name: name.into(),
+            max_agents,
+        }
+    }
+}
+
+/// Why a client call failed.
+#[derive(Debug, thiserror::Error)]
+pub enum ClientError {
+    /// iceoryx2 refused a service, port or loan.
+    #[error("shared memory: {0}")]
+    Ipc(String),
+    /// No answer before the deadline.
+    #[error("no answer from hilod within {0:?}")]
+    Timeout(Duration),
+    /// The daemon answered with an error.
+    #[error("hilod refused the request ({code:?}): {message}")]
+    Refused {
+        /// Error code.
+        code: ErrorCode,
+        /// The daemon's message.
+        message: String,
+    },
+    /// More agents than the client was sized for.
+    #[error("{0} agents exceed the client's capacity of {1}")]
+    Capacity(usize, usize),
+}
+
+fn ipc<E: core::fmt::Debug>(what: &'static str) -> impl FnOnce(E) -> ClientError {
+    move |e| ClientError::Ipc(format!("{what}: {e:?}"))
+}
+
+/// Ports to one daemon.
+pub struct Client {
+    node: Node<Ipc>,
+    control: IoxClient<Ipc, [MapElement], ControlHeader, [u8], ControlReplyHeader>,
+    step: IoxClient<Ipc, [AgentState], StepHeader, [AgentControl], StepReplyHeader>,
+    wake: Notifier<Ipc>,
+    cfg: ClientConfig,
+}
+
+/// A step sent and not yet answered.
+pub struct PendingStep<'c> {
+    pending: PendingResponse<Ipc, [AgentState], StepHeader, [AgentControl], StepReplyHeader>,
+    sent: Instant,
+    _client: core::marker::PhantomData<&'c Client>,
+}
+
+/// Waits on `ready` with a short spin, then sleeps, until `deadline`.
+fn poll<T>(
+    deadline: Instant,
+    mut ready: impl FnMut() -> Result<Option<T>, ClientError>,
+) -> Result<T, ClientError> {
+    let start = Instant::now();
+    loop {
+        if let Some(v) = ready()? {
+            return Ok(v);
+        }
+        let now = Instant::now();
+        if now >= deadline {
+            return Err(ClientError::Timeout(now - start));
+        }
+        if now - start < POLL_SPIN {
+            core::hint::spin_loop();
+        } else {
+            std::thread::sleep(POLL_SLEEP.min(deadline - now));
+        }
+    }
+}
+
+impl Client {
+    /// Creates the ports. This succeeds whether or not a daemon is running.
+    pub fn connect(cfg: &ClientConfig) -> Result<Self, ClientError> {
+        let node = service::node(&cfg.name, false).map_err(ipc("node"))?;
+        let names = ServiceNames::new(&cfg.prefix);
+        let control = service::control_service(&node, &names)
+            .map_err(ipc("control service"))?
+            .client_builder()
+            .initial_max_slice_len(4096)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .create()
+            .map_err(ipc("control client"))?;
+        let step = service::step_service(&node, &names)
+            .map_err(ipc("step service"))?
+            .client_builder()
+            .initial_max_slice_len(cfg.max_agents.max(1))
+            .allocation_strategy(AllocationStrategy::Static)
+            .create()
+            .map_err(ipc("step client"))?;
+        let wake = service::wake_service(&node, &names)
+            .map_err(ipc("wake service"))?
+            .notifier_builder()
+            .create()
+            .map_err(ipc("wake notifier"))?;
+        Ok(Self {
+            node,
+            control,
+            step,
+            wake,
+            cfg: cfg.clone(),
+        })
+    }
+
+    /// The client's settings.
+    pub fn config(&self) -> &ClientConfig {
+        &self.cfg
+    }
+
+    /// The client's iceoryx2 node.
+    pub fn node(&self) -> &Node<Ipc> {
+        &self.node
+    }
+
+    fn control_request(
+        &self,
+        header: ControlHeader,
+        map: &[MapElement],
+        timeout: Duration,
+    ) -> Result<ControlReplyHeader, ClientError> {
+        let mut req = self
+            .control
+            .loan_slice_uninit(map.len())
+            .map_err(ipc("control loan"))?;
+        *req.user_header_mut() = header;
+        let req = req.write_from_slice(map);
+        let pending = req.send().map_err(ipc("control send"))?;
+        let _ = self.wake.notify();
+        let deadline = Instant::now() + timeout;
+        let reply = poll(deadline, || {
+            pending
+                .receive()
+                .map(|r| r.map(|r| *r.user_header()))
+                .map_err(ipc("control receive"))
+        })?;
+        if reply.status == Status::Error as u32 {
+            return Err(ClientError::Refused {
+                code: ErrorCode::from_u32(reply.error).unwrap_or(ErrorCode::BadHeader),
+                message: read_str(&reply.message),
+            });
+        }
+        Ok(reply)
+    }
+
+    /// Asks the daemon for its status; a [`ClientError::Timeout`] means no daemon answers.
+    pub fn status(&self, timeout: Duration) -> Result<ControlReplyHeader, ClientError> {
+        let h = ControlHeader {
+            kind: ControlKind::Status as u32,
+            ..ControlHeader::default()
+        };
+        self.control_request(h, &[], timeout)
+    }
+
+    /// Opens a session with `map`; the reply carries the session id, capacity and budget.
+    pub fn open(
+        &self,
+        config: SessionConfig,
+        map: &[MapElement],
+        timeout: Duration,
+    ) -> Result<ControlReplyHeader, ClientError> {
+        let mut h = ControlHeader {
+            kind: ControlKind::Open as u32,
+            config,
+            ..ControlHeader::default()
+        };
+        write_str(&mut h.name, &self.cfg.name);
+        self.control_request(h, map, timeout)
+    }
+
+    /// Closes a session.
+    pub fn close(
+        &self,
+        session: u64,
+        timeout: Duration,
+    ) -> Result<ControlReplyHeader, ClientError> {
+        let h = ControlHeader {
+            kind: ControlKind::Close as u32,
+            session,
+            ..ControlHeader::default()
+        };
+        self.control_request(h, &[], timeout)
+    }
+
+    /// Sends one step of `n` agents; `fill` writes the header and every agent in place in shared
+    /// memory. `layout_version` and `agents` are set for the caller.
+    pub fn send_step(
+        &self,
+        n: usize,
+        fill: impl FnOnce(&mut StepHeader, &mut [MaybeUninit<AgentState>]),
+    ) -> Result<PendingStep<'_>, ClientError> {
+        if n > self.cfg.max_agents {
+            return Err(ClientError::Capacity(n, self.cfg.max_agents));
+        }
+        let mut req = self.step.loan_slice_uninit(n).map_err(ipc("step loan"))?;
+        {
+            let h = req.user_header_mut();
+            h.layout_version = LAYOUT_VERSION;
+            h.agents = n as u32;
+        }
+        // The header and the payload are two disjoint places in the sample.
+        let header: *mut StepHeader = req.user_header_mut();
+        // SAFETY: `header` points into the sample owned by `req`, disjoint from the payload, and
+        // both borrows end before `req` is used again.
+        fill(unsafe { &mut *header }, req.payload_mut());
+        // SAFETY: `fill` wrote every agent (the contract of this function).
+        let req = unsafe { req.assume_init() };
+        let pending = req.send().map_err(ipc("step send"))?;
+        let _ = self.wake.notify();
+        Ok(PendingStep {
+            pending,
+            sent: Instant::now(),
+            _client: core::marker::PhantomData,
+        })
+    }
+}
+
+impl PendingStep<'_> {
+    /// When the request was sent.
+    pub fn sent(&self) -> Instant {
+        self.sent
+    }
+
+    /// Waits for the reply until `deadline`; the controls are copied into `controls`.
+    pub fn wait(
+        self,
+        deadline: Instant,
+        controls: &mut Vec<AgentControl>,
+    ) -> Result<StepReplyHeader, ClientError> {
+        poll(deadline, || match self.pending.receive() {
+            Ok(Some(r)) => {
+                controls.clear();
+                controls.extend_from_slice(r.payload());
+                Ok(Some(*r.user_header()))
+            }
+            Ok(None) => Ok(None),
+            Err(e) => Err(ClientError::Ipc(format!("step receive: {e:?}"))),
+        })
+    }
+
+    /// Returns the reply if it is already there, without waiting.
+    pub fn try_take(
+        &self,
+        controls: &mut Vec<AgentControl>,
+    ) -> Result<Option<StepReplyHeader>, ClientError> {
+        match self.pending.receive() {
+            Ok(Some(r)) => {
+                controls.clear();
+                controls.extend_from_slice(r.payload());
+                Ok(Some(*r.user_header()))
+            }
+            Ok(None) => Ok(None),
+            Err(e) => Err(ClientError::Ipc(format!("step receive: {e:?}"))),
+        }
+    }
+}
