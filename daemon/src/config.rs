@@ -39,6 +39,9 @@ pub struct Args {
     /// Write model inputs of steps flagged `STEP_RECORD` under this folder (as .npy).
     #[arg(long)]
     pub record_inputs: Option<PathBuf>,
+    /// With `--record-inputs`, also record every N-th step of every session (0 = only flagged steps).
+    #[arg(long, default_value_t = 0)]
+    pub record_every: u64,
     /// Log filter (tracing `EnvFilter` syntax).
     #[arg(long, env = "HILO_LOG", default_value = "info")]
     pub log: String,
@@ -67,6 +70,8 @@ pub struct Config {
     pub session_timeout: Duration,
     /// Where to record inputs.
     pub record_inputs: Option<PathBuf>,
+    /// Record every N-th step too (0 = only flagged steps).
+    pub record_every: u64,
 }
 
 impl Args {
@@ -98,6 +103,7 @@ impl Args {
             max_sessions: self.max_sessions,
             session_timeout: Duration::from_secs_f64(self.session_timeout_s),
             record_inputs: self.record_inputs.clone(),
+            record_every: self.record_every,
         })
     }
 }

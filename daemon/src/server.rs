@@ -695,7 +695,8 @@ impl Server {
             let v = owner[start].0;
             let end = start + owner[start..].iter().take_while(|o| o.0 == v).count();
             let slot = &self.slots[self.batch_order[v as usize]];
-            if slot.session.record {
+            let every = self.cfg.record_every;
+            if slot.session.record || (every > 0 && slot.session.step % every == 0) {
                 let d = dir.join(format!("step_{}_{}", slot.session.id, slot.session.step));
                 if let Err(e) =
                     record::write_session_rows(&d, &job.batch, start..end, Some(&job.out))
