@@ -1,0 +1,89 @@
+"""Export a Wayformer to ONNX with the contract's metadata.
+
+    python -m hilo_models.export --variant command|passive --out PATH.onnx
+        [--checkpoint CKPT.pt] [--seed 0] [--save-state STATE.pt]
+    python -m hilo_models.export --variant bad-schema|bad-schema-id|bad-signature --out X.onnx
+
+Without --checkpoint the model is the seeded, untrained one (`hilo.trained_on =
+untrained`); its ONNX doc_string records variant, config and seed, from which
+`parity` rebuilds the same torch weights. --save-state also writes the torch
+weights as a checkpoint (a build output: keep it under build/ or out/).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from . import schema
+from .checkpoint import CheckpointError, load_checkpoint, provenance, save_checkpoint
+from .metadata import UNTRAINED, model_metadata
+from .mismatched import MISMATCH_KINDS, export_mismatched
+from .onnx_io import ExportError, annotate_and_save, pin_signature, trace_to_onnx
+from .wayformer import Wayformer, build_model
+
+
+def export_model(
+    model: Wayformer,
+    out: Path,
+    trained_on: str = UNTRAINED,
+    metrics: dict | None = None,
+    seed: int | None = None,
+    checkpoint: Path | None = None,
+) -> Path:
+    """Trace `model` to `out` (atomically), annotate it, run the ONNX checker."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    raw = out.with_name(out.name + ".raw.tmp")
+    try:
+        proto = trace_to_onnx(model, model.variant, raw)
+    finally:
+        raw.unlink(missing_ok=True)
+    pin_signature(proto, schema.inputs_for(model.variant))
+    metadata = model_metadata(model.variant, trained_on=trained_on, metrics=metrics)
+    annotate_and_save(proto, out, metadata, provenance(model, seed, checkpoint))
+    return out
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m hilo_models.export", description=__doc__.split("\n")[0])
+    p.add_argument(
+        "--variant",
+        required=True,
+        choices=[*schema.VARIANTS, *MISMATCH_KINDS],
+        help="model variant; bad-* write deliberately non-conforming test models",
+    )
+    p.add_argument("--out", required=True, type=Path, help="output .onnx path")
+    p.add_argument("--checkpoint", type=Path, help="torch checkpoint (hilo_models.checkpoint.v1)")
+    p.add_argument("--seed", type=int, default=0, help="init seed of an untrained export (default 0)")
+    p.add_argument("--save-state", type=Path, help="also write the torch weights as a checkpoint")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    if args.variant in MISMATCH_KINDS:
+        export_mismatched(args.out, args.variant)
+        print(f"wrote deliberately mismatched model ({args.variant}) to {args.out}")
+        return 0
+    try:
+        if args.checkpoint is not None:
+            ckpt = load_checkpoint(args.checkpoint)
+            if ckpt.variant != args.variant:
+                print(f"error: checkpoint is a {ckpt.variant} model, not {args.variant}", file=sys.stderr)
+                return 2
+            model, trained_on, metrics, seed = ckpt.build(), ckpt.trained_on, ckpt.metrics, None
+        else:
+            model, trained_on, metrics, seed = build_model(args.variant, seed=args.seed), UNTRAINED, {}, args.seed
+        export_model(model, args.out, trained_on, metrics, seed=seed, checkpoint=args.checkpoint)
+        if args.save_state is not None:
+            save_checkpoint(args.save_state, model, trained_on, metrics)
+    except (CheckpointError, ExportError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    print(f"wrote {args.variant} model ({trained_on}) to {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

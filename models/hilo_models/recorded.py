@@ -1,0 +1,117 @@
+"""Load the daemon's recorded inputs: DIR/step_<session>_<step>/<input_name>.npy.
+
+Written by `hilod --record-inputs DIR` (docs/features.md, "Recorded inputs"):
+one folder per recorded batched run, one little-endian C-order .npy per input
+tensor, plus `controls.npy` with what the daemon's model returned. Every
+problem is a `RecordedInputError` naming the file and what is wrong.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from . import schema
+
+STEP_DIR = re.compile(r"^step_(?P<session>.+)_(?P<step>\d+)$")  # step_<session>_<step>
+CONTROLS_FILE = "controls.npy"  # the model output the daemon recorded with the inputs
+
+
+class RecordedInputError(ValueError):
+    """A recorded-input folder or file is missing, unreadable or breaks the schema."""
+
+
+@dataclass(frozen=True)
+class RecordedStep:
+    """The inputs of one recorded batched run."""
+
+    path: Path  # the step_<session>_<step> folder
+    session: str  # <session> part of the folder name
+    step: int  # <step> part of the folder name
+    inputs: dict[str, np.ndarray]  # input name -> array (B, ...) of the contract's dtype
+    controls: np.ndarray | None  # recorded model output (B, T_F, 2), if the file is there
+
+    @property
+    def batch(self) -> int:
+        """B of this run."""
+        return next(iter(self.inputs.values())).shape[0]
+
+
+def find_steps(root: Path) -> list[Path]:
+    """The step_<session>_<step> folders under `root`, sorted by (session, step)."""
+    if not root.is_dir():
+        raise RecordedInputError(f"recorded-inputs folder {root} does not exist or is not a folder")
+    steps = [p for p in root.iterdir() if p.is_dir() and STEP_DIR.match(p.name)]
+    if not steps:
+        raise RecordedInputError(f"no step_<session>_<step>/ folders in {root}")
+
+    def key(p: Path) -> tuple[str, int]:
+        m = STEP_DIR.match(p.name)
+        assert m is not None
+        return m["session"], int(m["step"])
+
+    return sorted(steps, key=key)
+
+
+def _load_array(path: Path) -> np.ndarray:
+    if not path.is_file():
+        raise RecordedInputError(f"missing file {path}")
+    try:
+        arr = np.load(path, allow_pickle=False)
+    except Exception as err:  # numpy raises ValueError/OSError/EOFError for corrupt files
+        raise RecordedInputError(f"cannot read {path}: {err}") from err
+    if not isinstance(arr, np.ndarray):
+        raise RecordedInputError(f"{path} holds no single array")
+    return arr
+
+
+def _check(path: Path, arr: np.ndarray, spec: schema.TensorSpec) -> np.ndarray:
+    """Dtype (any byte order), rank and non-batch dims; returns a native-order C array."""
+    if arr.dtype.kind != spec.dtype.kind or arr.dtype.itemsize != spec.dtype.itemsize:
+        raise RecordedInputError(f"{path}: dtype {arr.dtype}, expected {spec.dtype}")
+    if arr.ndim != 1 + len(spec.shape) or tuple(arr.shape[1:]) != spec.shape:
+        want = ("B", *spec.shape)
+        raise RecordedInputError(f"{path}: shape {arr.shape}, expected {want}")
+    return np.ascontiguousarray(arr.astype(spec.dtype, copy=False))
+
+
+def load_step(path: Path, specs: tuple[schema.TensorSpec, ...]) -> RecordedStep:
+    """Load and validate the inputs `specs` (and controls.npy if present) of one step folder."""
+    m = STEP_DIR.match(path.name)
+    if m is None:
+        raise RecordedInputError(f"{path} is not named step_<session>_<step>")
+    inputs: dict[str, np.ndarray] = {}
+    for spec in specs:
+        file = path / f"{spec.name}.npy"
+        inputs[spec.name] = _check(file, _load_array(file), spec)
+    batches = {name: a.shape[0] for name, a in inputs.items()}
+    if len(set(batches.values())) != 1:
+        raise RecordedInputError(f"{path}: inputs disagree on the batch size: {batches}")
+    b = next(iter(batches.values()))
+    if b == 0:
+        raise RecordedInputError(f"{path}: empty batch")
+    for name, arr in inputs.items():
+        if arr.dtype == schema.F32 and not np.isfinite(arr).all():
+            raise RecordedInputError(f"{path / (name + '.npy')}: contains NaN or inf")
+    idx = inputs["nbr_idx"]
+    if idx.min() < 0 or idx.max() >= b:
+        raise RecordedInputError(f"{path / 'nbr_idx.npy'}: row index outside [0, {b})")
+    if "cmd_maneuver" in inputs:
+        code = inputs["cmd_maneuver"]
+        if code.min() < 0 or code.max() >= schema.N_MAN:
+            raise RecordedInputError(f"{path / 'cmd_maneuver.npy'}: code outside [0, {schema.N_MAN})")
+    controls = None
+    if (path / CONTROLS_FILE).exists():
+        controls = _check(path / CONTROLS_FILE, _load_array(path / CONTROLS_FILE), schema.OUTPUT)
+        if controls.shape[0] != b:
+            raise RecordedInputError(f"{path / CONTROLS_FILE}: batch {controls.shape[0]}, inputs have {b}")
+    return RecordedStep(path, m["session"], int(m["step"]), inputs, controls)
+
+
+def load_recorded(root: Path, variant: str) -> list[RecordedStep]:
+    """Every step under `root` with the inputs of `variant` (the passive variant ignores cmd_*)."""
+    specs = schema.inputs_for(variant)
+    return [load_step(p, specs) for p in find_steps(root)]
