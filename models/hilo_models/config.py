@@ -21,7 +21,7 @@ class WayformerConfig:
     n_latent_self_layers: int = 1  # self-attention blocks on the latents after the cross-attention
     n_decoder_layers: int = 1  # decoder layers (cross-attention to context, self-attention, MLP)
     steps_per_query: int = 4  # control steps decoded by each learned step query (T_F / this = queries)
-    point_hidden: int = 32  # hidden width of the per-point MLP of the polyline PointNet
+    point_hidden: int = 32  # width of the per-point layer of the polyline PointNet (before max-pool)
     accel_min: float = -9.0  # m/s², lower bound of the acceleration output (tanh-scaled)
     accel_max: float = 4.0  # m/s², upper bound of the acceleration output
     steer_max: float = 0.6  # rad, bound of |front-wheel steering angle|

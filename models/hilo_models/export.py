@@ -74,7 +74,8 @@ def main(argv: list[str] | None = None) -> int:
                 return 2
             model, trained_on, metrics, seed = ckpt.build(), ckpt.trained_on, ckpt.metrics, None
         else:
-            model, trained_on, metrics, seed = build_model(args.variant, seed=args.seed), UNTRAINED, {}, args.seed
+            model = build_model(args.variant, seed=args.seed)
+            trained_on, metrics, seed = UNTRAINED, {}, args.seed
         export_model(model, args.out, trained_on, metrics, seed=seed, checkpoint=args.checkpoint)
         if args.save_state is not None:
             save_checkpoint(args.save_state, model, trained_on, metrics)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import warnings
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -53,7 +54,7 @@ def trace_to_onnx(model: torch.nn.Module, variant: str, path: Path) -> onnx.Mode
 _ONNX_DTYPE = {schema.F32: onnx.TensorProto.FLOAT, schema.I64: onnx.TensorProto.INT64}
 
 
-def pin_signature(proto: onnx.ModelProto, specs: list[schema.TensorSpec] | tuple[schema.TensorSpec, ...]) -> None:
+def pin_signature(proto: onnx.ModelProto, specs: Sequence[schema.TensorSpec]) -> None:
     """Check the graph's inputs and output against `specs` + `controls` and pin their shapes:
     dim 0 is the symbolic "B", every other dim a fixed value (the tracer may leave output
     dims symbolic). Raises ExportError on a name or dtype mismatch."""

@@ -75,7 +75,7 @@ def test_rebuilding_from_seed_uses_the_variant_of_the_onnx_file(onnx_paths):
         (lambda d: np.save(d / "agent_attr.npy", np.zeros((4, 4), np.float32)), "batch size"),
         (lambda d: np.save(d / "nbr_idx.npy", np.full((3, schema.K), 3, np.int64)), "row index"),
         (lambda d: (d / "agent_hist.npy").write_bytes(b"not npy"), "cannot read"),
-        (lambda d: np.save(d / "map_pts.npy", np.full((3, schema.M, schema.L, 4), np.nan, np.float32)), "NaN"),
+        (lambda d: np.save(d / "map_pts.npy", np.full((3, schema.M, schema.L, 4), np.nan, "f4")), "NaN"),
     ],
 )
 def test_broken_recordings_are_reported_clearly(tmp_path, breakage, message):
