@@ -1,1 +1,33 @@
-fn main() {}
+//! `hilo-sumo`: see `hilo-sumo --help`.
+
+use anyhow::Context;
+use clap::Parser;
+use hilo_bridge::cli::{Cli, Command};
+use tracing_subscriber::EnvFilter;
+
+fn main() -> anyhow::Result<()> {
+    let cli = Cli::parse();
+    tracing_subscriber::fmt()
+        .with_env_filter(EnvFilter::try_new(&cli.log).unwrap_or_else(|_| EnvFilter::new("info")))
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .init();
+    // iceoryx2 warns about running without a config file; keep its own log for errors.
+    iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
+    match cli.command {
+        Command::Run(args) => {
+            let report = hilo_bridge::run::run(&args)
+                .with_context(|| format!("run of {}", args.scenario.display()))?;
+            let s = &report.summary;
+            println!("{}", s.table());
+            if let Some(why) = &s.stopped_early {
+                println!("  stopped early: {why}");
+            }
+            println!(
+                "  results in {}/ (summary.json, steps.csv, collisions.csv, sumo/)",
+                report.out_dir.display()
+            );
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,172 @@
+//! The command line: one documented configuration struct per subcommand.
+
+use crate::selection::ControlSpec;
+use crate::sumo::ReadPath;
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use std::path::PathBuf;
+
+/// hilo-sumo: steps a real SUMO simulation through libsumo and asks hilod, every step, for the
+/// control of each vehicle it drives.
+#[derive(Debug, Parser)]
+#[command(name = "hilo-sumo", version, about, long_about = None)]
+pub struct Cli {
+    /// What to do.
+    #[command(subcommand)]
+    pub command: Command,
+    /// Log filter (tracing `EnvFilter` syntax, e.g. `info`, `hilo_bridge=debug`).
+    #[arg(long, env = "HILO_LOG", default_value = "info", global = true)]
+    pub log: String,
+}
+
+/// Subcommands (`record` and `swap` are planned).
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Run a scenario closed-loop and write summary.json, steps.csv and collisions.csv.
+    Run(RunArgs),
+}
+
+/// Who drives the controlled vehicles.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ControllerArg {
+    /// hilod (connected to, or started when none answers).
+    Daemon,
+    /// SUMO's own drivers (no daemon); the metrics are still computed over the selection: the
+    /// "SUMO drivers" baseline.
+    Sumo,
+}
+
+/// `hilo-sumo run`.
+#[derive(Debug, Clone, Args)]
+pub struct RunArgs {
+    /// The SUMO configuration to run (any .sumocfg runs unchanged; nothing is written next to it).
+    #[arg(
+        long,
+        env = "HILO_SCENARIO",
+        default_value = "build/scenarios/grid/grid.sumocfg"
+    )]
+    pub scenario: PathBuf,
+    /// Steps to run.
+    #[arg(long, default_value_t = 3000)]
+    pub steps: u64,
+    /// Output folder (default `out/<scenario folder name>`).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Who drives the controlled vehicles.
+    #[arg(long, value_enum, default_value_t = ControllerArg::Daemon)]
+    pub controller: ControllerArg,
+    /// Which vehicles hilo controls: `all`, `fraction:F` (by vehicle id and seed) or `ids:FILE`
+    /// (one SUMO vehicle id per line). The rest stay SUMO-driven and are sent as context.
+    #[arg(long, default_value = "all", value_parser = parse_control)]
+    pub control: ControlSpec,
+    /// Seed of SUMO, of the fraction selection and of the session.
+    #[arg(long, default_value_t = 42)]
+    pub seed: u64,
+    /// Seconds per step.
+    #[arg(long, default_value_t = 0.1)]
+    pub dt: f64,
+    /// Prefix of the daemon's service names.
+    #[arg(long, env = "HILO_SERVICE_PREFIX", default_value = "hilo")]
+    pub service_prefix: String,
+    /// Most agents per step request.
+    #[arg(long, default_value_t = 1024)]
+    pub max_agents: u32,
+    /// Per-step budget, ms: what a daemon started here gets, and the wait when the daemon does not
+    /// state its own budget on open.
+    #[arg(long, env = "HILO_BUDGET_MS", default_value_t = 40)]
+    pub budget_ms: u64,
+    /// Extra wait past the budget before SUMO drives the step, ms.
+    #[arg(long, default_value_t = 10)]
+    pub grace_ms: u64,
+    /// The hilod executable to start when no daemon answers (default: next to this executable).
+    #[arg(long, env = "HILOD")]
+    pub hilod: Option<PathBuf>,
+    /// Never start a daemon; fail when none answers.
+    #[arg(long)]
+    pub no_spawn: bool,
+    /// How long a started daemon may take to answer, s.
+    #[arg(long, default_value_t = 20)]
+    pub spawn_timeout_s: u64,
+    /// Motion model for a daemon started here (`--model`).
+    #[arg(long, env = "HILO_MODEL")]
+    pub model: Option<PathBuf>,
+    /// ONNX Runtime library for a daemon started here (`--ort-lib`; else ORT_DYLIB_PATH is inherited).
+    #[arg(long)]
+    pub ort_lib: Option<PathBuf>,
+    /// Python venv whose site-packages hold libsumo (default: VIRTUAL_ENV, else the venv of the
+    /// interpreter the bridge was built with).
+    #[arg(long, env = "HILO_PYTHON_VENV")]
+    pub python_venv: Option<PathBuf>,
+    /// How vehicles are read each step.
+    #[arg(long, value_enum, default_value_t = ReadPath::Getters)]
+    pub read_path: ReadPath,
+    /// Extra SUMO option, appended last (repeat for several, e.g. `--sumo-arg=--scale --sumo-arg=2`).
+    #[arg(long = "sumo-arg", allow_hyphen_values = true)]
+    pub sumo_args: Vec<String>,
+    /// No progress bar.
+    #[arg(long)]
+    pub no_progress: bool,
+}
+
+fn parse_control(s: &str) -> Result<ControlSpec, String> {
+    s.parse()
+        .map_err(|e: crate::selection::SelectionError| e.to_string())
+}
+
+impl RunArgs {
+    /// The output folder.
+    pub fn out_dir(&self) -> PathBuf {
+        if let Some(o) = &self.out {
+            return o.clone();
+        }
+        let name = self
+            .scenario
+            .parent()
+            .and_then(|p| p.file_name())
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "run".into());
+        PathBuf::from("out").join(name)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_issue_s_command_line_parses() {
+        let cli = Cli::try_parse_from([
+            "hilo-sumo",
+            "run",
+            "--scenario",
+            "../shared/scenarios/bologna_acosta/run.sumocfg",
+            "--steps",
+            "3000",
+            "--out",
+            "out/acosta",
+            "--control",
+            "fraction:0.5",
+            "--sumo-arg=--scale",
+            "--sumo-arg=2",
+        ])
+        .unwrap();
+        let Command::Run(r) = cli.command;
+        assert_eq!(r.steps, 3000);
+        assert_eq!(r.control, ControlSpec::Fraction(0.5));
+        assert_eq!(r.sumo_args, ["--scale", "2"]);
+        assert_eq!(r.out_dir(), PathBuf::from("out/acosta"));
+    }
+
+    #[test]
+    fn the_default_output_folder_is_named_after_the_scenario_folder() {
+        let cli =
+            Cli::try_parse_from(["hilo-sumo", "run", "--scenario", "a/ingolstadt7/x.sumocfg"])
+                .unwrap();
+        let Command::Run(r) = cli.command;
+        assert_eq!(r.out_dir(), PathBuf::from("out/ingolstadt7"));
+    }
+
+    #[test]
+    fn a_bad_control_value_is_refused_at_parse_time() {
+        assert!(Cli::try_parse_from(["hilo-sumo", "run", "--control", "most"]).is_err());
+    }
+}

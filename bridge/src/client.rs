@@ -1,0 +1,595 @@
+//! The connection to `hilod`: status probe, session open (map upload) and close, one step
+//! request per simulation step with a hard deadline, and reconnection when the daemon goes away.
+//!
+//! Every request is followed by a `notify()` on the wake event so that the daemon wakes up. A step
+//! waits for its answer until budget + grace: a short spin, then 50 µs sleeps between polls (on two
+//! cores a spinning waiter steals the daemon's CPU). Without an answer in time the step is the
+//! caller's to drive with SUMO; the request is kept one more step to tell a late answer from a
+//! missing one. When the daemon is gone (no server, or many deadlines missed in a row) the ports
+//! are dropped and a cheap non-blocking Status probe runs every ~0.5 s of wall time; when it is
+//! answered the session is opened again (new id, map uploaded again).
+
+use hilo_wire::service::{self, ControlService, Ipc, ServiceNames, StepService, WakeService};
+use hilo_wire::{
+    AgentControl, AgentState, ControlHeader, ControlKind, ControlReplyHeader, ErrorCode,
+    LAYOUT_VERSION, MapElement, SessionConfig, Status, StepHeader, StepReplyHeader, read_str,
+    write_str,
+};
+use iceoryx2::pending_response::PendingResponse;
+use iceoryx2::port::client::Client;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::prelude::*;
+use iceoryx2::response::Response;
+use std::time::{Duration, Instant};
+
+type ControlClient = Client<Ipc, [MapElement], ControlHeader, [u8], ControlReplyHeader>;
+type ControlPending = PendingResponse<Ipc, [MapElement], ControlHeader, [u8], ControlReplyHeader>;
+type StepClient = Client<Ipc, [AgentState], StepHeader, [AgentControl], StepReplyHeader>;
+type StepPending = PendingResponse<Ipc, [AgentState], StepHeader, [AgentControl], StepReplyHeader>;
+/// A step reply: header and one [`AgentControl`] per agent of the request.
+pub type StepResponse = Response<Ipc, [AgentControl], StepReplyHeader>;
+
+/// Polls spent spinning before the waiter starts sleeping.
+const SPIN_POLLS: u32 = 64;
+/// Sleep between polls once spinning is over.
+const POLL_SLEEP: Duration = Duration::from_micros(50);
+/// Deadlines missed in a row after which the daemon is taken for gone.
+const MISSES_BEFORE_RECONNECT: u32 = 20;
+
+/// Failure to talk to the daemon.
+#[derive(Debug, thiserror::Error)]
+pub enum ClientError {
+    /// A service could not be opened.
+    #[error(transparent)]
+    Service(#[from] service::ServiceError),
+    /// A port (client, notifier) could not be created.
+    #[error("cannot create the {port} port: {detail}")]
+    Port {
+        /// Which port.
+        port: &'static str,
+        /// iceoryx2's error.
+        detail: String,
+    },
+    /// Loaning, sending or receiving failed.
+    #[error("{op} failed: {detail}")]
+    Transport {
+        /// The operation.
+        op: &'static str,
+        /// iceoryx2's error.
+        detail: String,
+    },
+    /// The daemon refused to open a session.
+    #[error("hilod refused the session ({code:?}): {message}")]
+    Refused {
+        /// Its error code.
+        code: Option<ErrorCode>,
+        /// Its message.
+        message: String,
+    },
+    /// No answer in time.
+    #[error("hilod did not answer the {0} request in time")]
+    Timeout(&'static str),
+}
+
+fn transport(op: &'static str) -> impl FnOnce(&dyn std::fmt::Debug) -> ClientError {
+    move |e| ClientError::Transport {
+        op,
+        detail: format!("{e:?}"),
+    }
+}
+
+/// How the bridge talks to the daemon.
+#[derive(Debug, Clone)]
+pub struct ClientConfig {
+    /// Session name, for the daemon's logs.
+    pub name: String,
+    /// Most agents one step will carry.
+    pub max_agents: u32,
+    /// Signal slots of the map.
+    pub signal_slots: u32,
+    /// Seconds per step.
+    pub dt: f32,
+    /// Seed of the session.
+    pub seed: u32,
+    /// Budget to use when the daemon does not state one.
+    pub budget: Duration,
+    /// Extra wait past the budget before falling back.
+    pub grace: Duration,
+    /// Wall time between reconnection probes.
+    pub probe_interval: Duration,
+    /// How long a probe waits for its answer.
+    pub probe_timeout: Duration,
+    /// How long opening a session (map upload) may take.
+    pub open_timeout: Duration,
+}
+
+/// What the daemon said when the session opened.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SessionInfo {
+    /// Session id.
+    pub session: u64,
+    /// Most agents per step.
+    pub max_agents: u32,
+    /// The daemon's per-step budget, µs.
+    pub budget_us: u32,
+    /// Active motion model (`expert` without a model).
+    pub motion_model: String,
+    /// Active command policy.
+    pub policy_model: String,
+    /// The daemon's message.
+    pub message: String,
+}
+
+/// The daemon's answer to a status probe.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DaemonStatus {
+    /// Open sessions.
+    pub sessions: u32,
+    /// Active motion model.
+    pub motion_model: String,
+    /// Budget, µs.
+    pub budget_us: u32,
+    /// Status text.
+    pub message: String,
+}
+
+/// Counters over the run.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct ClientStats {
+    /// Steps answered in time.
+    pub answered: u64,
+    /// Steps with no answer within budget + grace (SUMO drove them).
+    pub late: u64,
+    /// Of those, answers that arrived by the next step.
+    pub late_arrived: u64,
+    /// Of those, answers that never arrived (or were dropped on reconnect).
+    pub missed: u64,
+    /// Steps refused as a whole (status Error).
+    pub refused: u64,
+    /// Steps not sent because no session was open.
+    pub offline: u64,
+    /// Answers in time whose daemon-side total exceeded the budget.
+    pub over_budget: u64,
+    /// Sessions opened again after the daemon went away.
+    pub reconnects: u64,
+}
+
+/// The result of one step exchange.
+pub enum StepAnswer {
+    /// The daemon answered in time (status Ok or Partial).
+    Answered(StepResponse),
+    /// The daemon refused the whole request.
+    Refused {
+        /// Its error code.
+        code: Option<ErrorCode>,
+        /// Its message (names the field and the agent).
+        message: String,
+    },
+    /// No answer within budget + grace.
+    Late,
+    /// No session: nothing was sent.
+    Offline,
+}
+
+struct Ports {
+    control: ControlClient,
+    wake: Notifier<Ipc>,
+    step: Option<StepClient>,
+    // Kept so the services outlive their ports.
+    _services: (ControlService, StepService, WakeService),
+}
+
+enum Probe {
+    Idle {
+        next_at: Instant,
+    },
+    Waiting {
+        pending: ControlPending,
+        since: Instant,
+    },
+}
+
+/// The bridge's side of the protocol.
+pub struct DaemonClient {
+    node: Node<Ipc>,
+    names: ServiceNames,
+    cfg: ClientConfig,
+    ports: Option<Ports>,
+    session: Option<SessionInfo>,
+    ever_opened: bool,
+    probe: Probe,
+    stale: Option<StepPending>,
+    misses_in_row: u32,
+    last_round_trip: Option<Duration>,
+    stats: ClientStats,
+}
+
+impl DaemonClient {
+    /// A client on `node` for the daemon whose services are named by `names`; not connected yet.
+    pub fn new(node: Node<Ipc>, names: ServiceNames, cfg: ClientConfig) -> Self {
+        Self {
+            node,
+            names,
+            cfg,
+            ports: None,
+            session: None,
+            ever_opened: false,
+            probe: Probe::Idle {
+                next_at: Instant::now(),
+            },
+            stale: None,
+            misses_in_row: 0,
+            last_round_trip: None,
+            stats: ClientStats::default(),
+        }
+    }
+
+    /// The node (also used for signal handling by the caller).
+    pub fn node(&self) -> &Node<Ipc> {
+        &self.node
+    }
+
+    /// The open session, if any.
+    pub fn session(&self) -> Option<&SessionInfo> {
+        self.session.as_ref()
+    }
+
+    /// Counters so far.
+    pub fn stats(&self) -> &ClientStats {
+        &self.stats
+    }
+
+    /// Round trip of the last answered step.
+    pub fn last_round_trip(&self) -> Option<Duration> {
+        self.last_round_trip
+    }
+
+    /// How long a step waits for its answer: the daemon's budget (or the configured one) + grace.
+    pub fn deadline(&self) -> Duration {
+        self.budget() + self.cfg.grace
+    }
+
+    /// The per-step budget in force.
+    pub fn budget(&self) -> Duration {
+        match &self.session {
+            Some(s) if s.budget_us > 0 => Duration::from_micros(s.budget_us as u64),
+            _ => self.cfg.budget,
+        }
+    }
+
+    fn ports(&mut self, control_len: usize) -> Result<&mut Ports, ClientError> {
+        if self.ports.is_none() {
+            let _ = self.node.try_cleanup_dead_nodes();
+            let control_service = service::control_service(&self.node, &self.names)?;
+            let step_service = service::step_service(&self.node, &self.names)?;
+            let wake_service = service::wake_service(&self.node, &self.names)?;
+            let control = control_service
+                .client_builder()
+                .initial_max_slice_len(control_len.max(1))
+                .allocation_strategy(AllocationStrategy::Static)
+                .create()
+                .map_err(|e| ClientError::Port {
+                    port: "control client",
+                    detail: format!("{e:?}"),
+                })?;
+            let wake = wake_service
+                .notifier_builder()
+                .create()
+                .map_err(|e| ClientError::Port {
+                    port: "wake notifier",
+                    detail: format!("{e:?}"),
+                })?;
+            self.ports = Some(Ports {
+                control,
+                wake,
+                step: None,
+                _services: (control_service, step_service, wake_service),
+            });
+        }
+        Ok(self
+            .ports
+            .as_mut()
+            .expect("ports were just created: this is a bug"))
+    }
+
+    fn send_control(
+        &mut self,
+        kind: ControlKind,
+        session: u64,
+        payload: &[MapElement],
+    ) -> Result<ControlPending, ClientError> {
+        let cfg = self.cfg.clone();
+        let ports = self.ports(payload.len())?;
+        let mut req = ports
+            .control
+            .loan_slice_uninit(payload.len())
+            .map_err(|e| transport("control loan")(&e))?;
+        let h = req.user_header_mut();
+        *h = ControlHeader {
+            layout_version: LAYOUT_VERSION,
+            kind: kind as u32,
+            session,
+            name: [0; hilo_wire::NAME_LEN],
+            config: SessionConfig {
+                max_agents: cfg.max_agents,
+                signal_slots: cfg.signal_slots,
+                dt: cfg.dt,
+                seed: cfg.seed,
+            },
+        };
+        write_str(&mut h.name, &cfg.name);
+        let req = req.write_from_slice(payload);
+        let pending = req.send().map_err(|e| transport("control send")(&e))?;
+        let _ = ports.wake.notify();
+        Ok(pending)
+    }
+
+    fn wait_control(
+        pending: &ControlPending,
+        timeout: Duration,
+    ) -> Result<Option<ControlReplyHeader>, ClientError> {
+        let start = Instant::now();
+        loop {
+            if let Some(r) = pending
+                .receive()
+                .map_err(|e| transport("control receive")(&e))?
+            {
+                return Ok(Some(*r.user_header()));
+            }
+            if start.elapsed() >= timeout {
+                return Ok(None);
+            }
+            std::thread::sleep(Duration::from_micros(500));
+        }
+    }
+
+    /// Asks for the daemon's status, waiting up to `timeout`; `None` when nobody answers.
+    pub fn status(&mut self, timeout: Duration) -> Result<Option<DaemonStatus>, ClientError> {
+        let pending = self.send_control(ControlKind::Status, 0, &[])?;
+        Ok(
+            Self::wait_control(&pending, timeout)?.map(|h| DaemonStatus {
+                sessions: h.sessions,
+                motion_model: read_str(&h.motion_model),
+                budget_us: h.budget_us,
+                message: read_str(&h.message),
+            }),
+        )
+    }
+
+    /// Opens a session, uploading `map`; blocks up to the configured open timeout.
+    pub fn open(&mut self, map: &[MapElement]) -> Result<&SessionInfo, ClientError> {
+        let pending = self.send_control(ControlKind::Open, 0, map)?;
+        let h = Self::wait_control(&pending, self.cfg.open_timeout)?
+            .ok_or(ClientError::Timeout("open"))?;
+        if h.status != Status::Ok as u32 {
+            return Err(ClientError::Refused {
+                code: ErrorCode::from_u32(h.error),
+                message: read_str(&h.message),
+            });
+        }
+        let info = SessionInfo {
+            session: h.session,
+            max_agents: if h.max_agents > 0 {
+                h.max_agents.min(self.cfg.max_agents)
+            } else {
+                self.cfg.max_agents
+            },
+            budget_us: h.budget_us,
+            motion_model: read_str(&h.motion_model),
+            policy_model: read_str(&h.policy_model),
+            message: read_str(&h.message),
+        };
+        let step_service = service::step_service(&self.node, &self.names)?;
+        let step = step_service
+            .client_builder()
+            .initial_max_slice_len(info.max_agents.max(1) as usize)
+            .allocation_strategy(AllocationStrategy::Static)
+            .create()
+            .map_err(|e| ClientError::Port {
+                port: "step client",
+                detail: format!("{e:?}"),
+            })?;
+        let ports = self
+            .ports
+            .as_mut()
+            .expect("ports exist after a control request: this is a bug");
+        ports.step = Some(step);
+        if self.ever_opened {
+            self.stats.reconnects += 1;
+        }
+        self.ever_opened = true;
+        self.misses_in_row = 0;
+        Ok(self.session.insert(info))
+    }
+
+    /// Closes the session (best effort: waits briefly for the answer) and drops the ports.
+    pub fn close(&mut self) {
+        if let Some(s) = self.session.take()
+            && let Ok(p) = self.send_control(ControlKind::Close, s.session, &[])
+        {
+            let _ = Self::wait_control(&p, self.cfg.probe_timeout);
+        }
+        self.disconnect();
+    }
+
+    fn disconnect(&mut self) {
+        if self.stale.take().is_some() {
+            self.stats.missed += 1;
+        }
+        self.session = None;
+        self.ports = None;
+        self.probe = Probe::Idle {
+            next_at: Instant::now() + self.cfg.probe_interval,
+        };
+    }
+
+    /// Without a session: advances the non-blocking reconnection (a probe every probe interval;
+    /// when one is answered, the session is opened again with `map`). Returns whether a session
+    /// is open afterwards.
+    pub fn reconnect(&mut self, map: &[MapElement]) -> bool {
+        if self.session.is_some() {
+            return true;
+        }
+        let now = Instant::now();
+        match std::mem::replace(&mut self.probe, Probe::Idle { next_at: now }) {
+            Probe::Idle { next_at } if now < next_at => self.probe = Probe::Idle { next_at },
+            Probe::Idle { .. } => match self.send_control(ControlKind::Status, 0, &[]) {
+                Ok(pending) => {
+                    self.probe = Probe::Waiting {
+                        pending,
+                        since: now,
+                    }
+                }
+                Err(e) => {
+                    tracing::debug!("reconnect probe: {e}");
+                    self.ports = None;
+                    self.probe = Probe::Idle {
+                        next_at: now + self.cfg.probe_interval,
+                    };
+                }
+            },
+            Probe::Waiting { pending, since } => match pending.receive() {
+                Ok(Some(_)) => {
+                    drop(pending);
+                    match self.open(map) {
+                        Ok(s) => tracing::info!("reconnected to hilod: session {}", s.session),
+                        Err(e) => {
+                            tracing::warn!("hilod answered but the session did not open: {e}");
+                            self.disconnect();
+                        }
+                    }
+                }
+                Ok(None) if now.duration_since(since) < self.cfg.probe_timeout => {
+                    self.probe = Probe::Waiting { pending, since }
+                }
+                _ => {
+                    drop(pending);
+                    self.ports = None;
+                    self.probe = Probe::Idle {
+                        next_at: since + self.cfg.probe_interval,
+                    };
+                }
+            },
+        }
+        self.session.is_some()
+    }
+
+    /// One step: loans a request of `n` agents, writes the header and lets `fill(i)` produce row
+    /// `i` straight into the loaned shared memory, sends it, notifies the daemon and waits until
+    /// the deadline. `signals` holds the `SIGNAL_*` code of every slot.
+    pub fn step(
+        &mut self,
+        step: u64,
+        sim_time: f64,
+        signals: &[u8],
+        n: usize,
+        mut fill: impl FnMut(usize) -> AgentState,
+    ) -> Result<StepAnswer, ClientError> {
+        // The previous step's unanswered request: did its answer come after all?
+        if let Some(p) = self.stale.take() {
+            match p.receive() {
+                Ok(Some(_)) => self.stats.late_arrived += 1,
+                _ => self.stats.missed += 1,
+            }
+        }
+        let Some(session) = self.session.as_ref().map(|s| s.session) else {
+            self.stats.offline += 1;
+            return Ok(StepAnswer::Offline);
+        };
+        let deadline = self.deadline();
+        let budget = self.budget();
+        let dt = self.cfg.dt;
+        let seed = self.cfg.seed;
+        let Some(client) = self.ports.as_ref().and_then(|p| p.step.as_ref()) else {
+            self.disconnect();
+            self.stats.offline += 1;
+            return Ok(StepAnswer::Offline);
+        };
+        let mut req = client
+            .loan_slice_uninit(n)
+            .map_err(|e| transport("step loan")(&e))?;
+        {
+            let h = req.user_header_mut();
+            h.layout_version = LAYOUT_VERSION;
+            h.flags = 0;
+            h.session = session;
+            h.step = step;
+            h.sim_time = sim_time;
+            h.dt = dt;
+            h.agents = n as u32;
+            h.signal_count = signals.len() as u32;
+            h.seed = seed ^ (step as u32);
+            h.signals[..signals.len()].copy_from_slice(signals);
+        }
+        let req = req.write_from_fn(&mut fill);
+        let sent = Instant::now();
+        let pending = req.send().map_err(|e| transport("step send")(&e))?;
+        if let Some(p) = self.ports.as_ref() {
+            let _ = p.wake.notify();
+        }
+        if pending.number_of_server_connections() == 0 {
+            tracing::warn!("hilod is gone (no server): SUMO drives; reconnecting");
+            self.stats.late += 1;
+            self.stats.missed += 1;
+            self.disconnect();
+            return Ok(StepAnswer::Late);
+        }
+        let mut polls = 0u32;
+        loop {
+            match pending.receive() {
+                Ok(Some(r)) => {
+                    let h = *r.user_header();
+                    self.last_round_trip = Some(sent.elapsed());
+                    self.misses_in_row = 0;
+                    if h.status == Status::Error as u32 {
+                        self.stats.refused += 1;
+                        let code = ErrorCode::from_u32(h.error);
+                        if code == Some(ErrorCode::UnknownSession) {
+                            // the daemon restarted under us: open a new session
+                            self.disconnect();
+                        }
+                        return Ok(StepAnswer::Refused {
+                            code,
+                            message: read_str(&h.message),
+                        });
+                    }
+                    self.stats.answered += 1;
+                    if h.times.total_us as u128 > budget.as_micros() {
+                        self.stats.over_budget += 1;
+                    }
+                    return Ok(StepAnswer::Answered(r));
+                }
+                Ok(None) => {}
+                Err(e) => return Err(transport("step receive")(&e)),
+            }
+            if sent.elapsed() >= deadline {
+                break;
+            }
+            polls += 1;
+            if polls > SPIN_POLLS {
+                std::thread::sleep(POLL_SLEEP);
+            } else {
+                std::hint::spin_loop();
+            }
+        }
+        self.stats.late += 1;
+        self.misses_in_row += 1;
+        if !pending.is_connected() || self.misses_in_row >= MISSES_BEFORE_RECONNECT {
+            tracing::warn!(
+                "hilod missed {} deadlines in a row: SUMO drives; reconnecting",
+                self.misses_in_row
+            );
+            self.stats.missed += 1;
+            self.disconnect();
+        } else {
+            self.stale = Some(pending);
+        }
+        Ok(StepAnswer::Late)
+    }
+}
+
+impl Drop for DaemonClient {
+    fn drop(&mut self) {
+        self.close();
+    }
+}

@@ -1,0 +1,374 @@
+//! The road map sent on session open: SUMO's lanes (internal junction lanes included) as
+//! [`MapElement`] records, and the global numbering of traffic-light links into signal slots.
+//!
+//! Upload order, for each lane index `i` in `0..n`: the `Lane` record, its centreline `Point`s,
+//! its `Successor`s (the internal `via` lane when the link has one, else the approached lane; with
+//! the signal slot of that connection), then its `Neighbour`s (lanes of the same edge: SUMO lane
+//! index + 1 is to the left, − 1 to the right).
+//!
+//! Signal slots: traffic lights in sorted id order, each taking as many consecutive slots as it
+//! has link indices; the slot of a connection is `base(tls) + link index`.
+
+use hilo_wire::{
+    LANE_INTERNAL, LINK_PRIORITY, MAX_SIGNAL_SLOTS, MapElement, NEIGHBOUR_LEFT, NEIGHBOUR_RIGHT,
+    NONE_U32,
+};
+use std::collections::HashMap;
+
+/// A lane as read from SUMO.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LaneRaw {
+    /// SUMO lane id (`<edge>_<index>`; internal lanes start with `:`).
+    pub id: String,
+    /// SUMO edge id.
+    pub edge: String,
+    /// Speed limit, m/s.
+    pub speed_limit: f64,
+    /// Width, m.
+    pub width: f64,
+    /// Length, m.
+    pub length: f64,
+    /// Centreline, m.
+    pub shape: Vec<(f64, f64)>,
+    /// Outgoing connections.
+    pub links: Vec<LaneLink>,
+}
+
+/// One outgoing connection of a lane.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LaneLink {
+    /// The approached lane.
+    pub to: String,
+    /// The internal lane the connection runs through, or empty.
+    pub via: String,
+    /// Whether the connection has right of way.
+    pub priority: bool,
+}
+
+/// A traffic light as read from SUMO.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TlsRaw {
+    /// Traffic-light id.
+    pub id: String,
+    /// Per link index: the `(from, to, via)` lanes it controls.
+    pub links: Vec<Vec<(String, String, String)>>,
+}
+
+/// A traffic light's range of signal slots.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LightSlots {
+    /// Traffic-light id.
+    pub id: String,
+    /// First slot.
+    pub base: u32,
+    /// Number of slots (link indices).
+    pub count: u32,
+}
+
+/// The global numbering of traffic-light links.
+#[derive(Debug, Clone, Default)]
+pub struct SignalSlots {
+    lights: Vec<LightSlots>,
+    total: u32,
+    by_connection: HashMap<(String, String), u32>,
+}
+
+impl SignalSlots {
+    /// Numbers the links of `tls`: lights in sorted id order, `base + link index` each.
+    pub fn assign(tls: &[TlsRaw]) -> Self {
+        let mut order: Vec<&TlsRaw> = tls.iter().collect();
+        order.sort_by(|a, b| a.id.cmp(&b.id));
+        let mut s = Self::default();
+        for t in order {
+            let base = s.total;
+            for (i, links) in t.links.iter().enumerate() {
+                for (from, to, _via) in links {
+                    s.by_connection
+                        .entry((from.clone(), to.clone()))
+                        .or_insert(base + i as u32);
+                }
+            }
+            s.lights.push(LightSlots {
+                id: t.id.clone(),
+                base,
+                count: t.links.len() as u32,
+            });
+            s.total += t.links.len() as u32;
+        }
+        s
+    }
+
+    /// Total number of slots.
+    pub fn total(&self) -> u32 {
+        self.total
+    }
+
+    /// The lights in slot order.
+    pub fn lights(&self) -> &[LightSlots] {
+        &self.lights
+    }
+
+    /// The slot of the connection `from` → `to`, or [`NONE_U32`] when no light controls it.
+    pub fn slot(&self, from: &str, to: &str) -> u32 {
+        self.by_connection
+            .get(&(from.to_string(), to.to_string()))
+            .copied()
+            .unwrap_or(NONE_U32)
+    }
+}
+
+/// Failure to build the map.
+#[derive(Debug, thiserror::Error)]
+pub enum MapError {
+    /// More traffic-light links than the protocol's signal array holds.
+    #[error(
+        "the network has {0} traffic-light links; the protocol carries at most {MAX_SIGNAL_SLOTS}"
+    )]
+    TooManySignals(u32),
+}
+
+/// Counts of what the map holds.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+pub struct MapStats {
+    /// Lanes (normal and internal).
+    pub lanes: usize,
+    /// Internal (junction) lanes.
+    pub internal_lanes: usize,
+    /// Centreline points.
+    pub points: usize,
+    /// Successor records.
+    pub successors: usize,
+    /// Neighbour records.
+    pub neighbours: usize,
+    /// Traffic lights.
+    pub traffic_lights: usize,
+    /// Signal slots.
+    pub signal_slots: u32,
+}
+
+/// The map of one scenario, ready to upload.
+#[derive(Debug, Clone)]
+pub struct RoadMap {
+    /// SUMO lane id → map index.
+    pub index: HashMap<String, u32>,
+    /// Signal slot numbering.
+    pub slots: SignalSlots,
+    /// The upload, in protocol order.
+    pub elements: Vec<MapElement>,
+    /// Counts.
+    pub stats: MapStats,
+}
+
+/// SUMO's index of a lane within its edge (the number after the last `_`).
+fn lane_number(id: &str) -> Option<u32> {
+    id.rsplit_once('_').and_then(|(_, n)| n.parse().ok())
+}
+
+impl RoadMap {
+    /// Builds the upload from SUMO's lanes and traffic lights.
+    pub fn build(lanes: &[LaneRaw], tls: &[TlsRaw]) -> Result<Self, MapError> {
+        let slots = SignalSlots::assign(tls);
+        if slots.total() as usize > MAX_SIGNAL_SLOTS {
+            return Err(MapError::TooManySignals(slots.total()));
+        }
+        let index: HashMap<String, u32> = lanes
+            .iter()
+            .enumerate()
+            .map(|(i, l)| (l.id.clone(), i as u32))
+            .collect();
+        // lanes of each edge by SUMO lane number
+        let mut by_edge: HashMap<&str, HashMap<u32, u32>> = HashMap::new();
+        for (i, l) in lanes.iter().enumerate() {
+            if let Some(n) = lane_number(&l.id) {
+                by_edge
+                    .entry(l.edge.as_str())
+                    .or_default()
+                    .insert(n, i as u32);
+            }
+        }
+        let mut stats = MapStats {
+            lanes: lanes.len(),
+            traffic_lights: tls.len(),
+            signal_slots: slots.total(),
+            ..MapStats::default()
+        };
+        let mut elements = Vec::new();
+        for (i, l) in lanes.iter().enumerate() {
+            let internal = l.id.starts_with(':');
+            stats.internal_lanes += internal as usize;
+            let flags = if internal { LANE_INTERNAL } else { 0 };
+            elements.push(MapElement::lane(
+                i as u32,
+                &l.id,
+                l.speed_limit as f32,
+                l.width as f32,
+                l.length as f32,
+                flags,
+            ));
+            for &(x, y) in &l.shape {
+                elements.push(MapElement::point(x as f32, y as f32));
+            }
+            stats.points += l.shape.len();
+            for link in &l.links {
+                let next = if link.via.is_empty() {
+                    &link.to
+                } else {
+                    &link.via
+                };
+                let Some(&succ) = index.get(next) else {
+                    continue;
+                };
+                let flags = if link.priority { LINK_PRIORITY } else { 0 };
+                elements.push(MapElement::successor(
+                    succ,
+                    slots.slot(&l.id, &link.to),
+                    flags,
+                ));
+                stats.successors += 1;
+            }
+            if let (Some(n), Some(same_edge)) = (lane_number(&l.id), by_edge.get(l.edge.as_str())) {
+                if let Some(&left) = same_edge.get(&(n + 1)) {
+                    elements.push(MapElement::neighbour(left, NEIGHBOUR_LEFT));
+                    stats.neighbours += 1;
+                }
+                if let Some(&right) = n.checked_sub(1).and_then(|r| same_edge.get(&r)) {
+                    elements.push(MapElement::neighbour(right, NEIGHBOUR_RIGHT));
+                    stats.neighbours += 1;
+                }
+            }
+        }
+        Ok(Self {
+            index,
+            slots,
+            elements,
+            stats,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use hilo_wire::MapElementKind;
+
+    fn tls(id: &str, links: &[(&str, &str, &str)]) -> TlsRaw {
+        TlsRaw {
+            id: id.into(),
+            links: links
+                .iter()
+                .map(|&(f, t, v)| vec![(f.to_string(), t.to_string(), v.to_string())])
+                .collect(),
+        }
+    }
+
+    fn lane(id: &str, edge: &str, links: &[(&str, &str, bool)]) -> LaneRaw {
+        LaneRaw {
+            id: id.into(),
+            edge: edge.into(),
+            speed_limit: 13.9,
+            width: 3.2,
+            length: 100.0,
+            shape: vec![(0.0, 0.0), (100.0, 0.0)],
+            links: links
+                .iter()
+                .map(|&(to, via, priority)| LaneLink {
+                    to: to.into(),
+                    via: via.into(),
+                    priority,
+                })
+                .collect(),
+        }
+    }
+
+    #[test]
+    fn signal_slots_follow_sorted_light_ids_and_link_indices() {
+        // given out of order: B has 2 links, A has 3
+        let s = SignalSlots::assign(&[
+            tls("B", &[("b_0", "x_0", ":B_0_0"), ("b_1", "y_0", ":B_1_0")]),
+            tls(
+                "A",
+                &[
+                    ("a_0", "p_0", ":A_0_0"),
+                    ("a_0", "q_0", ":A_1_0"),
+                    ("a_1", "r_0", ":A_2_0"),
+                ],
+            ),
+        ]);
+        assert_eq!(s.total(), 5);
+        assert_eq!(s.lights()[0].id, "A");
+        assert_eq!((s.lights()[1].base, s.lights()[1].count), (3, 2));
+        assert_eq!(s.slot("a_0", "q_0"), 1);
+        assert_eq!(s.slot("b_1", "y_0"), 4);
+        assert_eq!(s.slot("a_0", "y_0"), NONE_U32);
+    }
+
+    #[test]
+    fn successors_go_through_the_internal_lane_and_carry_the_slot() {
+        let lanes = vec![
+            lane("in_0", "in", &[("out_0", ":J_0_0", true)]),
+            lane("in_1", "in", &[("out_0", ":J_1_0", false)]),
+            lane(":J_0_0", ":J_0", &[("out_0", "", true)]),
+            lane(":J_1_0", ":J_1", &[("out_0", "", true)]),
+            lane("out_0", "out", &[]),
+        ];
+        let lights = [tls(
+            "J",
+            &[("in_0", "out_0", ":J_0_0"), ("in_1", "out_0", ":J_1_0")],
+        )];
+        let m = RoadMap::build(&lanes, &lights).unwrap();
+        assert_eq!(m.stats.internal_lanes, 2);
+        let succ: Vec<&MapElement> = m
+            .elements
+            .iter()
+            .filter(|e| e.kind == MapElementKind::Successor as u32)
+            .collect();
+        // in_0 → :J_0_0 (slot 0, priority), in_1 → :J_1_0 (slot 1), :J_0_0 → out_0, :J_1_0 → out_0
+        assert_eq!(
+            (succ[0].index, succ[0].slot, succ[0].flags),
+            (2, 0, LINK_PRIORITY)
+        );
+        assert_eq!((succ[1].index, succ[1].slot, succ[1].flags), (3, 1, 0));
+        assert_eq!((succ[2].index, succ[2].slot), (4, NONE_U32));
+        assert_eq!(m.stats.successors, 4);
+    }
+
+    #[test]
+    fn records_come_in_lane_points_successors_neighbours_order() {
+        let lanes = vec![
+            lane("e_0", "e", &[("f_0", "", true)]),
+            lane("e_1", "e", &[]),
+            lane("f_0", "f", &[]),
+        ];
+        let m = RoadMap::build(&lanes, &[]).unwrap();
+        let kinds: Vec<u32> = m.elements.iter().map(|e| e.kind).collect();
+        use MapElementKind::*;
+        let expect = [
+            Lane, Point, Point, Successor, Neighbour, // e_0: left neighbour e_1
+            Lane, Point, Point, Neighbour, // e_1: right neighbour e_0
+            Lane, Point, Point,
+        ]
+        .map(|k| k as u32);
+        assert_eq!(kinds, expect);
+        assert_eq!(
+            (m.elements[4].index, m.elements[4].flags),
+            (1, NEIGHBOUR_LEFT)
+        );
+        assert_eq!(
+            (m.elements[8].index, m.elements[8].flags),
+            (0, NEIGHBOUR_RIGHT)
+        );
+    }
+
+    #[test]
+    fn too_many_signal_links_are_refused() {
+        let links: Vec<(String, String, String)> = vec![("a".into(), "b".into(), String::new())];
+        let big = TlsRaw {
+            id: "T".into(),
+            links: vec![links; MAX_SIGNAL_SLOTS + 1],
+        };
+        assert!(matches!(
+            RoadMap::build(&[], &[big]),
+            Err(MapError::TooManySignals(_))
+        ));
+    }
+}

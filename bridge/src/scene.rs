@@ -1,0 +1,353 @@
+//! The scene: one [`Track`] per vehicle in the simulation, turning what SUMO reports into the
+//! [`AgentState`] rows of a step request and the samples of the metrics.
+//!
+//! For a vehicle hilo drove in the last step, the bridge's own integrated pose is the truth (after
+//! `moveToXY` SUMO's speed and acceleration are not the vehicle's: DESIGN.md pitfall); lane and
+//! lane position still come from SUMO. For every other vehicle (SUMO-driven, or hilo's after a
+//! fallback step) the pose is re-synced from SUMO and acceleration and yaw rate are differences
+//! over one step.
+
+use crate::footprint::Footprint;
+use crate::metrics::Sample;
+use crate::sumo::VehicleRead;
+use hilo_wire::kinematics::{Pose, wrap_angle};
+use hilo_wire::{AGENT_CONTROLLED, AgentState, NONE_U32, ROUTE_LANES};
+use nalgebra::Vector2;
+use std::collections::HashMap;
+
+/// A jump larger than the distance covered plus this (m) marks the step's dynamics invalid
+/// (teleports, re-placements).
+const JUMP_SLACK_M: f32 = 5.0;
+
+/// SUMO's angle (degrees clockwise from north) as a heading (radians counter-clockwise from +x).
+pub fn heading_from_sumo(angle_deg: f64) -> f32 {
+    wrap_angle((90.0 - angle_deg).to_radians() as f32)
+}
+
+/// A heading as SUMO's angle, in `[0, 360)`.
+pub fn sumo_angle(heading: f32) -> f64 {
+    (90.0 - (heading as f64).to_degrees()).rem_euclid(360.0)
+}
+
+/// One vehicle as the bridge tracks it.
+#[derive(Debug, Clone)]
+pub struct Track {
+    /// Whether hilo controls it (decided when it first appears).
+    pub controlled: bool,
+    /// The row sent this step.
+    pub state: AgentState,
+    /// Whether `state` is meaningful for accelerations and yaw rates (see [`Sample`]).
+    pub dynamics_valid: bool,
+    /// The pose hilo placed the vehicle at for the next step, with the control that produced it.
+    next: Option<Applied>,
+    /// The lane the cached route was read for.
+    route_lane: u32,
+    /// Whether the vehicle has been seen before (so differences are defined).
+    seen_before: bool,
+}
+
+/// A control applied by the bridge: the pose it leads to and the implied accel and yaw rate.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Applied {
+    /// The pose at the next step.
+    pub pose: Pose,
+    /// Acceleration over the step, m/s² (after clamping and the no-reverse clip).
+    pub accel: f32,
+    /// Yaw rate over the step, rad/s.
+    pub yaw_rate: f32,
+}
+
+impl Track {
+    /// The pose now.
+    pub fn pose(&self) -> Pose {
+        Pose {
+            x: self.state.x,
+            y: self.state.y,
+            heading: self.state.heading,
+            speed: self.state.speed,
+        }
+    }
+
+    /// Records that the bridge placed the vehicle at `applied.pose` for the next step.
+    pub fn drive(&mut self, applied: Applied) {
+        self.next = Some(applied);
+    }
+
+    /// Records that SUMO drives the vehicle this step.
+    pub fn release(&mut self) {
+        self.next = None;
+    }
+}
+
+/// Every vehicle of the simulation.
+#[derive(Debug)]
+pub struct Scene {
+    dt: f32,
+    tracks: HashMap<u64, Track>,
+    order: Vec<u64>,
+    stale_routes: Vec<u64>,
+}
+
+impl Scene {
+    /// An empty scene for steps of `dt` seconds.
+    pub fn new(dt: f32) -> Self {
+        Self {
+            dt,
+            tracks: HashMap::new(),
+            order: Vec::new(),
+            stale_routes: Vec::new(),
+        }
+    }
+
+    /// Takes this step's reads. `describe(agent)` gives a new vehicle's (controlled, length, width).
+    pub fn update(
+        &mut self,
+        reads: &[VehicleRead],
+        gone: &[u64],
+        mut describe: impl FnMut(u64) -> (bool, f32, f32),
+    ) {
+        for agent in gone {
+            self.tracks.remove(agent);
+        }
+        self.order.clear();
+        self.stale_routes.clear();
+        let dt = self.dt;
+        for r in reads {
+            self.order.push(r.agent);
+            let track = self.tracks.entry(r.agent).or_insert_with(|| {
+                let (controlled, length, width) = describe(r.agent);
+                Track {
+                    controlled,
+                    state: AgentState {
+                        id: r.agent,
+                        flags: if controlled { AGENT_CONTROLLED } else { 0 },
+                        length,
+                        width,
+                        ..AgentState::default()
+                    },
+                    dynamics_valid: false,
+                    next: None,
+                    route_lane: NONE_U32,
+                    seen_before: false,
+                }
+            });
+            let prev = track.state;
+            let s = &mut track.state;
+            match track.next.take() {
+                Some(applied) => {
+                    s.x = applied.pose.x;
+                    s.y = applied.pose.y;
+                    s.heading = applied.pose.heading;
+                    s.speed = applied.pose.speed;
+                    s.accel = applied.accel;
+                    s.yaw_rate = applied.yaw_rate;
+                    track.dynamics_valid = true;
+                }
+                None => {
+                    s.x = r.x as f32;
+                    s.y = r.y as f32;
+                    s.heading = heading_from_sumo(r.angle_deg);
+                    s.speed = r.speed as f32;
+                    if track.seen_before {
+                        s.accel = (s.speed - prev.speed) / dt;
+                        s.yaw_rate = wrap_angle(s.heading - prev.heading) / dt;
+                        let moved = (s.x - prev.x).hypot(s.y - prev.y);
+                        track.dynamics_valid = moved <= prev.speed.max(s.speed) * dt + JUMP_SLACK_M;
+                    } else {
+                        s.accel = r.accel as f32;
+                        s.yaw_rate = 0.0;
+                        track.dynamics_valid = false;
+                    }
+                }
+            }
+            s.lane = r.lane;
+            s.lane_pos = r.lane_pos as f32;
+            track.seen_before = true;
+            if r.lane != track.route_lane {
+                self.stale_routes.push(r.agent);
+            }
+        }
+    }
+
+    /// Vehicles whose lane changed since their route was read: call [`Scene::set_route`] for each.
+    pub fn stale_routes(&self) -> &[u64] {
+        &self.stale_routes
+    }
+
+    /// Sets the route ahead of `agent` (read on `agent`'s current lane).
+    pub fn set_route(&mut self, agent: u64, route: &[u32; ROUTE_LANES], len: u32) {
+        if let Some(t) = self.tracks.get_mut(&agent) {
+            t.state.route = *route;
+            t.state.route_len = len;
+            t.route_lane = t.state.lane;
+        }
+    }
+
+    /// Agent ids in SUMO's order this step.
+    pub fn order(&self) -> &[u64] {
+        &self.order
+    }
+
+    /// Number of vehicles.
+    pub fn len(&self) -> usize {
+        self.order.len()
+    }
+
+    /// Whether the scene is empty.
+    pub fn is_empty(&self) -> bool {
+        self.order.is_empty()
+    }
+
+    /// Number of controlled vehicles.
+    pub fn controlled(&self) -> usize {
+        self.tracks.values().filter(|t| t.controlled).count()
+    }
+
+    /// The track of `agent`.
+    pub fn track(&self, agent: u64) -> Option<&Track> {
+        self.tracks.get(&agent)
+    }
+
+    /// The track of `agent`, mutable.
+    pub fn track_mut(&mut self, agent: u64) -> Option<&mut Track> {
+        self.tracks.get_mut(&agent)
+    }
+
+    /// The agents of a request holding at most `max_agents`: all of them in SUMO's order, or,
+    /// when there are more, the controlled ones first.
+    pub fn request_order(&self, max_agents: usize, out: &mut Vec<u64>) {
+        out.clear();
+        if self.order.len() <= max_agents {
+            out.extend_from_slice(&self.order);
+            return;
+        }
+        let controlled = |a: &u64| self.tracks.get(a).is_some_and(|t| t.controlled);
+        out.extend(self.order.iter().copied().filter(controlled));
+        out.extend(self.order.iter().copied().filter(|a| !controlled(a)));
+        out.truncate(max_agents);
+    }
+
+    /// The metrics' view of every vehicle, in SUMO's order.
+    pub fn samples(&self, out: &mut Vec<Sample>) {
+        out.clear();
+        out.extend(
+            self.order
+                .iter()
+                .filter_map(|a| self.tracks.get(a))
+                .map(|t| {
+                    let s = &t.state;
+                    Sample {
+                        agent: s.id,
+                        controlled: t.controlled,
+                        footprint: Footprint::from_front(s.x, s.y, s.heading, s.length, s.width),
+                        velocity: Vector2::new(s.heading.cos(), s.heading.sin()) * s.speed,
+                        speed: s.speed,
+                        accel: s.accel,
+                        yaw_rate: s.yaw_rate,
+                        dynamics_valid: t.dynamics_valid,
+                    }
+                }),
+        );
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn read(agent: u64, x: f64, angle_deg: f64, speed: f64) -> VehicleRead {
+        VehicleRead {
+            agent,
+            x,
+            y: 0.0,
+            angle_deg,
+            speed,
+            accel: 0.7,
+            lane: 3,
+            lane_pos: x,
+        }
+    }
+
+    #[test]
+    fn sumo_angles_and_headings_convert_both_ways() {
+        assert!((heading_from_sumo(90.0)).abs() < 1e-6); // east
+        assert!((heading_from_sumo(0.0) - core::f32::consts::FRAC_PI_2).abs() < 1e-6); // north
+        assert!((sumo_angle(core::f32::consts::PI) - 270.0).abs() < 1e-4); // west
+        assert!((sumo_angle(-core::f32::consts::FRAC_PI_2) - 180.0).abs() < 1e-4); // south
+    }
+
+    #[test]
+    fn a_sumo_driven_vehicle_gets_differences_after_its_first_step() {
+        let mut s = Scene::new(0.1);
+        s.update(&[read(1, 0.0, 90.0, 10.0)], &[], |_| (false, 5.0, 2.0));
+        let t = s.track(1).unwrap();
+        assert_eq!(t.state.accel, 0.7); // SUMO's own on the first step
+        assert!(!t.dynamics_valid);
+        s.update(&[read(1, 1.0, 89.0, 10.5)], &[], |_| (false, 5.0, 2.0));
+        let t = s.track(1).unwrap();
+        assert!((t.state.accel - 5.0).abs() < 1e-4);
+        assert!((t.state.yaw_rate - 1f32.to_radians() / 0.1).abs() < 1e-4);
+        assert!(t.dynamics_valid);
+        // a teleport: dynamics invalid
+        s.update(&[read(1, 500.0, 89.0, 10.5)], &[], |_| (false, 5.0, 2.0));
+        assert!(!s.track(1).unwrap().dynamics_valid);
+    }
+
+    #[test]
+    fn a_driven_vehicle_reports_the_bridge_pose_not_sumo_s() {
+        let mut s = Scene::new(0.1);
+        s.update(&[read(1, 0.0, 90.0, 10.0)], &[], |_| (true, 5.0, 2.0));
+        let applied = Applied {
+            pose: Pose {
+                x: 1.0,
+                y: 0.1,
+                heading: 0.05,
+                speed: 10.2,
+            },
+            accel: 2.0,
+            yaw_rate: 0.5,
+        };
+        s.track_mut(1).unwrap().drive(applied);
+        s.update(&[read(1, 1.0, 87.0, 3.0)], &[], |_| unreachable!());
+        let st = s.track(1).unwrap().state;
+        assert_eq!(
+            (st.x, st.y, st.heading, st.speed, st.accel, st.yaw_rate),
+            (1.0, 0.1, 0.05, 10.2, 2.0, 0.5)
+        );
+        assert_eq!(st.flags, AGENT_CONTROLLED);
+        // without a control for the next step the pose is re-synced from SUMO
+        s.update(&[read(1, 2.0, 90.0, 10.0)], &[], |_| unreachable!());
+        assert_eq!(s.track(1).unwrap().state.x, 2.0);
+    }
+
+    #[test]
+    fn routes_go_stale_when_the_lane_changes_and_gone_vehicles_are_dropped() {
+        let mut s = Scene::new(0.1);
+        s.update(
+            &[read(1, 0.0, 90.0, 10.0), read(2, 50.0, 90.0, 10.0)],
+            &[],
+            |_| (false, 5.0, 2.0),
+        );
+        assert_eq!(s.stale_routes(), &[1, 2]);
+        s.set_route(1, &[4, 5, NONE_U32, NONE_U32, NONE_U32, NONE_U32], 2);
+        s.set_route(2, &[4; ROUTE_LANES], 6);
+        s.update(&[read(1, 1.0, 90.0, 10.0)], &[2], |_| (false, 5.0, 2.0));
+        assert!(s.stale_routes().is_empty());
+        assert!(s.track(2).is_none());
+        assert_eq!(s.track(1).unwrap().state.route_len, 2);
+    }
+
+    #[test]
+    fn a_full_request_keeps_the_controlled_vehicles() {
+        let mut s = Scene::new(0.1);
+        let reads: Vec<VehicleRead> = (1..=4)
+            .map(|a| read(a, a as f64 * 10.0, 90.0, 5.0))
+            .collect();
+        s.update(&reads, &[], |a| (a % 2 == 0, 5.0, 2.0));
+        let mut order = Vec::new();
+        s.request_order(3, &mut order);
+        assert_eq!(order, [2, 4, 1]);
+        s.request_order(10, &mut order);
+        assert_eq!(order, [1, 2, 3, 4]);
+    }
+}

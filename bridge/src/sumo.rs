@@ -1,0 +1,901 @@
+//! libsumo through the embedded interpreter: start, step, read every vehicle and signal, place
+//! the vehicles hilo drives.
+//!
+//! Every hot call goes straight to the SWIG functions of `libsumo._libsumo` (one Python call per
+//! value, no Python-level loop); Python objects are converted to Rust numbers at once. Vehicle
+//! ids are Python strings that are kept (one per vehicle) and passed back on every call, so no
+//! string is built on the way back. libsumo allows one simulation per process.
+
+use crate::map::{LaneLink, LaneRaw, TlsRaw};
+use hilo_wire::{NONE_U32, ROUTE_LANES};
+use pyo3::prelude::*;
+use pyo3::types::{PyDict, PyString, PyTuple};
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+/// Default SUMO speed mode (all checks on).
+const SPEED_MODE_DEFAULT: i32 = 31;
+/// Default SUMO lane-change mode.
+const LANE_CHANGE_MODE_DEFAULT: i32 = 1621;
+/// `moveToXY` keepRoute: bit 1 = exact position, bit 0 = map onto the vehicle's own route (so the
+/// route is kept; with bit 0 clear an off-route position replaces the route by one edge).
+pub const KEEP_ROUTE_EXACT_ON_ROUTE: i32 = 3;
+/// How far (m) `moveToXY` looks for a lane of the route to map the vehicle onto.
+const MATCH_THRESHOLD_M: f64 = 100.0;
+
+/// Failure of a libsumo call.
+#[derive(Debug, thiserror::Error)]
+pub enum SumoError {
+    /// `import libsumo` failed.
+    #[error(
+        "cannot import libsumo (is the venv with eclipse-sumo/libsumo found? see --python-venv): {0}"
+    )]
+    Import(PyErr),
+    /// `libsumo.start` refused the configuration.
+    #[error("SUMO did not start with {config}: {source}")]
+    Start {
+        /// The configuration file.
+        config: PathBuf,
+        /// What libsumo said.
+        source: PyErr,
+    },
+    /// A libsumo call raised an exception.
+    #[error("libsumo {call}: {source}")]
+    Call {
+        /// The call that failed.
+        call: &'static str,
+        /// What libsumo said.
+        source: PyErr,
+    },
+    /// A libsumo call returned a value of an unexpected type.
+    #[error("libsumo {call} returned {what}")]
+    Unexpected {
+        /// The call.
+        call: &'static str,
+        /// What was wrong.
+        what: String,
+    },
+}
+
+trait Ctx<T> {
+    fn ctx(self, call: &'static str) -> Result<T, SumoError>;
+}
+
+impl<T, E: Into<PyErr>> Ctx<T> for Result<T, E> {
+    fn ctx(self, call: &'static str) -> Result<T, SumoError> {
+        self.map_err(|e| SumoError::Call {
+            call,
+            source: e.into(),
+        })
+    }
+}
+
+/// How vehicle states are read every step (both give the same values; they differ in speed).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum ReadPath {
+    /// One getter call per vehicle and value (`getPosition`, `getAngle`, …).
+    Getters,
+    /// One variable subscription per vehicle; one `getAllSubscriptionResults` per step.
+    Subscriptions,
+}
+
+/// What SUMO is started with.
+#[derive(Debug, Clone)]
+pub struct SumoOptions {
+    /// The `.sumocfg` file.
+    pub config: PathBuf,
+    /// Step length, s.
+    pub dt: f64,
+    /// SUMO's random seed.
+    pub seed: u64,
+    /// Folder every SUMO output is redirected into (absolute or relative to the working dir).
+    pub output_dir: PathBuf,
+    /// More SUMO options, appended last.
+    pub extra_args: Vec<String>,
+}
+
+impl SumoOptions {
+    /// The argument vector for `libsumo.start`.
+    ///
+    /// Outputs: SUMO prepends `--output-prefix` to the *last path component* of each output path,
+    /// after resolving it against the folder of the file that declares it (config, additional
+    /// file). A prefix made of `../` up to the root followed by the absolute output folder therefore
+    /// lands every output — those of the config, of additional files (detectors) and our own log —
+    /// in `output_dir`, and nothing is written next to a (possibly read-only) scenario.
+    pub fn args(&self) -> Result<Vec<String>, std::io::Error> {
+        let out = std::path::absolute(&self.output_dir)?;
+        let config = std::path::absolute(&self.config)?;
+        let prefix = output_prefix(&out);
+        let mut args = vec![
+            "sumo".to_string(),
+            "-c".to_string(),
+            config.to_string_lossy().into_owned(),
+            "--step-length".to_string(),
+            format!("{}", self.dt),
+            "--seed".to_string(),
+            self.seed.to_string(),
+            "--collision.action".to_string(),
+            "warn".to_string(),
+            "--collision.check-junctions".to_string(),
+            "--no-step-log".to_string(),
+            "--log".to_string(),
+            "sumo.log".to_string(),
+            "--output-prefix".to_string(),
+            prefix,
+        ];
+        args.extend(self.extra_args.iter().cloned());
+        Ok(args)
+    }
+}
+
+/// The `--output-prefix` that redirects every output path into `out` (absolute).
+pub fn output_prefix(out: &Path) -> String {
+    let rel = out.to_string_lossy();
+    let rel = rel.trim_start_matches('/');
+    let mut p = "../".repeat(64);
+    p.push_str(rel);
+    if !p.ends_with('/') {
+        p.push('/');
+    }
+    p
+}
+
+/// One vehicle as read from SUMO this step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct VehicleRead {
+    /// hilo's id of the vehicle (stable while it is in the simulation).
+    pub agent: u64,
+    /// Front bumper centre x, m.
+    pub x: f64,
+    /// Front bumper centre y, m.
+    pub y: f64,
+    /// SUMO angle: degrees clockwise from north.
+    pub angle_deg: f64,
+    /// Speed, m/s.
+    pub speed: f64,
+    /// SUMO's acceleration, m/s², read on a vehicle's first step only (NaN afterwards with the getters).
+    pub accel: f64,
+    /// Map index of the lane, or [`NONE_U32`].
+    pub lane: u32,
+    /// Position along the lane, m.
+    pub lane_pos: f64,
+}
+
+/// What is known about a vehicle for as long as it is in the simulation.
+#[derive(Debug)]
+pub struct VehicleInfo {
+    /// SUMO's vehicle id.
+    pub sumo_id: String,
+    /// Length, m.
+    pub length: f32,
+    /// Width, m.
+    pub width: f32,
+    /// SUMO's id as a Python string, passed back on every call.
+    handle: Py<PyString>,
+    /// Step generation in which the vehicle was last seen.
+    seen: u64,
+    /// Whether a variable subscription is active for it.
+    subscribed: bool,
+    /// Whether hilo currently overrides its speed (speed mode 0).
+    remote: bool,
+}
+
+/// Python function handles (unbound, so they can live in a struct).
+struct Funcs {
+    step: Py<PyAny>,
+    close: Py<PyAny>,
+    get_time: Py<PyAny>,
+    id_list: Py<PyAny>,
+    position: Py<PyAny>,
+    angle: Py<PyAny>,
+    speed: Py<PyAny>,
+    accel: Py<PyAny>,
+    lane_id: Py<PyAny>,
+    lane_pos: Py<PyAny>,
+    length: Py<PyAny>,
+    width: Py<PyAny>,
+    subscribe: Py<PyAny>,
+    all_subscriptions: Py<PyAny>,
+    next_links: Py<PyAny>,
+    move_to_xy: Py<PyAny>,
+    set_speed: Py<PyAny>,
+    speed_mode: Py<PyAny>,
+    lane_change_mode: Py<PyAny>,
+    tls_state: Py<PyAny>,
+    collisions: Py<PyAny>,
+    min_expected: Py<PyAny>,
+}
+
+/// Subscription variable ids, as Python ints (keys of the result dicts).
+struct Vars {
+    list: Py<PyTuple>,
+    position: Py<PyAny>,
+    angle: Py<PyAny>,
+    speed: Py<PyAny>,
+    accel: Py<PyAny>,
+    lane_id: Py<PyAny>,
+    lane_pos: Py<PyAny>,
+}
+
+/// A running SUMO simulation.
+pub struct Sumo {
+    f: Funcs,
+    vars: Vars,
+    read_path: ReadPath,
+    vehicles: HashMap<u64, VehicleInfo>,
+    by_name: HashMap<String, u64>,
+    next_agent: u64,
+    generation: u64,
+    gone: Vec<u64>,
+    open: bool,
+}
+
+fn get<'py>(m: &Bound<'py, PyAny>, name: &'static str) -> Result<Py<PyAny>, SumoError> {
+    m.getattr(name).map(Bound::unbind).ctx(name)
+}
+
+impl Sumo {
+    /// Imports libsumo and starts the simulation.
+    pub fn start(
+        py: Python<'_>,
+        opts: &SumoOptions,
+        read_path: ReadPath,
+    ) -> Result<Self, SumoError> {
+        let libsumo = py.import("libsumo").map_err(SumoError::Import)?;
+        let l = libsumo.getattr("_libsumo").map_err(SumoError::Import)?;
+        let tc = libsumo.getattr("constants").map_err(SumoError::Import)?;
+        let args = opts.args().map_err(|e| SumoError::Unexpected {
+            call: "start",
+            what: format!("bad path: {e}"),
+        })?;
+        std::fs::create_dir_all(&opts.output_dir).map_err(|e| SumoError::Unexpected {
+            call: "start",
+            what: format!("cannot create {}: {e}", opts.output_dir.display()),
+        })?;
+        libsumo
+            .getattr("start")
+            .and_then(|s| s.call1((args,)))
+            .map_err(|source| SumoError::Start {
+                config: opts.config.clone(),
+                source,
+            })?;
+        let var = |name: &'static str| -> Result<Py<PyAny>, SumoError> { get(&tc, name) };
+        let position = var("VAR_POSITION")?;
+        let angle = var("VAR_ANGLE")?;
+        let speed = var("VAR_SPEED")?;
+        let accel = var("VAR_ACCELERATION")?;
+        let lane_id = var("VAR_LANE_ID")?;
+        let lane_pos = var("VAR_LANEPOSITION")?;
+        let list = PyTuple::new(py, [&position, &angle, &speed, &accel, &lane_id, &lane_pos])
+            .ctx("subscription variables")?
+            .unbind();
+        Ok(Self {
+            f: Funcs {
+                step: get(&l, "simulation_step")?,
+                close: get(&libsumo, "close")?,
+                get_time: get(&l, "simulation_getTime")?,
+                id_list: get(&l, "vehicle_getIDList")?,
+                position: get(&l, "vehicle_getPosition")?,
+                angle: get(&l, "vehicle_getAngle")?,
+                speed: get(&l, "vehicle_getSpeed")?,
+                accel: get(&l, "vehicle_getAcceleration")?,
+                lane_id: get(&l, "vehicle_getLaneID")?,
+                lane_pos: get(&l, "vehicle_getLanePosition")?,
+                length: get(&l, "vehicle_getLength")?,
+                width: get(&l, "vehicle_getWidth")?,
+                subscribe: get(&l, "vehicle_subscribe")?,
+                all_subscriptions: get(&l, "vehicle_getAllSubscriptionResults")?,
+                next_links: get(&l, "vehicle_getNextLinks")?,
+                move_to_xy: get(&l, "vehicle_moveToXY")?,
+                set_speed: get(&l, "vehicle_setSpeed")?,
+                speed_mode: get(&l, "vehicle_setSpeedMode")?,
+                lane_change_mode: get(&l, "vehicle_setLaneChangeMode")?,
+                tls_state: get(&l, "trafficlight_getRedYellowGreenState")?,
+                collisions: get(&l, "simulation_getCollisions")?,
+                min_expected: get(&l, "simulation_getMinExpectedNumber")?,
+            },
+            vars: Vars {
+                list,
+                position,
+                angle,
+                speed,
+                accel,
+                lane_id,
+                lane_pos,
+            },
+            read_path,
+            vehicles: HashMap::new(),
+            by_name: HashMap::new(),
+            next_agent: 1,
+            generation: 0,
+            gone: Vec::new(),
+            open: true,
+        })
+    }
+
+    /// Advances the simulation by one step.
+    pub fn step(&self, py: Python<'_>) -> Result<(), SumoError> {
+        self.f
+            .step
+            .bind(py)
+            .call1((0.0f64,))
+            .ctx("simulationStep")?;
+        Ok(())
+    }
+
+    /// Simulation time, s.
+    pub fn time(&self, py: Python<'_>) -> Result<f64, SumoError> {
+        self.f
+            .get_time
+            .bind(py)
+            .call0()
+            .and_then(|t| t.extract())
+            .ctx("getTime")
+    }
+
+    /// Vehicles that are loaded but not yet arrived (in the network or waiting to depart).
+    pub fn expected_vehicles(&self, py: Python<'_>) -> Result<i64, SumoError> {
+        self.f
+            .min_expected
+            .bind(py)
+            .call0()
+            .and_then(|t| t.extract())
+            .ctx("getMinExpectedNumber")
+    }
+
+    /// Information about a vehicle currently in the simulation.
+    pub fn info(&self, agent: u64) -> Option<&VehicleInfo> {
+        self.vehicles.get(&agent)
+    }
+
+    /// hilo's id for SUMO's vehicle id, if that vehicle is in the simulation.
+    pub fn agent_of(&self, sumo_id: &str) -> Option<u64> {
+        self.by_name.get(sumo_id).copied()
+    }
+
+    /// Agents that left the simulation during the last [`Sumo::read_vehicles`].
+    pub fn gone(&self) -> &[u64] {
+        &self.gone
+    }
+
+    /// Reads every vehicle in the simulation into `out` (cleared first), in SUMO's order.
+    ///
+    /// `lanes` maps SUMO lane ids to map indices. Vehicles seen for the first time get a new agent
+    /// id (and their length and width are read once); vehicles no longer present are listed by
+    /// [`Sumo::gone`].
+    pub fn read_vehicles(
+        &mut self,
+        py: Python<'_>,
+        lanes: &HashMap<String, u32>,
+        out: &mut Vec<VehicleRead>,
+    ) -> Result<(), SumoError> {
+        out.clear();
+        self.generation += 1;
+        let ids = self.f.id_list.bind(py).call0().ctx("vehicle.getIDList")?;
+        let ids = ids
+            .cast_into::<PyTuple>()
+            .map_err(|e| SumoError::Unexpected {
+                call: "vehicle.getIDList",
+                what: e.to_string(),
+            })?;
+        match self.read_path {
+            ReadPath::Getters => {
+                for id in ids.iter() {
+                    let id = id
+                        .cast_into::<PyString>()
+                        .map_err(|e| SumoError::Unexpected {
+                            call: "vehicle.getIDList",
+                            what: e.to_string(),
+                        })?;
+                    let (agent, new) = self.see(py, &id)?;
+                    out.push(self.read_one(py, agent, &id, lanes, new)?);
+                }
+            }
+            ReadPath::Subscriptions => {
+                let results = self
+                    .f
+                    .all_subscriptions
+                    .bind(py)
+                    .call0()
+                    .ctx("getAllSubscriptionResults")?;
+                let results = results
+                    .cast_into::<PyDict>()
+                    .map_err(|e| SumoError::Unexpected {
+                        call: "getAllSubscriptionResults",
+                        what: e.to_string(),
+                    })?;
+                for id in ids.iter() {
+                    let id = id
+                        .cast_into::<PyString>()
+                        .map_err(|e| SumoError::Unexpected {
+                            call: "vehicle.getIDList",
+                            what: e.to_string(),
+                        })?;
+                    let (agent, _) = self.see(py, &id)?;
+                    let row = match results.get_item(&id).ctx("subscription results")? {
+                        Some(d) => self.read_subscribed(py, agent, &d, lanes)?,
+                        None => self.read_one(py, agent, &id, lanes, true)?,
+                    };
+                    out.push(row);
+                    let info = self
+                        .vehicles
+                        .get_mut(&agent)
+                        .expect("seen vehicle is registered: this is a bug");
+                    if !info.subscribed {
+                        self.f
+                            .subscribe
+                            .bind(py)
+                            .call1((&id, self.vars.list.bind(py)))
+                            .ctx("vehicle.subscribe")?;
+                        info.subscribed = true;
+                    }
+                }
+            }
+        }
+        self.gone.clear();
+        let generation = self.generation;
+        self.gone.extend(
+            self.vehicles
+                .iter()
+                .filter(|(_, v)| v.seen != generation)
+                .map(|(a, _)| *a),
+        );
+        self.gone.sort_unstable();
+        for agent in &self.gone {
+            if let Some(v) = self.vehicles.remove(agent) {
+                self.by_name.remove(&v.sumo_id);
+            }
+        }
+        Ok(())
+    }
+
+    /// Registers `id` as seen this step; returns its agent id and whether it is new.
+    fn see(&mut self, py: Python<'_>, id: &Bound<'_, PyString>) -> Result<(u64, bool), SumoError> {
+        let name = id.to_str().ctx("vehicle id")?;
+        if let Some(&agent) = self.by_name.get(name) {
+            if let Some(v) = self.vehicles.get_mut(&agent) {
+                v.seen = self.generation;
+            }
+            return Ok((agent, false));
+        }
+        let agent = self.next_agent;
+        self.next_agent += 1;
+        let length: f64 = self
+            .f
+            .length
+            .bind(py)
+            .call1((id,))
+            .and_then(|v| v.extract())
+            .ctx("getLength")?;
+        let width: f64 = self
+            .f
+            .width
+            .bind(py)
+            .call1((id,))
+            .and_then(|v| v.extract())
+            .ctx("getWidth")?;
+        self.by_name.insert(name.to_string(), agent);
+        self.vehicles.insert(
+            agent,
+            VehicleInfo {
+                sumo_id: name.to_string(),
+                length: length as f32,
+                width: width as f32,
+                handle: id.clone().unbind(),
+                seen: self.generation,
+                subscribed: false,
+                remote: false,
+            },
+        );
+        Ok((agent, true))
+    }
+
+    fn read_one(
+        &self,
+        py: Python<'_>,
+        agent: u64,
+        id: &Bound<'_, PyString>,
+        lanes: &HashMap<String, u32>,
+        with_accel: bool,
+    ) -> Result<VehicleRead, SumoError> {
+        let f = &self.f;
+        let (x, y): (f64, f64) = f
+            .position
+            .bind(py)
+            .call1((id,))
+            .and_then(|v| v.extract())
+            .ctx("getPosition")?;
+        let angle_deg: f64 = f
+            .angle
+            .bind(py)
+            .call1((id,))
+            .and_then(|v| v.extract())
+            .ctx("getAngle")?;
+        let speed: f64 = f
+            .speed
+            .bind(py)
+            .call1((id,))
+            .and_then(|v| v.extract())
+            .ctx("getSpeed")?;
+        // The scene differences speeds once a vehicle has been seen; SUMO's own value is only
+        // needed on its first step (one call fewer per vehicle and step).
+        let accel: f64 = if with_accel {
+            f.accel
+                .bind(py)
+                .call1((id,))
+                .and_then(|v| v.extract())
+                .ctx("getAcceleration")?
+        } else {
+            f64::NAN
+        };
+        let lane = f.lane_id.bind(py).call1((id,)).ctx("getLaneID")?;
+        let lane = lane_index(&lane, lanes)?;
+        let lane_pos: f64 = f
+            .lane_pos
+            .bind(py)
+            .call1((id,))
+            .and_then(|v| v.extract())
+            .ctx("getLanePosition")?;
+        Ok(VehicleRead {
+            agent,
+            x,
+            y,
+            angle_deg,
+            speed,
+            accel,
+            lane,
+            lane_pos,
+        })
+    }
+
+    fn read_subscribed(
+        &self,
+        py: Python<'_>,
+        agent: u64,
+        d: &Bound<'_, PyAny>,
+        lanes: &HashMap<String, u32>,
+    ) -> Result<VehicleRead, SumoError> {
+        let d = d.cast::<PyDict>().map_err(|e| SumoError::Unexpected {
+            call: "subscription results",
+            what: e.to_string(),
+        })?;
+        let item = |k: &Py<PyAny>| -> Result<Bound<'_, PyAny>, SumoError> {
+            d.get_item(k.bind(py))
+                .ctx("subscription results")?
+                .ok_or_else(|| SumoError::Unexpected {
+                    call: "subscription results",
+                    what: "a missing variable".into(),
+                })
+        };
+        let (x, y): (f64, f64) = item(&self.vars.position)?.extract().ctx("position")?;
+        Ok(VehicleRead {
+            agent,
+            x,
+            y,
+            angle_deg: item(&self.vars.angle)?.extract().ctx("angle")?,
+            speed: item(&self.vars.speed)?.extract().ctx("speed")?,
+            accel: item(&self.vars.accel)?.extract().ctx("acceleration")?,
+            lane: lane_index(&item(&self.vars.lane_id)?, lanes)?,
+            lane_pos: item(&self.vars.lane_pos)?.extract().ctx("lane position")?,
+        })
+    }
+
+    /// The next lanes ahead of `agent` on its route (for each upcoming link: the internal `via`
+    /// lane, then the approached lane), as map indices, at most [`ROUTE_LANES`]. Returns how many
+    /// entries of `out` are valid.
+    pub fn route_ahead(
+        &self,
+        py: Python<'_>,
+        agent: u64,
+        lanes: &HashMap<String, u32>,
+        out: &mut [u32; ROUTE_LANES],
+    ) -> Result<u32, SumoError> {
+        out.fill(NONE_U32);
+        let Some(v) = self.vehicles.get(&agent) else {
+            return Ok(0);
+        };
+        let links = self
+            .f
+            .next_links
+            .bind(py)
+            .call1((v.handle.bind(py),))
+            .ctx("getNextLinks")?;
+        let mut n = 0usize;
+        for link in links.try_iter().ctx("getNextLinks")? {
+            let link = link.ctx("getNextLinks")?;
+            // (approachedLane, hasPrio, isOpen, hasFoe, approachedInternal, state, direction, length)
+            let approached: String = link
+                .get_item(0)
+                .and_then(|v| v.extract())
+                .ctx("getNextLinks")?;
+            let via: String = link
+                .get_item(4)
+                .and_then(|v| v.extract())
+                .ctx("getNextLinks")?;
+            for lane in [via, approached] {
+                if n == ROUTE_LANES {
+                    return Ok(n as u32);
+                }
+                if let Some(&i) = lanes.get(&lane) {
+                    out[n] = i;
+                    n += 1;
+                }
+            }
+        }
+        Ok(n as u32)
+    }
+
+    /// Places `agent` at the exact pose (front bumper x, y; SUMO angle) and sets its speed.
+    pub fn place(
+        &mut self,
+        py: Python<'_>,
+        agent: u64,
+        x: f64,
+        y: f64,
+        angle_deg: f64,
+        speed: f64,
+    ) -> Result<(), SumoError> {
+        let Some(v) = self.vehicles.get_mut(&agent) else {
+            return Ok(());
+        };
+        let id = v.handle.bind(py);
+        if !v.remote {
+            self.f
+                .speed_mode
+                .bind(py)
+                .call1((id, 0))
+                .ctx("setSpeedMode")?;
+            self.f
+                .lane_change_mode
+                .bind(py)
+                .call1((id, 0))
+                .ctx("setLaneChangeMode")?;
+            v.remote = true;
+        }
+        self.f
+            .move_to_xy
+            .bind(py)
+            .call1((
+                id,
+                "",
+                -1,
+                x,
+                y,
+                angle_deg,
+                KEEP_ROUTE_EXACT_ON_ROUTE,
+                MATCH_THRESHOLD_M,
+            ))
+            .ctx("moveToXY")?;
+        self.f
+            .set_speed
+            .bind(py)
+            .call1((id, speed))
+            .ctx("setSpeed")?;
+        Ok(())
+    }
+
+    /// Hands `agent` back to SUMO's own driver model (for this step, or for good).
+    pub fn release(&mut self, py: Python<'_>, agent: u64) -> Result<(), SumoError> {
+        let Some(v) = self.vehicles.get_mut(&agent) else {
+            return Ok(());
+        };
+        if v.remote {
+            let id = v.handle.bind(py);
+            self.f
+                .set_speed
+                .bind(py)
+                .call1((id, -1.0f64))
+                .ctx("setSpeed")?;
+            self.f
+                .speed_mode
+                .bind(py)
+                .call1((id, SPEED_MODE_DEFAULT))
+                .ctx("setSpeedMode")?;
+            self.f
+                .lane_change_mode
+                .bind(py)
+                .call1((id, LANE_CHANGE_MODE_DEFAULT))
+                .ctx("setLaneChangeMode")?;
+            v.remote = false;
+        }
+        Ok(())
+    }
+
+    /// Writes the `SIGNAL_*` code of every link of every traffic light into `out`, traffic light
+    /// `tls[k]` starting at `bases[k]`.
+    pub fn read_signals(
+        &self,
+        py: Python<'_>,
+        tls: &[TlsSlots],
+        out: &mut [u8],
+    ) -> Result<(), SumoError> {
+        for t in tls {
+            let state = self
+                .f
+                .tls_state
+                .bind(py)
+                .call1((t.handle.bind(py),))
+                .ctx("getRedYellowGreenState")?;
+            let state = state
+                .cast_into::<PyString>()
+                .map_err(|e| SumoError::Unexpected {
+                    call: "getRedYellowGreenState",
+                    what: e.to_string(),
+                })?;
+            let s = state.to_str().ctx("getRedYellowGreenState")?;
+            let base = t.base as usize;
+            for (i, c) in s.bytes().take(t.count as usize).enumerate() {
+                if let Some(slot) = out.get_mut(base + i) {
+                    *slot = hilo_wire::signal_from_sumo(c);
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Pairs of agents SUMO reported as colliding during the last step.
+    pub fn collisions(&self, py: Python<'_>, out: &mut Vec<(u64, u64)>) -> Result<(), SumoError> {
+        out.clear();
+        let list = self.f.collisions.bind(py).call0().ctx("getCollisions")?;
+        for c in list.try_iter().ctx("getCollisions")? {
+            let c = c.ctx("getCollisions")?;
+            let collider: String = c
+                .getattr("collider")
+                .and_then(|v| v.extract())
+                .ctx("collision.collider")?;
+            let victim: String = c
+                .getattr("victim")
+                .and_then(|v| v.extract())
+                .ctx("collision.victim")?;
+            if let (Some(a), Some(b)) = (self.agent_of(&collider), self.agent_of(&victim)) {
+                out.push((a, b));
+            }
+        }
+        Ok(())
+    }
+
+    /// Every lane of the network, internal lanes included, in SUMO's order.
+    pub fn lanes(&self, py: Python<'_>) -> Result<Vec<LaneRaw>, SumoError> {
+        let l = py
+            .import("libsumo")
+            .map_err(SumoError::Import)?
+            .getattr("lane")
+            .ctx("libsumo.lane")?;
+        let ids: Vec<String> = l
+            .call_method0("getIDList")
+            .and_then(|v| v.extract())
+            .ctx("lane.getIDList")?;
+        let mut lanes = Vec::with_capacity(ids.len());
+        for id in ids {
+            let call = |m: &'static str| l.call_method1(m, (&id,)).ctx(m);
+            let shape: Vec<(f64, f64)> = call("getShape")?.extract().ctx("lane.getShape")?;
+            let mut links = Vec::new();
+            for link in call("getLinks")?.try_iter().ctx("lane.getLinks")? {
+                let link = link.ctx("lane.getLinks")?;
+                links.push(LaneLink {
+                    to: link
+                        .get_item(0)
+                        .and_then(|v| v.extract())
+                        .ctx("lane.getLinks")?,
+                    priority: link
+                        .get_item(1)
+                        .and_then(|v| v.extract())
+                        .ctx("lane.getLinks")?,
+                    via: link
+                        .get_item(4)
+                        .and_then(|v| v.extract())
+                        .ctx("lane.getLinks")?,
+                });
+            }
+            lanes.push(LaneRaw {
+                edge: call("getEdgeID")?.extract().ctx("lane.getEdgeID")?,
+                speed_limit: call("getMaxSpeed")?.extract().ctx("lane.getMaxSpeed")?,
+                width: call("getWidth")?.extract().ctx("lane.getWidth")?,
+                length: call("getLength")?.extract().ctx("lane.getLength")?,
+                id,
+                shape,
+                links,
+            });
+        }
+        Ok(lanes)
+    }
+
+    /// Every traffic light with its controlled links (per link index: `(from, to, via)` lanes).
+    pub fn traffic_lights(&self, py: Python<'_>) -> Result<Vec<TlsRaw>, SumoError> {
+        let t = py
+            .import("libsumo")
+            .map_err(SumoError::Import)?
+            .getattr("trafficlight")
+            .ctx("libsumo.trafficlight")?;
+        let ids: Vec<String> = t
+            .call_method0("getIDList")
+            .and_then(|v| v.extract())
+            .ctx("trafficlight.getIDList")?;
+        let mut out = Vec::with_capacity(ids.len());
+        for id in ids {
+            let links: Vec<Vec<(String, String, String)>> = t
+                .call_method1("getControlledLinks", (&id,))
+                .and_then(|v| v.extract())
+                .ctx("trafficlight.getControlledLinks")?;
+            out.push(TlsRaw { id, links });
+        }
+        Ok(out)
+    }
+
+    /// Python handles for the traffic lights of `slots`, for [`Sumo::read_signals`].
+    pub fn tls_handles(&self, py: Python<'_>, slots: &crate::map::SignalSlots) -> Vec<TlsSlots> {
+        slots
+            .lights()
+            .iter()
+            .map(|l| TlsSlots {
+                handle: PyString::new(py, &l.id).unbind(),
+                base: l.base,
+                count: l.count,
+            })
+            .collect()
+    }
+
+    /// Ends the simulation (also done on drop).
+    pub fn close(&mut self, py: Python<'_>) -> Result<(), SumoError> {
+        if self.open {
+            self.open = false;
+            self.f.close.bind(py).call0().ctx("close")?;
+        }
+        Ok(())
+    }
+}
+
+impl Drop for Sumo {
+    fn drop(&mut self) {
+        if self.open {
+            Python::attach(|py| {
+                let _ = self.close(py);
+            });
+        }
+    }
+}
+
+/// A traffic light's slots with its id as a Python string.
+pub struct TlsSlots {
+    handle: Py<PyString>,
+    base: u32,
+    count: u32,
+}
+
+fn lane_index(lane: &Bound<'_, PyAny>, lanes: &HashMap<String, u32>) -> Result<u32, SumoError> {
+    let s = lane.cast::<PyString>().map_err(|e| SumoError::Unexpected {
+        call: "getLaneID",
+        what: e.to_string(),
+    })?;
+    let s = s.to_str().ctx("getLaneID")?;
+    Ok(lanes.get(s).copied().unwrap_or(NONE_U32))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_output_prefix_climbs_to_the_root_and_descends_into_the_run_folder() {
+        let p = output_prefix(Path::new("/work/out/acosta/sumo"));
+        assert!(p.starts_with("../../"));
+        assert!(p.ends_with("work/out/acosta/sumo/"));
+        // What SUMO does with it: prefix the last component of a path resolved next to the config.
+        let resolved = format!("/work/shared/scenarios/bologna_acosta/{p}e1_output.xml");
+        let normal = std::path::absolute(&resolved)
+            .unwrap()
+            .to_string_lossy()
+            .into_owned();
+        let mut parts: Vec<&str> = Vec::new();
+        for c in normal.split('/') {
+            match c {
+                "" | "." => {}
+                ".." => {
+                    parts.pop();
+                }
+                c => parts.push(c),
+            }
+        }
+        assert_eq!(parts.join("/"), "work/out/acosta/sumo/e1_output.xml");
+    }
+}
