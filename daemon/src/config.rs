@@ -42,8 +42,8 @@ pub struct Args {
     /// With `--record-inputs`, also record every N-th step of every session (0 = only flagged steps).
     #[arg(long, default_value_t = 0)]
     pub record_every: u64,
-    /// Log filter (tracing `EnvFilter` syntax).
-    #[arg(long, env = "HILO_LOG", default_value = "info")]
+    /// Log filter (tracing `EnvFilter` syntax); ONNX Runtime logs under `ort`.
+    #[arg(long, env = "HILO_LOG", default_value = "info,ort=warn")]
     pub log: String,
 }
 

@@ -9,6 +9,8 @@ fn main() -> anyhow::Result<()> {
         .with_env_filter(tracing_subscriber::EnvFilter::new(&args.log))
         .with_target(false)
         .init();
+    // iceoryx2 warns when it runs without a config file (the defaults are what hilo wants).
+    iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
     let cfg = args.config().map_err(anyhow::Error::msg)?;
     let mut server = Server::start(cfg).context("hilod could not start")?;
     server.run().context("hilod stopped")?;
