@@ -12,7 +12,7 @@ from . import schema
 class WayformerConfig:
     """Size and output bounds of the (command-conditioned or passive) Wayformer."""
 
-    d_model: int = 64  # width of every token (agents, neighbours, polylines, latents, steps)
+    d_model: int = 48  # width of every token (agents, neighbours, polylines, latents, steps)
     pool_heads: int = 4  # heads of the latent queries' attention over the scene tokens (nearly free)
     attn_heads: int = 1  # heads of the latent self-attention and the decoder attention (over 4-6
     #   tokens per agent, each extra head costs ~4 transposes and batched MatMuls: measured ~2x)
@@ -21,11 +21,11 @@ class WayformerConfig:
     n_latent_self_layers: int = 1  # self-attention blocks on the latents after the cross-attention
     n_decoder_layers: int = 1  # decoder layers (cross-attention to context, self-attention, MLP)
     steps_per_query: int = 4  # control steps decoded by each learned step query (T_F / this = queries)
-    point_hidden: int = 32  # width of the per-point layer of the polyline PointNet (before max-pool)
+    point_hidden: int = 16  # width of the per-point layer of the polyline PointNet (before max-pool)
     accel_min: float = -9.0  # m/s², lower bound of the acceleration output (tanh-scaled)
     accel_max: float = 4.0  # m/s², upper bound of the acceleration output
     steer_max: float = 0.6  # rad, bound of |front-wheel steering angle|
-    head_init_std: float = 0.02  # std of the control head's initial weights (small: ~zero controls untrained)
+    head_init_std: float = 0.005  # std of the control head's initial weights (untrained: ~coasting)
     mask_bias: float = -60.0  # additive attention bias of masked keys: finite (no NaN), and small
     #   enough in magnitude that exp() stays in float32's normal range (ORT's softmax is ~9x slower on
     #   inputs below about -87: measured); with score_clip a masked key's weight is <= e^-36

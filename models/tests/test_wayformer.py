@@ -55,7 +55,7 @@ def test_the_bounds_are_reached_when_saturated(sign):
 
 def test_untrained_model_about_coasts(models):
     out = run(models["command"], synthetic_inputs(32, "command"))
-    assert out[..., 0].abs().max() < 3.0 and out[..., 1].abs().max() < 0.3
+    assert out[..., 0].abs().max() < 1.0 and out[..., 1].abs().max() < 0.1
 
 
 @pytest.mark.parametrize("variant", ["command", "passive"])
