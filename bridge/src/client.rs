@@ -87,6 +87,8 @@ pub struct ClientConfig {
     pub max_agents: u32,
     /// Signal slots of the map.
     pub signal_slots: u32,
+    /// Records of the map upload (the control client's slice capacity).
+    pub map_len: usize,
     /// Seconds per step.
     pub dt: f32,
     /// Seed of the session.
@@ -257,7 +259,7 @@ impl DaemonClient {
         }
     }
 
-    fn ports(&mut self, control_len: usize) -> Result<&mut Ports, ClientError> {
+    fn ports(&mut self) -> Result<&mut Ports, ClientError> {
         if self.ports.is_none() {
             let _ = self.node.try_cleanup_dead_nodes();
             let control_service = service::control_service(&self.node, &self.names)?;
@@ -265,7 +267,7 @@ impl DaemonClient {
             let wake_service = service::wake_service(&self.node, &self.names)?;
             let control = control_service
                 .client_builder()
-                .initial_max_slice_len(control_len.max(1))
+                .initial_max_slice_len(self.cfg.map_len.max(1))
                 .allocation_strategy(AllocationStrategy::Static)
                 .create()
                 .map_err(|e| ClientError::Port {
@@ -299,7 +301,7 @@ impl DaemonClient {
         payload: &[MapElement],
     ) -> Result<ControlPending, ClientError> {
         let cfg = self.cfg.clone();
-        let ports = self.ports(payload.len())?;
+        let ports = self.ports()?;
         let mut req = ports
             .control
             .loan_slice_uninit(payload.len())

@@ -3,9 +3,10 @@
 use anyhow::Context;
 use clap::Parser;
 use hilo_bridge::cli::{Cli, Command};
+use std::process::ExitCode;
 use tracing_subscriber::EnvFilter;
 
-fn main() -> anyhow::Result<()> {
+fn main() -> ExitCode {
     let cli = Cli::parse();
     tracing_subscriber::fmt()
         .with_env_filter(EnvFilter::try_new(&cli.log).unwrap_or_else(|_| EnvFilter::new("info")))
@@ -14,7 +15,17 @@ fn main() -> anyhow::Result<()> {
         .init();
     // iceoryx2 warns about running without a config file; keep its own log for errors.
     iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
-    match cli.command {
+    match execute(cli.command) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn execute(command: Command) -> anyhow::Result<()> {
+    match command {
         Command::Run(args) => {
             let report = hilo_bridge::run::run(&args)
                 .with_context(|| format!("run of {}", args.scenario.display()))?;

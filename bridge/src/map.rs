@@ -151,6 +151,8 @@ pub struct MapStats {
 pub struct RoadMap {
     /// SUMO lane id → map index.
     pub index: HashMap<String, u32>,
+    /// Map index → SUMO lane id.
+    pub names: Vec<String>,
     /// Signal slot numbering.
     pub slots: SignalSlots,
     /// The upload, in protocol order.
@@ -239,6 +241,7 @@ impl RoadMap {
         }
         Ok(Self {
             index,
+            names: lanes.iter().map(|l| l.id.clone()).collect(),
             slots,
             elements,
             stats,

@@ -59,9 +59,9 @@ pub struct Collision {
     pub step: u64,
     /// The agents (smaller id first).
     pub pair: (u64, u64),
-    /// Whether the footprints overlapped.
+    /// Whether the footprints overlapped during the contact.
     pub footprints: bool,
-    /// Whether SUMO reported it.
+    /// Whether SUMO reported it during the contact.
     pub sumo: bool,
 }
 
@@ -122,9 +122,8 @@ pub struct Metrics {
     hard_accel: u64,
     sharp_turn: u64,
     safety_flag: u64,
-    sumo_collisions: u64,
     above: HashMap<u64, Above>,
-    contacts: HashSet<(u64, u64)>,
+    contacts: HashMap<(u64, u64), usize>,
     now_contacts: HashMap<(u64, u64), (bool, bool)>,
     unsafe_now: HashSet<u64>,
     order: Vec<(f32, f32, usize)>,
@@ -151,9 +150,8 @@ impl Metrics {
             hard_accel: 0,
             sharp_turn: 0,
             safety_flag: 0,
-            sumo_collisions: 0,
             above: HashMap::new(),
-            contacts: HashSet::new(),
+            contacts: HashMap::new(),
             now_contacts: HashMap::new(),
             unsafe_now: HashSet::new(),
             order: Vec::new(),
@@ -209,23 +207,35 @@ impl Metrics {
             out.safety_flag += (now && !above.unsafe_ttc) as u32;
             above.unsafe_ttc = now;
         }
-        let mut started: Vec<Collision> = self
+        // Ongoing contacts keep their event (and learn whether SUMO reported them too); new ones
+        // start an event.
+        let mut started: Vec<((u64, u64), (bool, bool))> = self
             .now_contacts
             .iter()
-            .filter(|(p, _)| !self.contacts.contains(p))
-            .map(|(&p, &(footprints, sumo))| Collision {
+            .filter(|(p, _)| !self.contacts.contains_key(p))
+            .map(|(&p, &f)| (p, f))
+            .collect();
+        started.sort_by_key(|(p, _)| *p);
+        let mut ongoing = HashMap::with_capacity(self.now_contacts.len());
+        for (p, &(footprints, sumo)) in &self.now_contacts {
+            if let Some(&i) = self.contacts.get(p) {
+                let c = &mut self.collisions[i];
+                c.footprints |= footprints;
+                c.sumo |= sumo;
+                ongoing.insert(*p, i);
+            }
+        }
+        out.collisions = started.len() as u32;
+        for (pair, (footprints, sumo)) in started {
+            ongoing.insert(pair, self.collisions.len());
+            self.collisions.push(Collision {
                 step,
-                pair: p,
+                pair,
                 footprints,
                 sumo,
-            })
-            .collect();
-        started.sort_by_key(|c| c.pair);
-        out.collisions = started.len() as u32;
-        self.sumo_collisions += started.iter().filter(|c| c.sumo).count() as u64;
-        self.collisions.extend(started);
-        self.contacts.clear();
-        self.contacts.extend(self.now_contacts.keys().copied());
+            });
+        }
+        self.contacts = ongoing;
 
         self.hard_accel += out.hard_accel as u64;
         self.sharp_turn += out.sharp_turn as u64;
@@ -312,7 +322,7 @@ impl Metrics {
             sharp_turn: self.sharp_turn,
             safety_flag: self.safety_flag,
             collisions,
-            sumo_collisions: self.sumo_collisions,
+            sumo_collisions: self.collisions.iter().filter(|c| c.sumo).count() as u64,
             hard_accel_per_km: per_km(self.hard_accel, km),
             sharp_turn_per_km: per_km(self.sharp_turn, km),
             safety_flag_per_km: per_km(self.safety_flag, km),
@@ -431,6 +441,17 @@ mod tests {
         assert_eq!(m.observe(1, &[a, b], &[(1, 2)]).collisions, 0);
         let c = m.collisions()[0];
         assert_eq!((c.pair, c.footprints, c.sumo), ((1, 2), true, true));
+        assert_eq!(m.totals().sumo_collisions, 1);
+    }
+
+    #[test]
+    fn a_sumo_report_during_an_ongoing_contact_marks_that_contact() {
+        let mut m = Metrics::new(0.1);
+        let a = car(1, true, 10.0, 0.0, 0.0);
+        let b = car(2, false, 6.0, 0.0, 0.0);
+        assert_eq!(m.observe(0, &[a, b], &[]).collisions, 1);
+        assert_eq!(m.observe(1, &[a, b], &[(1, 2)]).collisions, 0);
+        assert!(m.collisions()[0].sumo);
         assert_eq!(m.totals().sumo_collisions, 1);
     }
 

@@ -15,12 +15,12 @@ use crate::scene::{Scene, sumo_angle};
 use crate::selection::{SelectionError, Selector};
 use crate::spawn::{DaemonProcess, SpawnConfig, SpawnError, default_hilod};
 use crate::summary::{
-    BridgeSplit, DaemonSummary, Percentiles, StageMedians, StepCsv, StepRow, Summary, SummaryError,
-    VehicleCounts, write_collisions,
+    BridgeSplit, CollisionParty, DaemonSummary, Percentiles, StageMedians, StepCsv, StepRow,
+    Summary, SummaryError, VehicleCounts, write_collisions,
 };
 use crate::sumo::{Sumo, SumoError, SumoOptions, VehicleRead};
 use hilo_wire::service::{Ipc, ServiceNames};
-use hilo_wire::{AgentControl, NONE_U32, ROUTE_LANES, SIGNAL_NONE};
+use hilo_wire::{AgentControl, ErrorCode, NONE_U32, ROUTE_LANES, SIGNAL_NONE, read_str};
 use iceoryx2::prelude::*;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use pyo3::prelude::*;
@@ -181,6 +181,7 @@ impl Loop {
                 ),
                 max_agents: args.max_agents,
                 signal_slots: map.slots.total(),
+                map_len: map.elements.len(),
                 dt: args.dt as f32,
                 seed: args.seed as u32,
                 budget: Duration::from_millis(args.budget_ms),
@@ -251,6 +252,7 @@ impl Loop {
         let mut order: Vec<u64> = Vec::new();
         let mut acts: Vec<Actuation> = Vec::new();
         let mut sumo_collisions: Vec<(u64, u64)> = Vec::new();
+        let mut collision_details = Vec::new();
         let mut signals = vec![SIGNAL_NONE; map.slots.total() as usize];
         let mut route = [NONE_U32; ROUTE_LANES];
         let mut sources = SourceCounts::default();
@@ -261,7 +263,9 @@ impl Loop {
         let mut controlled_sum = 0u64;
         let mut vehicles_peak = 0usize;
         let mut place_failures = 0u64;
+        let mut off_lane_steps = 0u64;
         let mut refusals_logged = 0u32;
+        let mut partial_logged = 0u32;
         let mut stopped_early = None;
         let mut steps_done = 0u64;
 
@@ -304,6 +308,8 @@ impl Loop {
                 scene.set_route(agent, &route, n);
             }
             sumo.read_signals(py, &tls_handles, &mut signals)?;
+            let off_lane = scene.controlled_off_lane();
+            off_lane_steps += off_lane as u64;
             let t_scene = Instant::now();
 
             // Ask the daemon.
@@ -340,6 +346,16 @@ impl Loop {
                                 t.total_us,
                             ]) {
                                 s.push(v as f64);
+                            }
+                            if h.errors > 0 && partial_logged < 5 {
+                                partial_logged += 1;
+                                tracing::warn!(
+                                    "hilod refused {} agent(s) of step {k} ({:?}, agent #{}): {}; SUMO drives them",
+                                    h.errors,
+                                    ErrorCode::from_u32(h.error),
+                                    h.error_agent,
+                                    read_str(&h.message)
+                                );
                             }
                             if let Some(rt) = c.last_round_trip() {
                                 series.round_trip.push(ms(rt));
@@ -400,6 +416,21 @@ impl Loop {
 
             scene.samples(&mut samples);
             let m = metrics.observe(k, &samples, &sumo_collisions);
+            for c in &metrics.collisions()[collision_details.len()..] {
+                let party = |a: u64| {
+                    let mut p = CollisionParty::default();
+                    if let Some(t) = scene.track(a) {
+                        let s = &t.state;
+                        p.controlled = t.controlled;
+                        (p.x, p.y, p.heading, p.speed, p.length) =
+                            (s.x, s.y, s.heading, s.speed, s.length);
+                        p.lane = map.names.get(s.lane as usize).cloned().unwrap_or_default();
+                    }
+                    p.sumo_id = sumo.info(a).map(|i| i.sumo_id.clone()).unwrap_or_default();
+                    p
+                };
+                collision_details.push((party(c.pair.0), party(c.pair.1)));
+            }
             let t_metrics = Instant::now();
 
             sumo.step(py)?;
@@ -414,6 +445,7 @@ impl Loop {
                 controlled: m.controlled,
                 answered,
                 fallback: step_sources.sumo,
+                off_lane,
                 mean_speed: m.mean_speed,
                 hard_accel: m.hard_accel,
                 sharp_turn: m.sharp_turn,
@@ -465,9 +497,11 @@ impl Loop {
         let wall_s = wall.elapsed().as_secs_f64();
         bar.finish_and_clear();
         csv.finish()?;
-        write_collisions(&out_dir.join("collisions.csv"), metrics.collisions(), |a| {
-            sumo.info(a).map(|i| i.sumo_id.clone()).unwrap_or_default()
-        })?;
+        write_collisions(
+            &out_dir.join("collisions.csv"),
+            metrics.collisions(),
+            &collision_details,
+        )?;
 
         // Wind down: session, daemon, SUMO.
         let mut daemon = DaemonSummary::default();
@@ -552,6 +586,7 @@ impl Loop {
             stopped_early,
             wall_s,
             place_failures,
+            off_lane_vehicle_steps: off_lane_steps,
         };
         summary.write(out_dir)?;
         Ok(summary)

@@ -203,6 +203,14 @@ impl Scene {
         self.tracks.values().filter(|t| t.controlled).count()
     }
 
+    /// Number of controlled vehicles SUMO places on no lane (off the road network).
+    pub fn controlled_off_lane(&self) -> usize {
+        self.tracks
+            .values()
+            .filter(|t| t.controlled && t.state.lane == NONE_U32)
+            .count()
+    }
+
     /// The track of `agent`.
     pub fn track(&self, agent: u64) -> Option<&Track> {
         self.tracks.get(&agent)

@@ -192,6 +192,8 @@ pub struct Summary {
     pub wall_s: f64,
     /// Placements (`moveToXY`) SUMO refused; SUMO drove those vehicles that step.
     pub place_failures: u64,
+    /// Controlled vehicle-steps on no lane (placed off the network).
+    pub off_lane_vehicle_steps: u64,
 }
 
 impl Summary {
@@ -304,6 +306,8 @@ pub struct StepRow {
     pub answered: bool,
     /// Controlled vehicles SUMO drove this step.
     pub fallback: u64,
+    /// Controlled vehicles on no lane (off the network).
+    pub off_lane: usize,
     /// Mean speed of controlled vehicles, m/s.
     pub mean_speed: f32,
     /// Events started this step.
@@ -345,7 +349,7 @@ impl StepCsv {
         let mut w = BufWriter::new(f);
         writeln!(
             w,
-            "step,sim_time,vehicles,controlled,answered,fallback,mean_speed,hard_accel,sharp_turn,safety_flag,collisions,read_ms,scene_ms,daemon_ms,apply_ms,metrics_ms,sumo_ms,step_ms,daemon_total_us"
+            "step,sim_time,vehicles,controlled,answered,fallback,off_lane,mean_speed,hard_accel,sharp_turn,safety_flag,collisions,read_ms,scene_ms,daemon_ms,apply_ms,metrics_ms,sumo_ms,step_ms,daemon_total_us"
         )
         .map_err(io_err(path))?;
         Ok(Self {
@@ -358,13 +362,14 @@ impl StepCsv {
     pub fn push(&mut self, r: &StepRow) -> Result<(), SummaryError> {
         writeln!(
             self.w,
-            "{},{:.1},{},{},{},{},{:.3},{},{},{},{},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{}",
+            "{},{:.1},{},{},{},{},{},{:.3},{},{},{},{},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{}",
             r.step,
             r.sim_time,
             r.vehicles,
             r.controlled,
             r.answered as u8,
             r.fallback,
+            r.off_lane,
             r.mean_speed,
             r.hard_accel,
             r.sharp_turn,
@@ -388,24 +393,60 @@ impl StepCsv {
     }
 }
 
-/// Writes the collision events as CSV (`step,a,b,sumo_a,sumo_b,footprints,sumo`).
+/// One side of a collision, as it was when the contact started.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct CollisionParty {
+    /// SUMO vehicle id.
+    pub sumo_id: String,
+    /// SUMO lane id (empty when off the map).
+    pub lane: String,
+    /// Whether hilo controls it.
+    pub controlled: bool,
+    /// Front bumper x, m.
+    pub x: f32,
+    /// Front bumper y, m.
+    pub y: f32,
+    /// Heading, rad.
+    pub heading: f32,
+    /// Speed, m/s.
+    pub speed: f32,
+    /// Length, m.
+    pub length: f32,
+}
+
+/// Writes the collision events as CSV, one row per event with both parties as they were when the
+/// contact started (`details[i]` belongs to `collisions[i]`).
 pub fn write_collisions(
     path: &Path,
     collisions: &[Collision],
-    name: impl Fn(u64) -> String,
+    details: &[(CollisionParty, CollisionParty)],
 ) -> Result<(), SummaryError> {
     let f = File::create(path).map_err(io_err(path))?;
     let mut w = BufWriter::new(f);
-    writeln!(w, "step,a,b,sumo_a,sumo_b,footprints,sumo").map_err(io_err(path))?;
-    for c in collisions {
+    let side = |p: &str| {
+        format!("{p}_id,{p}_lane,{p}_controlled,{p}_x,{p}_y,{p}_heading,{p}_speed,{p}_length")
+    };
+    writeln!(w, "step,a,b,{},{},footprints,sumo", side("a"), side("b")).map_err(io_err(path))?;
+    let fmt = |p: &CollisionParty| {
+        format!(
+            "{},{},{},{:.2},{:.2},{:.3},{:.2},{:.2}",
+            p.sumo_id, p.lane, p.controlled as u8, p.x, p.y, p.heading, p.speed, p.length
+        )
+    };
+    let blank = CollisionParty::default();
+    for (i, c) in collisions.iter().enumerate() {
+        let (a, b) = details
+            .get(i)
+            .map(|(a, b)| (a, b))
+            .unwrap_or((&blank, &blank));
         writeln!(
             w,
             "{},{},{},{},{},{},{}",
             c.step,
             c.pair.0,
             c.pair.1,
-            name(c.pair.0),
-            name(c.pair.1),
+            fmt(a),
+            fmt(b),
             c.footprints as u8,
             c.sumo as u8
         )

@@ -228,6 +228,7 @@ pub struct Sumo {
     generation: u64,
     gone: Vec<u64>,
     open: bool,
+    console: Console,
 }
 
 fn get<'py>(m: &Bound<'py, PyAny>, name: &'static str) -> Result<Py<PyAny>, SumoError> {
@@ -252,13 +253,14 @@ impl Sumo {
             call: "start",
             what: format!("cannot create {}: {e}", opts.output_dir.display()),
         })?;
-        libsumo
-            .getattr("start")
-            .and_then(|s| s.call1((args,)))
-            .map_err(|source| SumoError::Start {
-                config: opts.config.clone(),
-                source,
-            })?;
+        let console = Console::redirect(py, &opts.output_dir.join("console.log"))?;
+        let started = console.quiet(py, || {
+            libsumo.getattr("start").and_then(|s| s.call1((args,)))
+        });
+        started.map_err(|source| SumoError::Start {
+            config: opts.config.clone(),
+            source,
+        })?;
         let var = |name: &'static str| -> Result<Py<PyAny>, SumoError> { get(&tc, name) };
         let position = var("VAR_POSITION")?;
         let angle = var("VAR_ANGLE")?;
@@ -310,15 +312,14 @@ impl Sumo {
             generation: 0,
             gone: Vec::new(),
             open: true,
+            console,
         })
     }
 
     /// Advances the simulation by one step.
     pub fn step(&self, py: Python<'_>) -> Result<(), SumoError> {
-        self.f
-            .step
-            .bind(py)
-            .call1((0.0f64,))
+        self.console
+            .quiet(py, || self.f.step.bind(py).call1((0.0f64,)))
             .ctx("simulationStep")?;
         Ok(())
     }
@@ -839,7 +840,10 @@ impl Sumo {
     pub fn close(&mut self, py: Python<'_>) -> Result<(), SumoError> {
         if self.open {
             self.open = false;
-            self.f.close.bind(py).call0().ctx("close")?;
+            self.console
+                .quiet(py, || self.f.close.bind(py).call0())
+                .ctx("close")?;
+            self.console.release(py);
         }
         Ok(())
     }
@@ -852,6 +856,58 @@ impl Drop for Sumo {
                 let _ = self.close(py);
             });
         }
+    }
+}
+
+/// SUMO prints its warnings (collisions, emergency braking, teleports) on stderr, where they
+/// would break the progress bar, besides writing them into its `--log`. While SUMO works
+/// (start, step, close) file descriptor 2 points at `console.log` in the SUMO output folder, and
+/// is restored afterwards (two `dup2` per step, through Python's `os`).
+struct Console {
+    dup2: Py<PyAny>,
+    close: Py<PyAny>,
+    saved: i32,
+    sink: i32,
+}
+
+impl Console {
+    fn redirect(py: Python<'_>, path: &Path) -> Result<Self, SumoError> {
+        let os = py.import("os").ctx("import os")?;
+        let flags: i32 = ["O_WRONLY", "O_CREAT", "O_TRUNC", "O_APPEND"]
+            .iter()
+            .map(|f| os.getattr(*f).and_then(|v| v.extract::<i32>()))
+            .sum::<PyResult<i32>>()
+            .ctx("os flags")?;
+        let sink: i32 = os
+            .call_method1("open", (path.to_string_lossy().as_ref(), flags, 0o644))
+            .and_then(|v| v.extract())
+            .ctx("os.open")?;
+        let saved: i32 = os
+            .call_method1("dup", (2,))
+            .and_then(|v| v.extract())
+            .ctx("os.dup")?;
+        Ok(Self {
+            dup2: get(os.as_any(), "dup2")?,
+            close: get(os.as_any(), "close")?,
+            saved,
+            sink,
+        })
+    }
+
+    /// Runs `f` with stderr going to the console log.
+    fn quiet<R>(&self, py: Python<'_>, f: impl FnOnce() -> R) -> R {
+        let dup2 = self.dup2.bind(py);
+        let _ = dup2.call1((self.sink, 2));
+        let r = f();
+        let _ = dup2.call1((self.saved, 2));
+        r
+    }
+
+    /// Closes the console log (stderr stays restored).
+    fn release(&self, py: Python<'_>) {
+        let close = self.close.bind(py);
+        let _ = close.call1((self.sink,));
+        let _ = close.call1((self.saved,));
     }
 }
 
