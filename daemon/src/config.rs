@@ -24,8 +24,9 @@ pub struct Args {
     /// Path of libonnxruntime.so (default: the project venv's onnxruntime wheel).
     #[arg(long, env = "ORT_DYLIB_PATH")]
     pub ort_lib: Option<PathBuf>,
-    /// ONNX Runtime intra-op threads.
-    #[arg(long, default_value_t = 2)]
+    /// ONNX Runtime intra-op threads. One is fastest on two cores (measured: 4.4 ms vs 5.2 ms at
+    /// 300 agents) and leaves a core to the simulator.
+    #[arg(long, default_value_t = 1)]
     pub threads: usize,
     /// Largest `max_agents` a session may ask for.
     #[arg(long, default_value_t = 4096)]
