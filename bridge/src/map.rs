@@ -153,6 +153,10 @@ pub struct RoadMap {
     pub index: HashMap<String, u32>,
     /// Map index → SUMO lane id.
     pub names: Vec<String>,
+    /// Map index → lane length, m.
+    pub lengths: Vec<f32>,
+    /// Map index → whether the lane is internal (inside a junction).
+    pub internal: Vec<bool>,
     /// Signal slot numbering.
     pub slots: SignalSlots,
     /// The upload, in protocol order.
@@ -242,6 +246,8 @@ impl RoadMap {
         Ok(Self {
             index,
             names: lanes.iter().map(|l| l.id.clone()).collect(),
+            lengths: lanes.iter().map(|l| l.length as f32).collect(),
+            internal: lanes.iter().map(|l| l.id.starts_with(':')).collect(),
             slots,
             elements,
             stats,

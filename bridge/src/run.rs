@@ -27,6 +27,9 @@ use pyo3::prelude::*;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
+/// A controlled vehicle this close (m) to the end of its last edge has arrived.
+const ARRIVAL_SLACK_M: f32 = 1.0;
+
 /// Why a run failed.
 #[derive(Debug, thiserror::Error)]
 pub enum RunError {
@@ -264,6 +267,8 @@ impl Loop {
         let mut vehicles_peak = 0usize;
         let mut place_failures = 0u64;
         let mut off_lane_steps = 0u64;
+        let mut arrived: Vec<u64> = Vec::new();
+        let mut arrivals = 0u64;
         let mut refusals_logged = 0u32;
         let mut partial_logged = 0u32;
         let mut stopped_early = None;
@@ -305,7 +310,20 @@ impl Loop {
             for i in 0..scene.stale_routes().len() {
                 let agent = scene.stale_routes()[i];
                 let n = sumo.route_ahead(py, agent, &map.index, &mut route)?;
-                scene.set_route(agent, &route, n);
+                let lane = scene.track(agent).map_or(NONE_U32, |t| t.state.lane);
+                let final_edge = n == 0 && map.internal.get(lane as usize) == Some(&false);
+                scene.set_route(agent, &route, n, final_edge);
+            }
+            scene.arrivals(
+                |l| map.lengths.get(l as usize).copied(),
+                ARRIVAL_SLACK_M,
+                &mut arrived,
+            );
+            for &agent in &arrived {
+                sumo.remove_arrived(py, agent)?;
+                scene.remove(agent);
+                metrics.forget(agent);
+                arrivals += 1;
             }
             sumo.read_signals(py, &tls_handles, &mut signals)?;
             let off_lane = scene.controlled_off_lane();
@@ -587,6 +605,7 @@ impl Loop {
             wall_s,
             place_failures,
             off_lane_vehicle_steps: off_lane_steps,
+            arrivals_by_bridge: arrivals,
         };
         summary.write(out_dir)?;
         Ok(summary)

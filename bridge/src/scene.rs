@@ -42,6 +42,8 @@ pub struct Track {
     next: Option<Applied>,
     /// The lane the cached route was read for.
     route_lane: u32,
+    /// Whether `route_lane` is on the last edge of the vehicle's route.
+    final_edge: bool,
     /// Whether the vehicle has been seen before (so differences are defined).
     seen_before: bool,
 }
@@ -128,6 +130,7 @@ impl Scene {
                     dynamics_valid: false,
                     next: None,
                     route_lane: NONE_U32,
+                    final_edge: false,
                     seen_before: false,
                 }
             });
@@ -163,7 +166,8 @@ impl Scene {
             s.lane = r.lane;
             s.lane_pos = r.lane_pos as f32;
             track.seen_before = true;
-            if r.lane != track.route_lane {
+            // Off the network the last route is kept (and the final-edge mark with it).
+            if r.lane != track.route_lane && r.lane != NONE_U32 {
                 self.stale_routes.push(r.agent);
             }
         }
@@ -174,13 +178,55 @@ impl Scene {
         &self.stale_routes
     }
 
-    /// Sets the route ahead of `agent` (read on `agent`'s current lane).
-    pub fn set_route(&mut self, agent: u64, route: &[u32; ROUTE_LANES], len: u32) {
+    /// Sets the route ahead of `agent` (read on `agent`'s current lane); `final_edge`: the lane is
+    /// on the last edge of the vehicle's route.
+    pub fn set_route(
+        &mut self,
+        agent: u64,
+        route: &[u32; ROUTE_LANES],
+        len: u32,
+        final_edge: bool,
+    ) {
         if let Some(t) = self.tracks.get_mut(&agent) {
             t.state.route = *route;
             t.state.route_len = len;
             t.route_lane = t.state.lane;
+            t.final_edge = final_edge;
         }
+    }
+
+    /// Controlled vehicles that have reached the end of their route: on the last edge within
+    /// `slack` m of its end (`lane_length(lane)`), or off the network after it. SUMO never ends the
+    /// trip of a vehicle placed with `moveToXY`, so the bridge removes these as arrived.
+    pub fn arrivals(
+        &self,
+        lane_length: impl Fn(u32) -> Option<f32>,
+        slack: f32,
+        out: &mut Vec<u64>,
+    ) {
+        out.clear();
+        for a in &self.order {
+            let Some(t) = self.tracks.get(a) else {
+                continue;
+            };
+            if !t.controlled || !t.final_edge {
+                continue;
+            }
+            let s = &t.state;
+            let at_end = match lane_length(s.lane) {
+                Some(len) => s.lane_pos >= len - slack,
+                None => s.lane == NONE_U32,
+            };
+            if at_end {
+                out.push(*a);
+            }
+        }
+    }
+
+    /// Drops `agent` (removed from the simulation by the bridge).
+    pub fn remove(&mut self, agent: u64) {
+        self.tracks.remove(&agent);
+        self.order.retain(|a| *a != agent);
     }
 
     /// Agent ids in SUMO's order this step.
@@ -337,12 +383,39 @@ mod tests {
             |_| (false, 5.0, 2.0),
         );
         assert_eq!(s.stale_routes(), &[1, 2]);
-        s.set_route(1, &[4, 5, NONE_U32, NONE_U32, NONE_U32, NONE_U32], 2);
-        s.set_route(2, &[4; ROUTE_LANES], 6);
+        s.set_route(1, &[4, 5, NONE_U32, NONE_U32, NONE_U32, NONE_U32], 2, false);
+        s.set_route(2, &[4; ROUTE_LANES], 6, false);
         s.update(&[read(1, 1.0, 90.0, 10.0)], &[2], |_| (false, 5.0, 2.0));
         assert!(s.stale_routes().is_empty());
         assert!(s.track(2).is_none());
         assert_eq!(s.track(1).unwrap().state.route_len, 2);
+    }
+
+    #[test]
+    fn a_controlled_vehicle_arrives_at_the_end_of_its_last_edge_or_past_it() {
+        let mut s = Scene::new(0.1);
+        let mut r = read(1, 95.0, 90.0, 10.0); // lane 3, lane_pos 95
+        s.update(&[r, read(2, 95.0, 90.0, 10.0)], &[], |a| (a == 1, 5.0, 2.0));
+        let none = [NONE_U32; ROUTE_LANES];
+        s.set_route(1, &none, 0, true);
+        s.set_route(2, &none, 0, true); // not controlled: SUMO ends its trip
+        let len = |l: u32| (l == 3).then_some(100.0);
+        let mut out = Vec::new();
+        s.arrivals(len, 1.0, &mut out);
+        assert!(out.is_empty());
+        r.lane_pos = 99.5;
+        r.x = 99.5;
+        s.update(&[r], &[2], |_| unreachable!());
+        s.arrivals(len, 1.0, &mut out);
+        assert_eq!(out, [1]);
+        // off the network past the end of the last edge
+        r.lane = NONE_U32;
+        s.update(&[r], &[], |_| unreachable!());
+        assert!(s.stale_routes().is_empty());
+        s.arrivals(len, 1.0, &mut out);
+        assert_eq!(out, [1]);
+        s.remove(1);
+        assert!(s.is_empty());
     }
 
     #[test]

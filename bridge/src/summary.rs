@@ -194,6 +194,9 @@ pub struct Summary {
     pub place_failures: u64,
     /// Controlled vehicle-steps on no lane (placed off the network).
     pub off_lane_vehicle_steps: u64,
+    /// Controlled vehicles whose trip the bridge ended at the end of their route (SUMO does not
+    /// end the trip of a vehicle placed with `moveToXY`).
+    pub arrivals_by_bridge: u64,
 }
 
 impl Summary {

@@ -20,6 +20,8 @@ const LANE_CHANGE_MODE_DEFAULT: i32 = 1621;
 /// `moveToXY` keepRoute: bit 1 = exact position, bit 0 = map onto the vehicle's own route (so the
 /// route is kept; with bit 0 clear an off-route position replaces the route by one edge).
 pub const KEEP_ROUTE_EXACT_ON_ROUTE: i32 = 3;
+/// `vehicle.remove` reason: the vehicle arrived.
+const REMOVE_ARRIVED: i32 = 2;
 /// How far (m) `moveToXY` looks for a lane of the route to map the vehicle onto.
 const MATCH_THRESHOLD_M: f64 = 100.0;
 
@@ -198,6 +200,7 @@ struct Funcs {
     all_subscriptions: Py<PyAny>,
     next_links: Py<PyAny>,
     move_to_xy: Py<PyAny>,
+    remove: Py<PyAny>,
     set_speed: Py<PyAny>,
     speed_mode: Py<PyAny>,
     lane_change_mode: Py<PyAny>,
@@ -289,6 +292,7 @@ impl Sumo {
                 all_subscriptions: get(&l, "vehicle_getAllSubscriptionResults")?,
                 next_links: get(&l, "vehicle_getNextLinks")?,
                 move_to_xy: get(&l, "vehicle_moveToXY")?,
+                remove: get(&l, "vehicle_remove")?,
                 set_speed: get(&l, "vehicle_setSpeed")?,
                 speed_mode: get(&l, "vehicle_setSpeedMode")?,
                 lane_change_mode: get(&l, "vehicle_setLaneChangeMode")?,
@@ -672,6 +676,20 @@ impl Sumo {
             .bind(py)
             .call1((id, speed))
             .ctx("setSpeed")?;
+        Ok(())
+    }
+
+    /// Removes `agent` from the simulation as arrived (its trip ends; tripinfo is written).
+    pub fn remove_arrived(&mut self, py: Python<'_>, agent: u64) -> Result<(), SumoError> {
+        let Some(v) = self.vehicles.remove(&agent) else {
+            return Ok(());
+        };
+        self.by_name.remove(&v.sumo_id);
+        self.f
+            .remove
+            .bind(py)
+            .call1((v.handle.bind(py), REMOVE_ARRIVED))
+            .ctx("vehicle.remove")?;
         Ok(())
     }
 
