@@ -8,7 +8,7 @@ quickly, then a steady insertion rate holds it.
 
 Usage (with the project's venv, which has eclipse-sumo)::
 
-    .venv/bin/python scripts/make_scenario.py build/scenarios/grid [--check-steps 3000]
+    .venv/bin/python scripts/make_scenario.py --out build/scenarios/grid [--check-steps 3000]
 
 Writes ``grid.net.xml``, ``grid.trips.xml``, ``grid.rou.xml`` and ``grid.sumocfg`` into the folder.
 The same arguments give byte-identical files: the tools' "generated on <date>" header comments
@@ -143,18 +143,19 @@ def make(out: Path, cfg: GridConfig, name: str = "grid") -> Path:
 def network_stats(net: Path) -> dict[str, int]:
     """Counts junctions, traffic lights, edges and lanes of a .net.xml."""
     root = ET.parse(net).getroot()
-    junctions = [j for j in root.iter("junction") if j.get("type") not in ("internal", "dead_end")]
+    nodes = [j for j in root.iter("junction") if j.get("type") != "internal"]
     edges = [e for e in root.iter("edge") if e.get("function") != "internal"]
     lanes = [lane for e in edges for lane in e.iter("lane")]
     internal = [lane for e in root.iter("edge") if e.get("function") == "internal" for lane in e.iter("lane")]
     return {
-        "junctions": len(junctions),
-        "signalised_junctions": sum(j.get("type") == "traffic_light" for j in junctions),
+        "signalised_junctions": sum(j.get("type") == "traffic_light" for j in nodes),
         "traffic_lights": len(list(root.iter("tlLogic"))),
+        "other_nodes": sum(j.get("type") not in ("traffic_light", "dead_end") for j in nodes),  # turn lanes begin
+        "dead_ends": sum(j.get("type") == "dead_end" for j in nodes),  # where trips enter and leave
         "edges": len(edges),
         "lanes": len(lanes),
         "internal_lanes": len(internal),
-        "edges_with_3_lanes": sum(len(list(e.iter("lane"))) >= 3 for e in edges),
+        "edges_with_3_lanes": sum(len(list(e.iter("lane"))) >= 3 for e in edges),  # approaches with a turn lane
         "vehicles": 0,
     }
 
@@ -177,18 +178,22 @@ def check(sumocfg: Path, steps: int) -> None:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("out", type=Path, help="output folder (e.g. build/scenarios/grid)")
+    p.add_argument("out", type=Path, nargs="?", help="output folder (e.g. build/scenarios/grid)")
+    p.add_argument("--out", dest="out_opt", type=Path, help="output folder (same as the positional argument)")
     p.add_argument("--junctions", type=int, default=GridConfig.junctions, help="junctions per side")
     p.add_argument("--seed", type=int, default=GridConfig.seed, help="randomTrips seed")
     p.add_argument("--check-steps", type=int, default=0, help="run SUMO this many steps and print vehicle counts")
     a = p.parse_args()
+    out = a.out_opt or a.out
+    if out is None:
+        p.error("give the output folder (positional or --out)")
     cfg = GridConfig(junctions=a.junctions, seed=a.seed)
-    sumocfg = make(a.out, cfg)
+    sumocfg = make(out, cfg)
     stats = network_stats(sumocfg.with_name("grid.net.xml"))
     stats["vehicles"] = len(ET.parse(sumocfg.with_name("grid.rou.xml")).getroot().findall("vehicle"))
     print(f"wrote {sumocfg}")
     print("  " + ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in stats.items()))
-    for f in sorted(a.out.iterdir()):
+    for f in sorted(out.iterdir()):
         print(f"  {f.name}  sha256 {hashlib.sha256(f.read_bytes()).hexdigest()[:16]}")
     if a.check_steps > 0:
         check(sumocfg, a.check_steps)
