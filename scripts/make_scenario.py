@@ -150,8 +150,8 @@ def network_stats(net: Path) -> dict[str, int]:
     return {
         "signalised_junctions": sum(j.get("type") == "traffic_light" for j in nodes),
         "traffic_lights": len(list(root.iter("tlLogic"))),
-        "other_nodes": sum(j.get("type") not in ("traffic_light", "dead_end") for j in nodes),  # turn lanes begin
-        "dead_ends": sum(j.get("type") == "dead_end" for j in nodes),  # where trips enter and leave
+        # where a turn lane begins (64) and where the streets leave the grid (16)
+        "other_nodes": sum(j.get("type") != "traffic_light" for j in nodes),
         "edges": len(edges),
         "lanes": len(lanes),
         "internal_lanes": len(internal),
