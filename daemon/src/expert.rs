@@ -1,13 +1,23 @@
 //! The rule-based expert, the last rung of the fallback ladder: IDM longitudinally (towards the
-//! command's target speed, behind the leader, stopping at red) and pure pursuit laterally along
+//! command's target speed, behind the leader, stopping at red) and Stanley steering laterally along
 //! the command's path (the route centreline, or the target lane of a lane change).
 
 use crate::planner::Command;
 use crate::planner::situation::Situation;
 use crate::scene::map::MapIndex;
-use hilo_wire::kinematics::{MAX_STEER, clamp_control, wheelbase};
+use hilo_wire::kinematics::{MAX_STEER, clamp_control, wheelbase, wrap_angle};
 use hilo_wire::types::{AgentState, Maneuver};
 use nalgebra::Vector2;
+
+/// Stanley cross-track gain, 1/s.
+const STANLEY_GAIN: f32 = 1.2;
+/// Stanley softening speed, m/s.
+const STANLEY_SOFT: f32 = 1.0;
+/// Largest steering share of the cross-track term (keeps lane changes gentle), rad.
+const MAX_CROSS_TRACK: f32 = 0.25;
+
+/// Largest change of yaw rate in one step, rad/s.
+const MAX_YAW_CHANGE: f32 = 0.08;
 
 /// IDM parameters.
 #[derive(Debug, Clone, Copy)]
@@ -66,8 +76,15 @@ pub fn control(
         sit.speed_limit
     };
     let mut obstacle = sit.leader.map(|l| (l.gap, l.speed));
-    if let Some(d) = sit.stop {
-        let line = ((d - 1.0).max(0.0), 0.0);
+    // Stop lines (red), give-way points (crossing traffic first) and the end of a lane whose
+    // needed lane change has no gap yet are standing obstacles.
+    let lane_end =
+        (sit.change.is_some() && sit.change_blocked).then(|| sit.path.end_of(map, 0) - 2.0);
+    for d in [sit.stop.map(|d| d - 1.0), sit.yield_at, lane_end]
+        .into_iter()
+        .flatten()
+    {
+        let line = (d.max(0.0), 0.0);
         if obstacle.is_none_or(|(g, _)| line.0 < g) {
             obstacle = Some(line);
         }
@@ -86,24 +103,30 @@ pub fn control(
         accel = accel.min(0.0);
     }
 
-    // Pure pursuit from the rear axle to a point on the path at the look-ahead distance.
+    // Stanley steering for the front-bumper reference: the path's heading a little ahead plus a
+    // cross-track term that brings the front point back onto the path.
     let path = if cmd.valid { &cmd.path } else { &sit.path };
-    let wb = wheelbase(me.length);
-    let heading = Vector2::new(me.heading.cos(), me.heading.sin());
-    let rear = Vector2::new(me.x, me.y) - heading * wb;
-    let look = (0.8 * v + 4.0).clamp(4.0, 18.0);
-    // Start the look-ahead from the agent's own projection on the path.
-    let (s_here, _) = path
-        .locate(map, Vector2::new(me.x, me.y), 20.0, 1.0)
-        .unwrap_or((0.0, 0.0));
-    let (target, _, _) = path.at(map, s_here + look);
-    let to = target - rear;
-    let alpha = heading.y.atan2(heading.x);
-    let alpha = to.y.atan2(to.x) - alpha;
-    let ld = to.norm().max(1.0);
-    let steer = (2.0 * wb * alpha.sin() / ld)
+    let p = Vector2::new(me.x, me.y);
+    let (s_here, lat) = path.locate(map, p, 20.0, 1.0).unwrap_or((0.0, 0.0));
+    let preview = (0.3 * v).clamp(0.5, 4.0);
+    let (_, dir, _) = path.at(map, s_here + preview);
+    let heading_err = wrap_angle(dir.y.atan2(dir.x) - me.heading);
+    let cross = (STANLEY_GAIN * lat / (v + STANLEY_SOFT))
         .atan()
-        .clamp(-MAX_STEER, MAX_STEER);
+        .clamp(-MAX_CROSS_TRACK, MAX_CROSS_TRACK);
+    let steer = (heading_err - cross).clamp(-MAX_STEER, MAX_STEER);
+    // Limit how fast the yaw rate may change, so the path is followed without jerks.
+    let wb = wheelbase(me.length);
+    let steer = if v > 0.5 {
+        let yaw = v * steer.sin() / wb;
+        let limited = yaw.clamp(me.yaw_rate - MAX_YAW_CHANGE, me.yaw_rate + MAX_YAW_CHANGE);
+        (limited * wb / v)
+            .clamp(-1.0, 1.0)
+            .asin()
+            .clamp(-MAX_STEER, MAX_STEER)
+    } else {
+        steer
+    };
     clamp_control(accel, steer)
 }
 
@@ -130,6 +153,8 @@ mod tests {
             stop: None,
             speed_limit: 13.9,
             change: None,
+            change_blocked: false,
+            yield_at: None,
         };
         (map, me, sit)
     }

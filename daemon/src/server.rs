@@ -56,6 +56,7 @@ fn ipc<E: std::fmt::Debug>(what: &str) -> impl FnOnce(E) -> ServeError + '_ {
 /// A session and its per-step working buffers.
 struct Slot {
     session: Session,
+    paths: Vec<Path>,
     situations: Vec<Situation>,
     commands: Vec<Command>,
     grid: AgentGrid,
@@ -349,6 +350,7 @@ impl Server {
         let n = c.max_agents as usize;
         self.slots.push(Slot {
             session: Session::new(id, name, index, n, c.signal_slots as usize, c.dt),
+            paths: Vec::with_capacity(n),
             situations: Vec::with_capacity(n),
             commands: vec![Command::none(); n],
             grid: AgentGrid::default(),
@@ -497,25 +499,21 @@ impl Server {
             slot.grid.rebuild(sess.agents.iter().map(|a| {
                 (a.error == ErrorCode::None).then(|| nalgebra::Vector2::new(a.state.x, a.state.y))
             }));
+            situation::paths(&sess.map, &sess.agents, &mut slot.paths);
             slot.situations.clear();
             for i in 0..sess.agents.len() {
                 let sit = if sess.agents[i].error == ErrorCode::None {
                     situation::assess(
                         &sess.map,
                         &sess.agents,
+                        &slot.paths,
                         &slot.grid,
                         &sess.signals,
                         i,
                         &mut self.scratch,
                     )
                 } else {
-                    Situation {
-                        path: Path::on(0, 0.0),
-                        leader: None,
-                        stop: None,
-                        speed_limit: 1.0,
-                        change: None,
-                    }
+                    Situation::none()
                 };
                 slot.situations.push(sit);
             }
@@ -696,7 +694,7 @@ impl Server {
             let end = start + owner[start..].iter().take_while(|o| o.0 == v).count();
             let slot = &self.slots[self.batch_order[v as usize]];
             let every = self.cfg.record_every;
-            if slot.session.record || (every > 0 && slot.session.step % every == 0) {
+            if slot.session.record || (every > 0 && slot.session.step.is_multiple_of(every)) {
                 let d = dir.join(format!("step_{}_{}", slot.session.id, slot.session.step));
                 if let Err(e) =
                     record::write_session_rows(&d, &job.batch, start..end, Some(&job.out))

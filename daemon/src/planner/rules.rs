@@ -98,7 +98,24 @@ pub fn decide(
             target = 0.0;
             stop_at = Some(l.gap.max(0.0));
         }
-    } else if let Some((side, lane)) = sit.change {
+    } else if let Some(d) = sit.yield_at
+        && d < (2.0 * stopping_distance(v) + 10.0).max(25.0)
+    {
+        // Crossing traffic goes first: slow down and, when close, stop before the crossing.
+        maneuver = if d < 8.0 {
+            Maneuver::Stop
+        } else {
+            Maneuver::Yield
+        };
+        target = if maneuver == Maneuver::Stop {
+            0.0
+        } else {
+            target.min((2.0 * RAMP_DOWN * d).sqrt())
+        };
+        stop_at = Some(d + 1.0);
+    } else if let Some((side, lane)) = sit.change
+        && !sit.change_blocked
+    {
         maneuver = match side {
             Side::Left => Maneuver::ChangeLeft,
             Side::Right => Maneuver::ChangeRight,
@@ -113,6 +130,12 @@ pub fn decide(
             &me.route[..(me.route_len as usize).min(me.route.len())],
             60.0,
         );
+    } else if sit.change.is_some() && sit.change_blocked && sit.path.end_of(map, 0) < 40.0 {
+        // The lane change the route needs has no gap yet: wait near the end of the lane.
+        maneuver = Maneuver::Yield;
+        let d = (sit.path.end_of(map, 0) - 2.0).max(0.0);
+        target = target.min((2.0 * RAMP_DOWN * d).sqrt()).min(5.0);
+        stop_at = Some(d + 1.0);
     } else if v < 0.85 * target {
         maneuver = Maneuver::Accelerate;
     }
@@ -171,6 +194,8 @@ mod tests {
             stop: None,
             speed_limit: 13.9,
             change: None,
+            change_blocked: false,
+            yield_at: None,
         }
     }
 

@@ -42,6 +42,25 @@ pub struct Situation {
     pub speed_limit: f32,
     /// A lane change the route needs: side and the target lane.
     pub change: Option<(Side, u32)>,
+    /// The needed lane change has no gap in the target lane now.
+    pub change_blocked: bool,
+    /// Distance to a point where the agent must wait to give way to crossing traffic, m.
+    pub yield_at: Option<f32>,
+}
+
+impl Situation {
+    /// The situation of an agent that is not planned (refused or not controlled).
+    pub fn none() -> Self {
+        Self {
+            path: Path::on(0, 0.0),
+            leader: None,
+            stop: None,
+            speed_limit: 1.0,
+            change: None,
+            change_blocked: false,
+            yield_at: None,
+        }
+    }
 }
 
 /// Look-ahead along the path for leaders and signals, m.
@@ -53,13 +72,85 @@ pub fn horizon(speed: f32) -> f32 {
 #[derive(Debug, Default)]
 pub struct Scratch {
     near: Vec<(f32, u32)>,
+    pts: Vec<Vector2<f32>>,
 }
 
-/// The situation of agent `i`. `agents` are the session's agents of this step, `grid` their spatial
-/// hash, `signals` the step's signal states.
+/// The path of every agent (refused agents get a placeholder): the first pass, so that the second
+/// can look at where the others are going.
+pub fn paths(map: &MapIndex, agents: &[Agent], out: &mut Vec<Path>) {
+    out.clear();
+    out.extend(agents.iter().map(|a| {
+        if a.error == ErrorCode::None {
+            Path::of_agent(map, &a.state, horizon(a.state.speed) + 10.0)
+        } else {
+            Path::on(0, 0.0)
+        }
+    }));
+}
+
+/// Whether the agent is inside a junction, and whether its way into (or through) the next
+/// junction has priority: a green `G`, or an unsignalled priority link.
+fn junction_priority(map: &MapIndex, path: &Path, signals: &[u8]) -> (bool, bool) {
+    let lanes = path.lanes();
+    let inside = map.lane(lanes[0]).internal;
+    for k in 0..lanes.len().saturating_sub(1) {
+        let here = map.lane(lanes[k]);
+        if here.internal || !map.lane(lanes[k + 1]).internal {
+            continue;
+        }
+        let Some(link) = here.link_to(lanes[k + 1]) else {
+            break;
+        };
+        let priority = if link.slot != NONE_U32 {
+            signals.get(link.slot as usize).copied() == Some(hilo_wire::types::SIGNAL_GREEN)
+        } else {
+            link.priority
+        };
+        return (inside, priority);
+    }
+    (inside, true)
+}
+
+/// Spacing of the samples used to find where two paths cross, m.
+const CONFLICT_STEP: f32 = 2.0;
+/// Look-ahead for crossing conflicts, m.
+const CONFLICT_HORIZON: f32 = 40.0;
+
+/// The first point where the corridors of two paths overlap: distances along each, if any.
+fn crossing(
+    map: &MapIndex,
+    a: &Path,
+    b: &Path,
+    clearance: f32,
+    ha: f32,
+    hb: f32,
+    pts: &mut Vec<Vector2<f32>>,
+) -> Option<(f32, f32)> {
+    pts.clear();
+    let mut s = 0.0;
+    let hb = hb.min(b.length(map));
+    while s <= hb {
+        pts.push(b.at(map, s).0);
+        s += CONFLICT_STEP;
+    }
+    let ha = ha.min(a.length(map));
+    let mut s = 0.0;
+    while s <= ha {
+        let p = a.at(map, s).0;
+        if let Some(l) = pts.iter().position(|q| (p - q).norm() < clearance) {
+            return Some((s, l as f32 * CONFLICT_STEP));
+        }
+        s += CONFLICT_STEP;
+    }
+    None
+}
+
+/// The situation of agent `i`. `agents` are the session's agents of this step, `paths` theirs
+/// (from [`paths`]), `grid` their spatial hash, `signals` the step's signal states.
 pub fn assess(
     map: &MapIndex,
     agents: &[Agent],
+    paths: &[Path],
     grid: &AgentGrid,
     signals: &[u8],
     i: usize,
@@ -68,7 +159,7 @@ pub fn assess(
     let me = &agents[i].state;
     let h = horizon(me.speed);
     let route = &me.route[..(me.route_len as usize).min(me.route.len())];
-    let path = Path::of_agent(map, me, h + 10.0);
+    let path = paths[i];
     let lane = map.lane(me.lane);
 
     // A lane change is needed when the route continues from a neighbour lane, not from this one.
@@ -125,32 +216,130 @@ pub fn assess(
         }
     }
 
-    // Leader: the nearest agent ahead whose footprint overlaps the path's corridor.
+    // Leader: the nearest agent ahead whose footprint overlaps the path's corridor. Crossing
+    // traffic: the first point where another path crosses ours, and who goes first there.
     scratch.near.clear();
     let p = Vector2::new(me.x, me.y);
     grid.near(p, h, i as u32, &mut scratch.near);
     let mut leader: Option<Leader> = None;
-    for &(_, j) in &scratch.near {
+    let mut yield_at: Option<f32> = None;
+    let (me_inside, me_priority) = junction_priority(map, &path, signals);
+    let near_junction = me_inside || path.lanes().iter().any(|&l| map.lane(l).internal);
+    for k in 0..scratch.near.len() {
+        let (dist, j) = scratch.near[k];
         let other = &agents[j as usize];
         if other.error != ErrorCode::None {
             continue;
         }
         let o: &AgentState = &other.state;
-        let Some((s, lat)) = path.locate(map, Vector2::new(o.x, o.y), h, 2.0) else {
-            continue;
+        // Its footprint's front and rear: either inside our corridor makes it a leader.
+        let front = Vector2::new(o.x, o.y);
+        let rear = front - Vector2::new(o.heading.cos(), o.heading.sin()) * o.length;
+        let corridor = 0.5 * (me.width + o.width) + 0.2;
+        let on_front = path
+            .locate(map, front, h, 2.0)
+            .filter(|&(s, lat)| lat.abs() <= corridor && s >= 0.5);
+        let on_rear = path
+            .locate(map, rear, h, 2.0)
+            .filter(|&(s, lat)| lat.abs() <= corridor && s >= 0.0);
+        let gap = match (on_front, on_rear) {
+            (_, Some((sr, _))) => Some(sr),
+            (Some((sf, _)), None) => Some((sf - o.length).max(0.0)),
+            (None, None) => None,
         };
-        if lat.abs() > 0.5 * (me.width + o.width) + 0.2 || s < 0.5 {
+        if let Some(gap) = gap {
+            if leader.is_none_or(|l| gap < l.gap) {
+                let (_, dir, _) = path.at(map, gap);
+                let v = o.speed * (dir.x * o.heading.cos() + dir.y * o.heading.sin());
+                leader = Some(Leader {
+                    agent: j,
+                    gap,
+                    speed: v.max(0.0),
+                });
+            }
             continue;
         }
-        let gap = (s - o.length).max(0.0);
-        if leader.is_none_or(|l| gap < l.gap) {
-            let (_, dir, _) = path.at(map, s);
-            let v = o.speed * (dir.x * o.heading.cos() + dir.y * o.heading.sin());
-            leader = Some(Leader {
-                agent: j,
-                gap,
-                speed: v.max(0.0),
-            });
+        if path
+            .locate(map, front, h, 2.0)
+            .is_some_and(|(_, lat)| lat.abs() <= corridor)
+        {
+            continue; // behind us on our path: a follower
+        }
+        if !near_junction || dist > CONFLICT_HORIZON {
+            continue;
+        }
+        // Followers on our own path are not conflicts.
+        if paths[j as usize]
+            .locate(map, p, 20.0, 2.0)
+            .is_some_and(|(_, lat)| lat.abs() < 0.5 * (me.width + o.width))
+        {
+            continue;
+        }
+        let clearance = 0.5 * (me.width + o.width) + 0.3;
+        let hb = (o.speed * 4.0 + 10.0).clamp(10.0, CONFLICT_HORIZON);
+        let Some((s_me, s_o)) = crossing(
+            map,
+            &path,
+            &paths[j as usize],
+            clearance,
+            CONFLICT_HORIZON.min(h),
+            hb,
+            &mut scratch.pts,
+        ) else {
+            continue;
+        };
+        if s_me < 1.0 {
+            continue; // already side by side at the crossing: too late to yield, braking does not help
+        }
+        let t_me = s_me / me.speed.max(1.0);
+        let t_o = s_o / o.speed.max(1.0);
+        if t_me > 6.0 {
+            continue;
+        }
+        let (o_inside, o_priority) = junction_priority(map, &paths[j as usize], signals);
+        let o_committed = s_o < o.length + 1.0 || (o_inside && !me_inside);
+        let give_way = if o_committed {
+            true
+        } else if me_inside && !o_inside {
+            false
+        } else if o_priority != me_priority {
+            o_priority
+        } else if (t_me - t_o).abs() > 0.5 {
+            t_o < t_me
+        } else {
+            o.id < me.id
+        };
+        if give_way {
+            let at = (s_me - 0.5 * o.width - 2.0).max(0.0);
+            if yield_at.is_none_or(|y| at < y) {
+                yield_at = Some(at);
+            }
+        }
+    }
+
+    // A needed lane change waits for a gap beside: nobody on the target lane within the
+    // distances the two speeds need.
+    let mut change_blocked = false;
+    if let Some((_, target)) = change {
+        let t = map.lane(target);
+        let (s_me, _, _) = t.project(p);
+        for &(_, j) in &scratch.near {
+            let o = &agents[j as usize].state;
+            if agents[j as usize].error != ErrorCode::None {
+                continue;
+            }
+            let (s_o, lat, _) = t.project(Vector2::new(o.x, o.y));
+            if lat.abs() > 0.5 * t.width + 0.5 * o.width {
+                continue;
+            }
+            let ahead = s_o - o.length - s_me;
+            let behind = s_me - me.length - s_o;
+            if (s_o >= s_me && ahead < (0.6 * me.speed).max(4.0))
+                || (s_o < s_me && behind < (1.0 * o.speed).max(4.0))
+            {
+                change_blocked = true;
+                break;
+            }
         }
     }
 
@@ -160,6 +349,8 @@ pub fn assess(
         stop,
         speed_limit: lane.speed_limit.max(1.0),
         change,
+        change_blocked,
+        yield_at,
     }
 }
 
@@ -167,7 +358,9 @@ pub fn assess(
 mod tests {
     use super::*;
     use crate::scene::map::tests::two_lane_road;
-    use hilo_wire::types::{AGENT_CONTROLLED, SIGNAL_GREEN};
+    use hilo_wire::types::{
+        AGENT_CONTROLLED, LANE_INTERNAL, LINK_PRIORITY, MapElement, SIGNAL_GREEN,
+    };
 
     fn agent(x: f32, lane: u32, y: f32, speed: f32) -> Agent {
         Agent {
@@ -188,6 +381,20 @@ mod tests {
         }
     }
 
+    fn run(map: &MapIndex, agents: &[Agent], signals: &[u8], i: usize) -> Situation {
+        let mut p = Vec::new();
+        paths(map, agents, &mut p);
+        assess(
+            map,
+            agents,
+            &p,
+            &grid(agents),
+            signals,
+            i,
+            &mut Scratch::default(),
+        )
+    }
+
     fn grid(agents: &[Agent]) -> AgentGrid {
         let mut g = AgentGrid::default();
         g.rebuild(
@@ -206,14 +413,7 @@ mod tests {
             agent(30.0, 0, 0.0, 5.0),
             agent(20.0, 1, 3.2, 5.0),
         ];
-        let s = assess(
-            &map,
-            &agents,
-            &grid(&agents),
-            &[SIGNAL_GREEN],
-            0,
-            &mut Scratch::default(),
-        );
+        let s = run(&map, &agents, &[SIGNAL_GREEN], 0);
         let l = s.leader.unwrap();
         assert_eq!(l.agent, 1);
         assert!((l.gap - 15.5).abs() < 0.1, "gap {}", l.gap); // 30 − 10 − 4.5 m length
@@ -224,15 +424,51 @@ mod tests {
     fn a_red_signal_puts_a_stop_line_at_the_lane_end() {
         let map = MapIndex::build(&two_lane_road(), 1).unwrap();
         let agents = [agent(80.0, 0, 0.0, 10.0)];
-        let s = assess(
-            &map,
-            &agents,
-            &grid(&agents),
-            &[SIGNAL_RED],
-            0,
-            &mut Scratch::default(),
-        );
+        let s = run(&map, &agents, &[SIGNAL_RED], 0);
         assert!((s.stop.unwrap() - 20.0).abs() < 1e-3);
+    }
+
+    #[test]
+    fn crossing_traffic_already_in_the_junction_goes_first() {
+        // A junction: lane 0 runs east into internal lane 2; lane 1 runs north into internal
+        // lane 3; the two internal lanes cross at (100, 0).
+        let map = MapIndex::build(
+            &[
+                MapElement::lane(0, "w_0", 13.9, 3.2, 90.0, 0),
+                MapElement::point(0.0, 0.0),
+                MapElement::point(90.0, 0.0),
+                MapElement::successor(2, NONE_U32, 0),
+                MapElement::lane(1, "s_0", 13.9, 3.2, 90.0, 0),
+                MapElement::point(100.0, -100.0),
+                MapElement::point(100.0, -10.0),
+                MapElement::successor(3, NONE_U32, LINK_PRIORITY),
+                MapElement::lane(2, ":j_0", 13.9, 3.2, 20.0, LANE_INTERNAL),
+                MapElement::point(90.0, 0.0),
+                MapElement::point(110.0, 0.0),
+                MapElement::lane(3, ":j_1", 13.9, 3.2, 20.0, LANE_INTERNAL),
+                MapElement::point(100.0, -10.0),
+                MapElement::point(100.0, 10.0),
+            ],
+            0,
+        )
+        .unwrap();
+        let mut east = agent(75.0, 0, 0.0, 8.0);
+        east.state.route = [2, NONE_U32, NONE_U32, NONE_U32, NONE_U32, NONE_U32];
+        let mut north = agent(0.0, 3, 0.0, 8.0);
+        north.state.id = 500;
+        north.state.x = 100.0;
+        north.state.y = -8.0;
+        north.state.heading = core::f32::consts::FRAC_PI_2;
+        north.state.route_len = 0;
+        let agents = [east, north];
+        let s = run(&map, &agents, &[], 0);
+        let y = s
+            .yield_at
+            .expect("the car not yet in the junction gives way");
+        assert!(y < 25.0 - 1.6, "stops before the crossing, got {y}");
+        assert!(s.leader.is_none());
+        // The car already in the junction does not wait for the one approaching.
+        assert!(run(&map, &agents, &[], 1).yield_at.is_none());
     }
 
     #[test]
@@ -240,14 +476,7 @@ mod tests {
         let map = MapIndex::build(&two_lane_road(), 1).unwrap();
         // On lane 1 (left), but the route continues on lane 2, reachable only from lane 0.
         let agents = [agent(10.0, 1, 3.2, 10.0)];
-        let s = assess(
-            &map,
-            &agents,
-            &grid(&agents),
-            &[SIGNAL_GREEN],
-            0,
-            &mut Scratch::default(),
-        );
+        let s = run(&map, &agents, &[SIGNAL_GREEN], 0);
         assert_eq!(s.change, Some((Side::Right, 0)));
     }
 }

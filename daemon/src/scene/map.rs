@@ -345,6 +345,23 @@ impl MapIndex {
         &self.lanes[i as usize]
     }
 
+    /// The lane nearest to `p` whose direction there is within 60° of `heading`, if one is within
+    /// `max_dist` metres: for agents the simulator reports off any lane (e.g. mid-junction).
+    pub fn match_lane(&self, p: Vector2<f32>, heading: f32, max_dist: f32) -> Option<u32> {
+        let mut cand = Vec::new();
+        self.lanes_near(p, max_dist, &mut cand);
+        let dir = Vector2::new(heading.cos(), heading.sin());
+        cand.into_iter()
+            .filter_map(|l| {
+                let lane = self.lane(l);
+                let (s, _, d) = lane.project(p);
+                let (_, ld) = lane.at(s);
+                (d <= max_dist && ld.dot(&dir) > 0.5).then_some((d, l))
+            })
+            .min_by(|a, b| a.0.total_cmp(&b.0))
+            .map(|(_, l)| l)
+    }
+
     /// Appends to `out` the lanes with a grid cell within `radius` of `p` (each once, unordered).
     pub fn lanes_near(&self, p: Vector2<f32>, radius: f32, out: &mut Vec<u32>) {
         let (cx, cy) = cell_of(p);
@@ -412,6 +429,16 @@ pub(crate) mod tests {
         let mut out = Vec::new();
         map.lanes_near(Vector2::new(140.0, 0.0), 5.0, &mut out);
         assert!(out.contains(&2));
+    }
+
+    #[test]
+    fn matches_an_off_lane_position_to_the_nearest_lane_going_its_way() {
+        let map = MapIndex::build(&two_lane_road(), 1).unwrap();
+        assert_eq!(map.match_lane(Vector2::new(50.0, 2.9), 0.0, 5.0), Some(1));
+        assert_eq!(map.match_lane(Vector2::new(50.0, 0.4), 0.1, 5.0), Some(0));
+        // Facing the other way: no lane goes there.
+        assert_eq!(map.match_lane(Vector2::new(50.0, 0.4), 3.1, 5.0), None);
+        assert_eq!(map.match_lane(Vector2::new(50.0, 40.0), 0.0, 5.0), None);
     }
 
     #[test]

@@ -9,6 +9,9 @@ use hilo_wire::types::{AGENT_CONTROLLED, AgentState, ErrorCode, NONE_U32, StepHe
 use std::collections::HashMap;
 use std::time::Instant;
 
+/// How far from a lane an agent reported off-lane may be and still be matched to it, m.
+pub const OFF_LANE_MATCH: f32 = 6.0;
+
 /// One past state of an agent.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct Snapshot {
@@ -270,6 +273,15 @@ impl Session {
         self.agents.clear();
         let mut first: Option<Refusal> = None;
         for (i, a) in agents.iter().enumerate() {
+            // An agent reported off any lane is matched to the nearest lane going its way.
+            let mut matched = *a;
+            if a.lane == NONE_U32 && a.x.is_finite() && a.y.is_finite() && a.heading.is_finite() {
+                matched.lane = self
+                    .map
+                    .match_lane(nalgebra::Vector2::new(a.x, a.y), a.heading, OFF_LANE_MATCH)
+                    .unwrap_or(NONE_U32);
+            }
+            let a = &matched;
             let check = validate(a, self.map.len());
             let error = match &check {
                 Ok(()) => ErrorCode::None,
@@ -392,6 +404,14 @@ fn validate(a: &AgentState, lanes: usize) -> Result<(), (ErrorCode, String)> {
         return Err((
             ErrorCode::OutOfRange,
             format!("size {} × {} m is not a vehicle", a.length, a.width),
+        ));
+    }
+    if a.lane == NONE_U32 {
+        return Err((
+            ErrorCode::UnknownLane,
+            format!(
+                "field `lane` is unset and no lane of the map is within {OFF_LANE_MATCH} m going its way"
+            ),
         ));
     }
     if a.lane as usize >= lanes {
