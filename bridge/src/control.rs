@@ -6,6 +6,10 @@ use crate::scene::{Applied, Scene};
 use hilo_wire::kinematics::{self, wrap_angle};
 use hilo_wire::{AgentControl, ErrorCode, Source};
 
+/// Steps a driven vehicle may spend on no lane of its route before it is mapped onto whatever
+/// lane it is on (and rerouted from there): it missed its turn or left the road.
+pub const REMAP_AFTER_STEPS: u32 = 3;
+
 /// What to do with one controlled vehicle this step.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Actuation {
@@ -15,6 +19,8 @@ pub enum Actuation {
         agent: u64,
         /// What was applied.
         applied: Applied,
+        /// The vehicle has been off its route for a while: map it onto whatever lane is there.
+        remap: bool,
     },
     /// Let SUMO's driver model drive it this step.
     Release {
@@ -90,8 +96,13 @@ pub fn plan(
                 accel: (to.speed - from.speed) / dt,
                 yaw_rate: wrap_angle(to.heading - from.heading) / dt,
             };
+            let remap = track.off_lane_steps() >= REMAP_AFTER_STEPS;
             track.drive(applied);
-            out.push(Actuation::Place { agent, applied });
+            out.push(Actuation::Place {
+                agent,
+                applied,
+                remap,
+            });
             answered.insert(agent);
             match Source::from_u32(c.source) {
                 Some(Source::Model) => counts.model += 1,
@@ -162,7 +173,10 @@ mod tests {
         let counts = plan(&mut s, &[1, 2, 3], Some(&controls), 0.1, &mut out);
         assert_eq!(counts.model, 2);
         assert_eq!(out.len(), 2); // the context vehicle is not actuated
-        let Actuation::Place { agent: 1, applied } = out[0] else {
+        let Actuation::Place {
+            agent: 1, applied, ..
+        } = out[0]
+        else {
             panic!("{:?}", out[0])
         };
         assert!((applied.pose.speed - 10.2).abs() < 1e-5);

@@ -18,7 +18,7 @@ use crate::summary::{
     BridgeSplit, CollisionParty, DaemonSummary, Percentiles, StageMedians, StepCsv, StepRow,
     Summary, SummaryError, VehicleCounts, write_collisions,
 };
-use crate::sumo::{Sumo, SumoError, SumoOptions, VehicleRead};
+use crate::sumo::{Placement, Sumo, SumoError, SumoOptions, VehicleRead};
 use hilo_wire::service::{Ipc, ServiceNames};
 use hilo_wire::{AgentControl, ErrorCode, NONE_U32, ROUTE_LANES, SIGNAL_NONE, read_str};
 use iceoryx2::prelude::*;
@@ -269,6 +269,7 @@ impl Loop {
         let mut off_lane_steps = 0u64;
         let mut arrived: Vec<u64> = Vec::new();
         let mut arrivals = 0u64;
+        let mut remaps = 0u64;
         let mut refusals_logged = 0u32;
         let mut partial_logged = 0u32;
         let mut stopped_early = None;
@@ -405,16 +406,21 @@ impl Loop {
             // Apply.
             for act in &acts {
                 match *act {
-                    Actuation::Place { agent, applied } => {
+                    Actuation::Place {
+                        agent,
+                        applied,
+                        remap,
+                    } => {
                         let p = applied.pose;
-                        if let Err(e) = sumo.place(
-                            py,
-                            agent,
-                            p.x as f64,
-                            p.y as f64,
-                            sumo_angle(p.heading),
-                            p.speed as f64,
-                        ) {
+                        let placement = Placement {
+                            x: p.x as f64,
+                            y: p.y as f64,
+                            angle_deg: sumo_angle(p.heading),
+                            speed: p.speed as f64,
+                            remap,
+                        };
+                        remaps += remap as u64;
+                        if let Err(e) = sumo.place(py, agent, &placement) {
                             if place_failures < 5 {
                                 tracing::warn!(
                                     "placing agent {agent} failed ({e}); SUMO drives it this step"
@@ -452,6 +458,7 @@ impl Loop {
             let t_metrics = Instant::now();
 
             sumo.step(py)?;
+            sumo.reroute_remapped(py);
             sumo.collisions(py, &mut sumo_collisions)?;
             let t_end = Instant::now();
             steps_done = k + 1;
@@ -606,6 +613,7 @@ impl Loop {
             place_failures,
             off_lane_vehicle_steps: off_lane_steps,
             arrivals_by_bridge: arrivals,
+            remaps,
         };
         summary.write(out_dir)?;
         Ok(summary)

@@ -46,6 +46,10 @@ pub struct Track {
     final_edge: bool,
     /// Whether the vehicle has been seen before (so differences are defined).
     seen_before: bool,
+    /// Consecutive steps on no lane.
+    off_lane_steps: u32,
+    /// Whether the bridge placed the vehicle for this step (else SUMO drove it).
+    placed: bool,
 }
 
 /// A control applied by the bridge: the pose it leads to and the implied accel and yaw rate.
@@ -73,6 +77,11 @@ impl Track {
     /// Records that the bridge placed the vehicle at `applied.pose` for the next step.
     pub fn drive(&mut self, applied: Applied) {
         self.next = Some(applied);
+    }
+
+    /// Consecutive steps SUMO has placed the vehicle on no lane of its route.
+    pub fn off_lane_steps(&self) -> u32 {
+        self.off_lane_steps
     }
 
     /// Records that SUMO drives the vehicle this step.
@@ -132,10 +141,13 @@ impl Scene {
                     route_lane: NONE_U32,
                     final_edge: false,
                     seen_before: false,
+                    off_lane_steps: 0,
+                    placed: false,
                 }
             });
             let prev = track.state;
             let s = &mut track.state;
+            track.placed = track.next.is_some();
             match track.next.take() {
                 Some(applied) => {
                     s.x = applied.pose.x;
@@ -165,6 +177,11 @@ impl Scene {
             }
             s.lane = r.lane;
             s.lane_pos = r.lane_pos as f32;
+            track.off_lane_steps = if r.lane == NONE_U32 {
+                track.off_lane_steps + 1
+            } else {
+                0
+            };
             track.seen_before = true;
             // Off the network the last route is kept (and the final-edge mark with it).
             if r.lane != track.route_lane && r.lane != NONE_U32 {
@@ -195,9 +212,10 @@ impl Scene {
         }
     }
 
-    /// Controlled vehicles that have reached the end of their route: on the last edge within
-    /// `slack` m of its end (`lane_length(lane)`), or off the network after it. SUMO never ends the
-    /// trip of a vehicle placed with `moveToXY`, so the bridge removes these as arrived.
+    /// Vehicles the bridge placed that have reached the end of their route: on the last edge
+    /// within `slack` m of its end (`lane_length(lane)`), or off the network after it. SUMO never
+    /// ends the trip of a vehicle placed with `moveToXY`, so the bridge removes these as arrived
+    /// (SUMO-driven vehicles, controlled or not, end their trips themselves).
     pub fn arrivals(
         &self,
         lane_length: impl Fn(u32) -> Option<f32>,
@@ -209,7 +227,7 @@ impl Scene {
             let Some(t) = self.tracks.get(a) else {
                 continue;
             };
-            if !t.controlled || !t.final_edge {
+            if !t.placed || !t.final_edge {
                 continue;
             }
             let s = &t.state;
@@ -403,13 +421,33 @@ mod tests {
         let mut out = Vec::new();
         s.arrivals(len, 1.0, &mut out);
         assert!(out.is_empty());
+        let place = |s: &mut Scene, x: f32| {
+            let pose = Pose {
+                x,
+                y: 0.0,
+                heading: 0.0,
+                speed: 10.0,
+            };
+            s.track_mut(1).unwrap().drive(Applied {
+                pose,
+                accel: 0.0,
+                yaw_rate: 0.0,
+            });
+        };
         r.lane_pos = 99.5;
         r.x = 99.5;
+        // SUMO drove it to the end: SUMO ends the trip
         s.update(&[r], &[2], |_| unreachable!());
+        s.arrivals(len, 1.0, &mut out);
+        assert!(out.is_empty());
+        // the bridge placed it there: the bridge ends the trip
+        place(&mut s, 99.5);
+        s.update(&[r], &[], |_| unreachable!());
         s.arrivals(len, 1.0, &mut out);
         assert_eq!(out, [1]);
         // off the network past the end of the last edge
         r.lane = NONE_U32;
+        place(&mut s, 101.0);
         s.update(&[r], &[], |_| unreachable!());
         assert!(s.stale_routes().is_empty());
         s.arrivals(len, 1.0, &mut out);

@@ -20,6 +20,9 @@ const LANE_CHANGE_MODE_DEFAULT: i32 = 1621;
 /// `moveToXY` keepRoute: bit 1 = exact position, bit 0 = map onto the vehicle's own route (so the
 /// route is kept; with bit 0 clear an off-route position replaces the route by one edge).
 pub const KEEP_ROUTE_EXACT_ON_ROUTE: i32 = 3;
+/// `moveToXY` keepRoute: bit 1 only = exact position, mapped onto any lane (an edge off the route
+/// replaces the route; see [`Sumo::reroute_remapped`]).
+pub const KEEP_ROUTE_EXACT_ANYWHERE: i32 = 2;
 /// `vehicle.remove` reason: the vehicle arrived.
 const REMOVE_ARRIVED: i32 = 2;
 /// How far (m) `moveToXY` looks for a lane of the route to map the vehicle onto.
@@ -142,6 +145,23 @@ pub fn output_prefix(out: &Path) -> String {
     p
 }
 
+/// Where to put a vehicle hilo drives.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Placement {
+    /// Front bumper centre x, m.
+    pub x: f64,
+    /// Front bumper centre y, m.
+    pub y: f64,
+    /// SUMO angle, degrees clockwise from north.
+    pub angle_deg: f64,
+    /// Speed, m/s.
+    pub speed: f64,
+    /// Map onto whatever lane is there (the vehicle left its route): the route is replaced and
+    /// recomputed to the old destination after the step. Otherwise the vehicle is mapped onto its
+    /// own route, which is kept.
+    pub remap: bool,
+}
+
 /// One vehicle as read from SUMO this step.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct VehicleRead {
@@ -180,6 +200,8 @@ pub struct VehicleInfo {
     subscribed: bool,
     /// Whether hilo currently overrides its speed (speed mode 0).
     remote: bool,
+    /// Destination edge to route to after a placement off the route.
+    reroute_to: Option<String>,
 }
 
 /// Python function handles (unbound, so they can live in a struct).
@@ -201,6 +223,8 @@ struct Funcs {
     next_links: Py<PyAny>,
     move_to_xy: Py<PyAny>,
     remove: Py<PyAny>,
+    route: Py<PyAny>,
+    change_target: Py<PyAny>,
     set_speed: Py<PyAny>,
     speed_mode: Py<PyAny>,
     lane_change_mode: Py<PyAny>,
@@ -293,6 +317,8 @@ impl Sumo {
                 next_links: get(&l, "vehicle_getNextLinks")?,
                 move_to_xy: get(&l, "vehicle_moveToXY")?,
                 remove: get(&l, "vehicle_remove")?,
+                route: get(&l, "vehicle_getRoute")?,
+                change_target: get(&l, "vehicle_changeTarget")?,
                 set_speed: get(&l, "vehicle_setSpeed")?,
                 speed_mode: get(&l, "vehicle_setSpeedMode")?,
                 lane_change_mode: get(&l, "vehicle_setLaneChangeMode")?,
@@ -490,6 +516,7 @@ impl Sumo {
                 seen: self.generation,
                 subscribed: false,
                 remote: false,
+                reroute_to: None,
             },
         );
         Ok((agent, true))
@@ -630,16 +657,8 @@ impl Sumo {
         Ok(n as u32)
     }
 
-    /// Places `agent` at the exact pose (front bumper x, y; SUMO angle) and sets its speed.
-    pub fn place(
-        &mut self,
-        py: Python<'_>,
-        agent: u64,
-        x: f64,
-        y: f64,
-        angle_deg: f64,
-        speed: f64,
-    ) -> Result<(), SumoError> {
+    /// Places `agent` at the exact pose and sets its speed (see [`Placement`]).
+    pub fn place(&mut self, py: Python<'_>, agent: u64, p: &Placement) -> Result<(), SumoError> {
         let Some(v) = self.vehicles.get_mut(&agent) else {
             return Ok(());
         };
@@ -657,6 +676,22 @@ impl Sumo {
                 .ctx("setLaneChangeMode")?;
             v.remote = true;
         }
+        let keep_route = if p.remap {
+            // Remember where the trip ends: mapping off the route replaces the route by one edge.
+            let route = self.f.route.bind(py).call1((id,)).ctx("getRoute")?;
+            let route = route
+                .cast_into::<PyTuple>()
+                .map_err(|e| SumoError::Unexpected {
+                    call: "getRoute",
+                    what: e.to_string(),
+                })?;
+            if let Some(last) = route.iter().last() {
+                v.reroute_to = Some(last.extract().ctx("getRoute")?);
+            }
+            KEEP_ROUTE_EXACT_ANYWHERE
+        } else {
+            KEEP_ROUTE_EXACT_ON_ROUTE
+        };
         self.f
             .move_to_xy
             .bind(py)
@@ -664,19 +699,41 @@ impl Sumo {
                 id,
                 "",
                 -1,
-                x,
-                y,
-                angle_deg,
-                KEEP_ROUTE_EXACT_ON_ROUTE,
+                p.x,
+                p.y,
+                p.angle_deg,
+                keep_route,
                 MATCH_THRESHOLD_M,
             ))
             .ctx("moveToXY")?;
         self.f
             .set_speed
             .bind(py)
-            .call1((id, speed))
+            .call1((id, p.speed))
             .ctx("setSpeed")?;
         Ok(())
+    }
+
+    /// After a step: vehicles placed with [`Placement::remap`] get a new route from the edge they
+    /// are now on to their old destination (`changeTarget`). Returns how many were rerouted;
+    /// a vehicle that cannot be routed keeps its one-edge route and ends its trip there.
+    pub fn reroute_remapped(&mut self, py: Python<'_>) -> u32 {
+        let mut n = 0;
+        for v in self.vehicles.values_mut() {
+            let Some(dest) = v.reroute_to.take() else {
+                continue;
+            };
+            match self
+                .f
+                .change_target
+                .bind(py)
+                .call1((v.handle.bind(py), &dest))
+            {
+                Ok(_) => n += 1,
+                Err(e) => tracing::debug!("rerouting {} to {dest} failed: {e}", v.sumo_id),
+            }
+        }
+        n
     }
 
     /// Removes `agent` from the simulation as arrived (its trip ends; tripinfo is written).
