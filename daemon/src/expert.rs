@@ -107,7 +107,7 @@ pub fn control(
     // cross-track term that brings the front point back onto the path.
     let path = if cmd.valid { &cmd.path } else { &sit.path };
     let p = Vector2::new(me.x, me.y);
-    let (s_here, lat) = path.locate(map, p, 20.0, 1.0).unwrap_or((0.0, 0.0));
+    let (s_here, lat) = path.locate(map, p, 20.0).unwrap_or((0.0, 0.0));
     let preview = (0.3 * v).clamp(0.5, 4.0);
     let (_, dir, _) = path.at(map, s_here + preview);
     let heading_err = wrap_angle(dir.y.atan2(dir.x) - me.heading);

@@ -17,7 +17,6 @@ use crate::record;
 use crate::scene::featurizer::{Featurizer, SessionView};
 use crate::scene::map::MapIndex;
 use crate::scene::neighbors::AgentGrid;
-use crate::scene::path::Path;
 use crate::scene::session::{Plan, Refusal, Session};
 use crate::schema::T_F;
 use crate::stats::{Stats, Tally};
@@ -56,7 +55,7 @@ fn ipc<E: std::fmt::Debug>(what: &str) -> impl FnOnce(E) -> ServeError + '_ {
 /// A session and its per-step working buffers.
 struct Slot {
     session: Session,
-    paths: Vec<Path>,
+    tracks: situation::Tracks,
     situations: Vec<Situation>,
     commands: Vec<Command>,
     grid: AgentGrid,
@@ -350,7 +349,7 @@ impl Server {
         let n = c.max_agents as usize;
         self.slots.push(Slot {
             session: Session::new(id, name, index, n, c.signal_slots as usize, c.dt),
-            paths: Vec::with_capacity(n),
+            tracks: situation::Tracks::default(),
             situations: Vec::with_capacity(n),
             commands: vec![Command::none(); n],
             grid: AgentGrid::default(),
@@ -499,19 +498,18 @@ impl Server {
             slot.grid.rebuild(sess.agents.iter().map(|a| {
                 (a.error == ErrorCode::None).then(|| nalgebra::Vector2::new(a.state.x, a.state.y))
             }));
-            situation::paths(&sess.map, &sess.agents, &mut slot.paths);
+            slot.tracks.build(&sess.map, &sess.agents);
             slot.situations.clear();
+            let scene = situation::Scene {
+                map: &sess.map,
+                agents: &sess.agents,
+                tracks: &slot.tracks,
+                grid: &slot.grid,
+                signals: &sess.signals,
+            };
             for i in 0..sess.agents.len() {
                 let sit = if sess.agents[i].error == ErrorCode::None {
-                    situation::assess(
-                        &sess.map,
-                        &sess.agents,
-                        &slot.paths,
-                        &slot.grid,
-                        &sess.signals,
-                        i,
-                        &mut self.scratch,
-                    )
+                    situation::assess(&scene, i, &mut self.scratch)
                 } else {
                     Situation::none()
                 };

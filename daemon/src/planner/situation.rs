@@ -4,7 +4,7 @@
 
 use crate::scene::map::MapIndex;
 use crate::scene::neighbors::AgentGrid;
-use crate::scene::path::Path;
+use crate::scene::path::{Path, Samples};
 use crate::scene::session::Agent;
 use hilo_wire::types::{AgentState, ErrorCode, NONE_U32, SIGNAL_RED, SIGNAL_YELLOW};
 use nalgebra::Vector2;
@@ -72,20 +72,48 @@ pub fn horizon(speed: f32) -> f32 {
 #[derive(Debug, Default)]
 pub struct Scratch {
     near: Vec<(f32, u32)>,
-    pts: Vec<Vector2<f32>>,
 }
 
-/// The path of every agent (refused agents get a placeholder): the first pass, so that the second
-/// can look at where the others are going.
-pub fn paths(map: &MapIndex, agents: &[Agent], out: &mut Vec<Path>) {
-    out.clear();
-    out.extend(agents.iter().map(|a| {
-        if a.error == ErrorCode::None {
-            Path::of_agent(map, &a.state, horizon(a.state.speed) + 10.0)
-        } else {
-            Path::on(0, 0.0)
+/// Every agent's path and its samples: the first pass, so that the second can look at where the
+/// others are going. Refused agents get a placeholder.
+#[derive(Debug, Default)]
+pub struct Tracks {
+    /// Path per agent.
+    pub paths: Vec<Path>,
+    /// Samples of each path over the agent's look-ahead.
+    pub samples: Vec<Samples>,
+}
+
+impl Tracks {
+    /// Recomputes the tracks of `agents`.
+    pub fn build(&mut self, map: &MapIndex, agents: &[Agent]) {
+        self.paths.clear();
+        self.samples.clear();
+        for a in agents {
+            let (path, h) = if a.error == ErrorCode::None {
+                let h = horizon(a.state.speed) + 10.0;
+                (Path::of_agent(map, &a.state, h), h)
+            } else {
+                (Path::on(0, 0.0), 0.0)
+            };
+            self.paths.push(path);
+            self.samples.push(Samples::of(map, &path, h));
         }
-    }));
+    }
+}
+
+/// What [`assess`] looks at: one session's step.
+pub struct Scene<'a> {
+    /// The map.
+    pub map: &'a MapIndex,
+    /// Agents of the step.
+    pub agents: &'a [Agent],
+    /// Their tracks.
+    pub tracks: &'a Tracks,
+    /// Their spatial hash.
+    pub grid: &'a AgentGrid,
+    /// Signal states.
+    pub signals: &'a [u8],
 }
 
 /// Whether the agent is inside a junction, and whether its way into (or through) the next
@@ -111,55 +139,23 @@ fn junction_priority(map: &MapIndex, path: &Path, signals: &[u8]) -> (bool, bool
     (inside, true)
 }
 
-/// Spacing of the samples used to find where two paths cross, m.
-const CONFLICT_STEP: f32 = 2.0;
 /// Look-ahead for crossing conflicts, m.
 const CONFLICT_HORIZON: f32 = 40.0;
 
-/// The first point where the corridors of two paths overlap: distances along each, if any.
-fn crossing(
-    map: &MapIndex,
-    a: &Path,
-    b: &Path,
-    clearance: f32,
-    ha: f32,
-    hb: f32,
-    pts: &mut Vec<Vector2<f32>>,
-) -> Option<(f32, f32)> {
-    pts.clear();
-    let mut s = 0.0;
-    let hb = hb.min(b.length(map));
-    while s <= hb {
-        pts.push(b.at(map, s).0);
-        s += CONFLICT_STEP;
-    }
-    let ha = ha.min(a.length(map));
-    let mut s = 0.0;
-    while s <= ha {
-        let p = a.at(map, s).0;
-        if let Some(l) = pts.iter().position(|q| (p - q).norm() < clearance) {
-            return Some((s, l as f32 * CONFLICT_STEP));
-        }
-        s += CONFLICT_STEP;
-    }
-    None
-}
-
-/// The situation of agent `i`. `agents` are the session's agents of this step, `paths` theirs
-/// (from [`paths`]), `grid` their spatial hash, `signals` the step's signal states.
-pub fn assess(
-    map: &MapIndex,
-    agents: &[Agent],
-    paths: &[Path],
-    grid: &AgentGrid,
-    signals: &[u8],
-    i: usize,
-    scratch: &mut Scratch,
-) -> Situation {
+/// The situation of agent `i` of `scene`.
+pub fn assess(scene: &Scene<'_>, i: usize, scratch: &mut Scratch) -> Situation {
+    let Scene {
+        map,
+        agents,
+        tracks,
+        grid,
+        signals,
+    } = *scene;
     let me = &agents[i].state;
     let h = horizon(me.speed);
     let route = &me.route[..(me.route_len as usize).min(me.route.len())];
-    let path = paths[i];
+    let path = tracks.paths[i];
+    let mine = &tracks.samples[i];
     let lane = map.lane(me.lane);
 
     // A lane change is needed when the route continues from a neighbour lane, not from this one.
@@ -236,11 +232,11 @@ pub fn assess(
         let front = Vector2::new(o.x, o.y);
         let rear = front - Vector2::new(o.heading.cos(), o.heading.sin()) * o.length;
         let corridor = 0.5 * (me.width + o.width) + 0.2;
-        let on_front = path
-            .locate(map, front, h, 2.0)
+        let on_front = mine
+            .locate(front)
             .filter(|&(s, lat)| lat.abs() <= corridor && s >= 0.5);
-        let on_rear = path
-            .locate(map, rear, h, 2.0)
+        let on_rear = mine
+            .locate(rear)
             .filter(|&(s, lat)| lat.abs() <= corridor && s >= 0.0);
         let gap = match (on_front, on_rear) {
             (_, Some((sr, _))) => Some(sr),
@@ -259,8 +255,8 @@ pub fn assess(
             }
             continue;
         }
-        if path
-            .locate(map, front, h, 2.0)
+        if mine
+            .locate(front)
             .is_some_and(|(_, lat)| lat.abs() <= corridor)
         {
             continue; // behind us on our path: a follower
@@ -269,26 +265,18 @@ pub fn assess(
             continue;
         }
         // Followers on our own path are not conflicts.
-        if paths[j as usize]
-            .locate(map, p, 20.0, 2.0)
+        if tracks.samples[j as usize]
+            .locate(p)
             .is_some_and(|(_, lat)| lat.abs() < 0.5 * (me.width + o.width))
         {
             continue;
         }
         let clearance = 0.5 * (me.width + o.width) + 0.3;
         let hb = (o.speed * 4.0 + 10.0).clamp(10.0, CONFLICT_HORIZON);
-        let Some((s_me, s_o)) = crossing(
-            map,
-            &path,
-            &paths[j as usize],
-            clearance,
-            CONFLICT_HORIZON.min(h),
-            hb,
-            &mut scratch.pts,
-        ) else {
+        let Some((s_me, s_o)) = mine.crossing(&tracks.samples[j as usize], clearance) else {
             continue;
         };
-        if s_me < 1.0 {
+        if s_me < 1.0 || s_me > CONFLICT_HORIZON || s_o > hb {
             continue; // already side by side at the crossing: too late to yield, braking does not help
         }
         let t_me = s_me / me.speed.max(1.0);
@@ -296,7 +284,7 @@ pub fn assess(
         if t_me > 6.0 {
             continue;
         }
-        let (o_inside, o_priority) = junction_priority(map, &paths[j as usize], signals);
+        let (o_inside, o_priority) = junction_priority(map, &tracks.paths[j as usize], signals);
         let o_committed = s_o < o.length + 1.0 || (o_inside && !me_inside);
         let give_way = if o_committed {
             true
@@ -382,17 +370,17 @@ mod tests {
     }
 
     fn run(map: &MapIndex, agents: &[Agent], signals: &[u8], i: usize) -> Situation {
-        let mut p = Vec::new();
-        paths(map, agents, &mut p);
-        assess(
+        let mut tracks = Tracks::default();
+        tracks.build(map, agents);
+        let g = grid(agents);
+        let scene = Scene {
             map,
             agents,
-            &p,
-            &grid(agents),
+            tracks: &tracks,
+            grid: &g,
             signals,
-            i,
-            &mut Scratch::default(),
-        )
+        };
+        assess(&scene, i, &mut Scratch::default())
     }
 
     fn grid(agents: &[Agent]) -> AgentGrid {

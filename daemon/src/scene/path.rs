@@ -122,46 +122,85 @@ impl Path {
             - self.s0
     }
 
-    /// Longitudinal position and lateral offset of `p` relative to the path, searched over the
-    /// first `horizon` metres at `step` spacing; `None` when `p` is behind the start or beyond.
-    pub fn locate(
-        &self,
-        map: &MapIndex,
-        p: Vector2<f32>,
-        horizon: f32,
-        step: f32,
-    ) -> Option<(f32, f32)> {
-        // (distance, along, lateral) of the nearest point of the sampled centreline.
+    /// Longitudinal position and lateral offset of `p` relative to the path's first `horizon`
+    /// metres; `None` when `p` is behind the start.
+    pub fn locate(&self, map: &MapIndex, p: Vector2<f32>, horizon: f32) -> Option<(f32, f32)> {
+        Samples::of(map, self, horizon).locate(p)
+    }
+}
+
+/// Spacing of path samples, m.
+pub const SAMPLE_STEP: f32 = 2.0;
+/// Most samples of a path (covers 94 m).
+pub const MAX_SAMPLES: usize = 48;
+
+/// A path sampled every [`SAMPLE_STEP`] metres from its start, computed once per agent and step so
+/// that leader search, crossing checks and steering measure against a polyline.
+#[derive(Debug, Clone, Copy)]
+pub struct Samples {
+    pts: [Vector2<f32>; MAX_SAMPLES],
+    n: usize,
+}
+
+impl Samples {
+    /// Samples of `path` over its first `horizon` metres.
+    pub fn of(map: &MapIndex, path: &Path, horizon: f32) -> Self {
+        let mut pts = [Vector2::zeros(); MAX_SAMPLES];
+        let total = path.length(map).min(horizon).max(0.0);
+        let n = ((total / SAMPLE_STEP).floor() as usize + 1).min(MAX_SAMPLES);
+        for (k, p) in pts.iter_mut().enumerate().take(n) {
+            *p = path.at(map, k as f32 * SAMPLE_STEP).0;
+        }
+        Self { pts, n }
+    }
+
+    /// The sample points, every [`SAMPLE_STEP`] metres.
+    pub fn points(&self) -> &[Vector2<f32>] {
+        &self.pts[..self.n]
+    }
+
+    /// Longitudinal position and lateral offset (+ = left) of `p` relative to the path; `None`
+    /// when `p` is nearest to the start and behind it, or the path has a single sample.
+    pub fn locate(&self, p: Vector2<f32>) -> Option<(f32, f32)> {
+        let pts = self.points();
         let mut best: Option<(f32, f32, f32)> = None;
-        let (start, start_dir, _) = self.at(map, 0.0);
-        let mut prev = start;
-        let mut s = step;
-        let total = self.length(map).min(horizon);
-        while s <= total + 1e-3 {
-            let (q, _, _) = self.at(map, s);
-            let seg = q - prev;
+        for (k, w) in pts.windows(2).enumerate() {
+            let seg = w[1] - w[0];
             let len2 = seg.norm_squared();
-            if len2 > 1e-6 {
-                let t = ((p - prev).dot(&seg) / len2).clamp(0.0, 1.0);
-                let d = (p - (prev + seg * t)).norm();
-                if best.is_none_or(|b| d < b.0) {
-                    let cross = seg.x * (p - prev).y - seg.y * (p - prev).x;
-                    best = Some((
-                        d,
-                        s - step + t * len2.sqrt(),
-                        if cross >= 0.0 { d } else { -d },
-                    ));
-                }
+            if len2 < 1e-6 {
+                continue;
             }
-            prev = q;
-            s += step;
+            let t = ((p - w[0]).dot(&seg) / len2).clamp(0.0, 1.0);
+            let d = (p - (w[0] + seg * t)).norm();
+            if best.is_none_or(|b| d < b.0) {
+                let cross = seg.x * (p - w[0]).y - seg.y * (p - w[0]).x;
+                best = Some((
+                    d,
+                    k as f32 * SAMPLE_STEP + t * len2.sqrt(),
+                    if cross >= 0.0 { d } else { -d },
+                ));
+            }
         }
         let (_, along, lat) = best?;
-        // Nearest to the start and behind it: not on the path ahead.
-        if along < 1e-3 && (p - start).dot(&start_dir) < 0.0 {
+        if along < 1e-3 && pts.len() >= 2 && (p - pts[0]).dot(&(pts[1] - pts[0])) < 0.0 {
             return None;
         }
         Some((along, lat))
+    }
+
+    /// The first place where this path and `other` come within `clearance` of each other:
+    /// (distance along this path, distance along `other`).
+    pub fn crossing(&self, other: &Samples, clearance: f32) -> Option<(f32, f32)> {
+        let theirs = other.points();
+        for (k, p) in self.points().iter().enumerate() {
+            if let Some(l) = theirs
+                .iter()
+                .position(|q| (p - q).norm_squared() < clearance * clearance)
+            {
+                return Some((k as f32 * SAMPLE_STEP, l as f32 * SAMPLE_STEP));
+            }
+        }
+        None
     }
 }
 
@@ -184,8 +223,8 @@ mod tests {
     fn locates_points_ahead_and_ignores_points_behind() {
         let map = MapIndex::build(&two_lane_road(), 1).unwrap();
         let p = Path::follow(&map, 0, 10.0, &[2], 100.0);
-        let (s, lat) = p.locate(&map, Vector2::new(40.0, 0.5), 60.0, 2.0).unwrap();
+        let (s, lat) = p.locate(&map, Vector2::new(40.0, 0.5), 60.0).unwrap();
         assert!((s - 30.0).abs() < 1e-3 && (lat - 0.5).abs() < 1e-3);
-        assert!(p.locate(&map, Vector2::new(5.0, 0.0), 60.0, 2.0).is_none());
+        assert!(p.locate(&map, Vector2::new(5.0, 0.0), 60.0).is_none());
     }
 }
