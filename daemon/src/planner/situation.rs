@@ -276,7 +276,7 @@ pub fn assess(scene: &Scene<'_>, i: usize, scratch: &mut Scratch) -> Situation {
         let Some((s_me, s_o)) = mine.crossing(&tracks.samples[j as usize], clearance) else {
             continue;
         };
-        if s_me < 1.0 || s_me > CONFLICT_HORIZON || s_o > hb {
+        if !(1.0..=CONFLICT_HORIZON).contains(&s_me) || s_o > hb {
             continue; // already side by side at the crossing: too late to yield, braking does not help
         }
         let t_me = s_me / me.speed.max(1.0);
