@@ -202,6 +202,7 @@ pub struct DaemonClient {
     probe: Probe,
     stale: Option<StepPending>,
     misses_in_row: u32,
+    abandoned: Option<u64>,
     last_round_trip: Option<Duration>,
     stats: ClientStats,
 }
@@ -221,6 +222,7 @@ impl DaemonClient {
             },
             stale: None,
             misses_in_row: 0,
+            abandoned: None,
             last_round_trip: None,
             stats: ClientStats::default(),
         }
@@ -453,6 +455,11 @@ impl DaemonClient {
             Probe::Waiting { pending, since } => match pending.receive() {
                 Ok(Some(_)) => {
                     drop(pending);
+                    if let Some(old) = self.abandoned.take()
+                        && let Ok(p) = self.send_control(ControlKind::Close, old, &[])
+                    {
+                        let _ = Self::wait_control(&p, self.cfg.probe_timeout);
+                    }
                     match self.open(map) {
                         Ok(s) => tracing::info!("reconnected to hilod: session {}", s.session),
                         Err(e) => {
@@ -582,6 +589,9 @@ impl DaemonClient {
                 self.misses_in_row
             );
             self.stats.missed += 1;
+            // A hung daemon that wakes up again should not keep the abandoned session until its
+            // idle timeout: it is closed when the daemon answers again.
+            self.abandoned = self.session.as_ref().map(|s| s.session);
             self.disconnect();
         } else {
             self.stale = Some(pending);

@@ -232,6 +232,12 @@ impl Loop {
                 tracing::info!("hilod answers after {:.1} s", start.elapsed().as_secs_f64());
                 daemon_process = Some(p);
             }
+            if daemon_process.is_none() && args.model.is_some() {
+                tracing::warn!(
+                    "a hilod already answers on {:?}: --model is not used (stop that daemon to run another model)",
+                    args.service_prefix
+                );
+            }
             let s = c.open(&map.elements)?;
             tracing::info!(
                 "session {} open: motion model {:?}, budget {} µs, max agents {}",
@@ -281,7 +287,7 @@ impl Loop {
             ProgressBar::with_draw_target(Some(args.steps), ProgressDrawTarget::stderr_with_hz(4))
         };
         bar.set_style(
-            ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} steps  {msg}")
+            ProgressStyle::with_template("{elapsed} [{bar:20}] {pos}/{len} {msg}")
                 .expect("the progress template is valid: this is a bug")
                 .progress_chars("=> "),
         );
@@ -505,13 +511,15 @@ impl Loop {
                 } else {
                     0.0
                 };
+                let daemon = match &client {
+                    Some(_) => format!(" | daemon {:.1} ms | sumo-driven {fb:.1}%", row.daemon_ms),
+                    None => String::new(),
+                };
                 bar.set_message(format!(
-                    "veh {:>4} (ctl {:>4})  step {:>6.2} ms  daemon {:>6.2} ms  sumo-fallback {:>5.1}%",
+                    "| veh {} ctl {} | step {:.1} ms{daemon}",
                     scene.len(),
                     m.controlled,
                     row.step_ms,
-                    row.daemon_ms,
-                    fb
                 ));
             }
             if reads.is_empty() && k > 0 && sumo.expected_vehicles(py)? == 0 {
@@ -545,8 +553,15 @@ impl Loop {
             daemon.offline_steps = st.offline;
             daemon.over_budget = st.over_budget;
             daemon.reconnects = st.reconnects;
+            // As hilod counts it: not this step's model output; without a model the expert is the
+            // controller and only SUMO's steps are fallbacks.
+            let fallbacks = if controller == "expert" {
+                sources.sumo
+            } else {
+                sources.total() - sources.model
+            };
             daemon.fallback_fraction = if sources.total() > 0 {
-                (sources.total() - sources.model) as f64 / sources.total() as f64
+                fallbacks as f64 / sources.total() as f64
             } else {
                 0.0
             };

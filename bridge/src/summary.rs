@@ -85,7 +85,8 @@ pub struct DaemonSummary {
     /// Steps without an answer within budget + grace (SUMO drove hilo's vehicles then).
     pub late_responses: u64,
     /// Share of controlled vehicle-steps whose control was not this step's model output
-    /// (shifted plan, expert, or SUMO on fallback). With the expert as controller this is 1.
+    /// (shifted plan, expert, or SUMO when there was no usable answer), as hilod counts it; with
+    /// the expert as controller (no model) only the SUMO-driven steps count.
     pub fallback_fraction: f64,
     /// Round trip send → answer of the answered steps, as the bridge measures it, ms.
     pub step_ms: Percentiles,
