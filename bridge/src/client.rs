@@ -198,6 +198,7 @@ pub struct DaemonClient {
     cfg: ClientConfig,
     ports: Option<Ports>,
     session: Option<SessionInfo>,
+    last_session: Option<SessionInfo>,
     ever_opened: bool,
     probe: Probe,
     stale: Option<StepPending>,
@@ -216,6 +217,7 @@ impl DaemonClient {
             cfg,
             ports: None,
             session: None,
+            last_session: None,
             ever_opened: false,
             probe: Probe::Idle {
                 next_at: Instant::now(),
@@ -236,6 +238,11 @@ impl DaemonClient {
     /// The open session, if any.
     pub fn session(&self) -> Option<&SessionInfo> {
         self.session.as_ref()
+    }
+
+    /// The last session opened (open or not any more).
+    pub fn last_session(&self) -> Option<&SessionInfo> {
+        self.last_session.as_ref()
     }
 
     /// Counters so far.
@@ -403,6 +410,7 @@ impl DaemonClient {
         }
         self.ever_opened = true;
         self.misses_in_row = 0;
+        self.last_session = Some(info.clone());
         Ok(self.session.insert(info))
     }
 

@@ -541,7 +541,7 @@ impl Loop {
         if let Some(mut c) = client {
             let st = c.stats().clone();
             daemon.budget_ms = ms(c.budget());
-            if let Some(s) = c.session() {
+            if let Some(s) = c.last_session() {
                 daemon.motion_model = s.motion_model.clone();
                 daemon.policy_model = s.policy_model.clone();
             }
