@@ -92,8 +92,8 @@ pub struct RunArgs {
     /// ONNX Runtime library for a daemon started here (`--ort-lib`; else ORT_DYLIB_PATH is inherited).
     #[arg(long)]
     pub ort_lib: Option<PathBuf>,
-    /// Python venv whose site-packages hold libsumo (default: VIRTUAL_ENV, else the venv of the
-    /// interpreter the bridge was built with).
+    /// Python venv whose site-packages hold libsumo (default: the venv of the interpreter the
+    /// bridge was built with, else VIRTUAL_ENV).
     #[arg(long, env = "HILO_PYTHON_VENV")]
     pub python_venv: Option<PathBuf>,
     /// How vehicles are read each step.

@@ -7,6 +7,13 @@ use std::process::ExitCode;
 use tracing_subscriber::EnvFilter;
 
 fn main() -> ExitCode {
+    if std::env::var_os("PYTHONHOME").is_none()
+        && let Some(home) = hilo_bridge::python::build_time_home()
+    {
+        // SAFETY: first statement of main: no other thread exists that could read the
+        // environment at the same time.
+        unsafe { std::env::set_var("PYTHONHOME", home) };
+    }
     let cli = Cli::parse();
     tracing_subscriber::fmt()
         .with_env_filter(EnvFilter::try_new(&cli.log).unwrap_or_else(|_| EnvFilter::new("info")))

@@ -3,8 +3,12 @@
 //! activated venv (for example when started from `make`).
 //!
 //! The venv is, in order: the one given explicitly (`--python-venv` / `HILO_PYTHON_VENV`), the
-//! active one (`VIRTUAL_ENV`), and the one whose interpreter pyo3 was built against
-//! (`PYO3_PYTHON` at build time, recorded by `build.rs`).
+//! one whose interpreter pyo3 was built against (`PYO3_PYTHON` at build time, recorded by
+//! `build.rs`: its libpython is the one linked), and the active one (`VIRTUAL_ENV`).
+//!
+//! The standard library is that of the interpreter the bridge was built against: `hilo-sumo`
+//! sets `PYTHONHOME` to [`build_time_home`] when it is not set (otherwise CPython derives its home
+//! from the first `python3` on `PATH`, which may be another installation).
 
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
@@ -26,6 +30,12 @@ pub enum PythonError {
     Call(#[from] PyErr),
 }
 
+/// The home (`sys.base_prefix`) of the interpreter pyo3 was built against: where the standard
+/// library of the linked `libpython` lives.
+pub fn build_time_home() -> Option<&'static str> {
+    option_env!("HILO_BUILD_PYTHON_HOME")
+}
+
 /// The venv of the interpreter pyo3 was built against, if it was built against a venv.
 pub fn build_time_venv() -> Option<PathBuf> {
     let python = option_env!("HILO_BUILD_PYTHON")?;
@@ -40,15 +50,16 @@ pub fn venv_of_interpreter(interpreter: &Path) -> Option<PathBuf> {
         .then(|| venv.to_path_buf())
 }
 
-/// Picks the venv: `explicit`, else `VIRTUAL_ENV`, else the build-time one.
+/// Picks the venv: `explicit`, else the build-time one, else `VIRTUAL_ENV`.
 pub fn find_venv(explicit: Option<&Path>) -> Option<PathBuf> {
     if let Some(p) = explicit {
         return Some(p.to_path_buf());
     }
-    if let Some(v) = std::env::var_os("VIRTUAL_ENV").filter(|v| !v.is_empty()) {
-        return Some(PathBuf::from(v));
-    }
-    build_time_venv()
+    build_time_venv().or_else(|| {
+        std::env::var_os("VIRTUAL_ENV")
+            .filter(|v| !v.is_empty())
+            .map(PathBuf::from)
+    })
 }
 
 /// Adds `venv`'s site-packages (with its `.pth` files) to the front of `sys.path`.
