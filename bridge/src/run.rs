@@ -276,6 +276,7 @@ impl Loop {
         let mut arrived: Vec<u64> = Vec::new();
         let mut arrivals = 0u64;
         let mut remaps = 0u64;
+        let mut failed: Vec<(u64, String)> = Vec::new();
         let mut refusals_logged = 0u32;
         let mut partial_logged = 0u32;
         let mut stopped_early = None;
@@ -326,8 +327,15 @@ impl Loop {
                 ARRIVAL_SLACK_M,
                 &mut arrived,
             );
+            if !arrived.is_empty() {
+                // a bus removed before its last stop makes SUMO print warnings
+                sumo.muted(py, |sumo| {
+                    arrived
+                        .iter()
+                        .try_for_each(|&agent| sumo.remove_arrived(py, agent))
+                })?;
+            }
             for &agent in &arrived {
-                sumo.remove_arrived(py, agent)?;
                 scene.remove(agent);
                 metrics.forget(agent);
                 arrivals += 1;
@@ -409,37 +417,42 @@ impl Loop {
             sources.add(&step_sources);
             let t_daemon = Instant::now();
 
-            // Apply.
-            for act in &acts {
-                match *act {
-                    Actuation::Place {
-                        agent,
-                        applied,
-                        remap,
-                    } => {
-                        let p = applied.pose;
-                        let placement = Placement {
-                            x: p.x as f64,
-                            y: p.y as f64,
-                            angle_deg: sumo_angle(p.heading),
-                            speed: p.speed as f64,
+            // Apply (SUMO's warnings about placements go to its console log).
+            failed.clear();
+            sumo.muted(py, |sumo| -> Result<(), SumoError> {
+                for act in &acts {
+                    match *act {
+                        Actuation::Place {
+                            agent,
+                            applied,
                             remap,
-                        };
-                        remaps += remap as u64;
-                        if let Err(e) = sumo.place(py, agent, &placement) {
-                            if place_failures < 5 {
-                                tracing::warn!(
-                                    "placing agent {agent} failed ({e}); SUMO drives it this step"
-                                );
-                            }
-                            place_failures += 1;
-                            sumo.release(py, agent)?;
-                            if let Some(t) = scene.track_mut(agent) {
-                                t.release();
+                        } => {
+                            let p = applied.pose;
+                            let placement = Placement {
+                                x: p.x as f64,
+                                y: p.y as f64,
+                                angle_deg: sumo_angle(p.heading),
+                                speed: p.speed as f64,
+                                remap,
+                            };
+                            remaps += remap as u64;
+                            if let Err(e) = sumo.place(py, agent, &placement) {
+                                failed.push((agent, e.to_string()));
+                                sumo.release(py, agent)?;
                             }
                         }
+                        Actuation::Release { agent } => sumo.release(py, agent)?,
                     }
-                    Actuation::Release { agent } => sumo.release(py, agent)?,
+                }
+                Ok(())
+            })?;
+            for (agent, e) in &failed {
+                if place_failures < 5 {
+                    tracing::warn!("placing agent {agent} failed ({e}); SUMO drives it this step");
+                }
+                place_failures += 1;
+                if let Some(t) = scene.track_mut(*agent) {
+                    t.release();
                 }
             }
             let t_apply = Instant::now();

@@ -718,6 +718,10 @@ impl Sumo {
     /// are now on to their old destination (`changeTarget`). Returns how many were rerouted;
     /// a vehicle that cannot be routed keeps its one-edge route and ends its trip there.
     pub fn reroute_remapped(&mut self, py: Python<'_>) -> u32 {
+        if self.vehicles.values().all(|v| v.reroute_to.is_none()) {
+            return 0;
+        }
+        self.console.mute(py);
         let mut n = 0;
         for v in self.vehicles.values_mut() {
             let Some(dest) = v.reroute_to.take() else {
@@ -733,7 +737,17 @@ impl Sumo {
                 Err(e) => tracing::debug!("rerouting {} to {dest} failed: {e}", v.sumo_id),
             }
         }
+        self.console.unmute(py);
         n
+    }
+
+    /// Runs `f` (a batch of calls that may make SUMO print warnings, such as placements) with
+    /// SUMO's console output going to the console log. Do not log from `f`: it would go there too.
+    pub fn muted<R>(&mut self, py: Python<'_>, f: impl FnOnce(&mut Self) -> R) -> R {
+        self.console.mute(py);
+        let r = f(self);
+        self.console.unmute(py);
+        r
     }
 
     /// Removes `agent` from the simulation as arrived (its trip ends; tripinfo is written).
@@ -971,11 +985,18 @@ impl Console {
 
     /// Runs `f` with stderr going to the console log.
     fn quiet<R>(&self, py: Python<'_>, f: impl FnOnce() -> R) -> R {
-        let dup2 = self.dup2.bind(py);
-        let _ = dup2.call1((self.sink, 2));
+        self.mute(py);
         let r = f();
-        let _ = dup2.call1((self.saved, 2));
+        self.unmute(py);
         r
+    }
+
+    fn mute(&self, py: Python<'_>) {
+        let _ = self.dup2.bind(py).call1((self.sink, 2));
+    }
+
+    fn unmute(&self, py: Python<'_>) {
+        let _ = self.dup2.bind(py).call1((self.saved, 2));
     }
 
     /// Closes the console log (stderr stays restored).
