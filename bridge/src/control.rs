@@ -9,6 +9,14 @@ use hilo_wire::{AgentControl, ErrorCode, Source};
 /// Steps a driven vehicle may spend on no lane of its route before it is mapped onto whatever
 /// lane it is on (and rerouted from there): it missed its turn or left the road.
 pub const REMAP_AFTER_STEPS: u32 = 3;
+/// While it stays on no lane at all (off the road network), the mapping is tried again this often.
+pub const REMAP_RETRY_STEPS: u32 = 10;
+
+/// Whether a vehicle `off_lane_steps` steps on no lane is to be mapped onto any lane this step.
+pub fn remap_due(off_lane_steps: u32) -> bool {
+    off_lane_steps >= REMAP_AFTER_STEPS
+        && (off_lane_steps - REMAP_AFTER_STEPS) % REMAP_RETRY_STEPS == 0
+}
 
 /// What to do with one controlled vehicle this step.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -96,7 +104,7 @@ pub fn plan(
                 accel: (to.speed - from.speed) / dt,
                 yaw_rate: wrap_angle(to.heading - from.heading) / dt,
             };
-            let remap = track.off_lane_steps() >= REMAP_AFTER_STEPS;
+            let remap = remap_due(track.off_lane_steps());
             track.drive(applied);
             out.push(Actuation::Place {
                 agent,
@@ -207,6 +215,12 @@ mod tests {
         );
         let counts = plan(&mut s, &[1, 2, 3], None, 0.1, &mut out);
         assert_eq!((counts.sumo, counts.total()), (2, 2));
+    }
+
+    #[test]
+    fn a_vehicle_off_its_route_is_remapped_after_a_few_steps_then_now_and_then() {
+        let due: Vec<u32> = (0..30).filter(|&n| remap_due(n)).collect();
+        assert_eq!(due, [3, 13, 23]);
     }
 
     #[test]

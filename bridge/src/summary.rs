@@ -198,8 +198,9 @@ pub struct Summary {
     /// Controlled vehicles whose trip the bridge ended at the end of their route (SUMO does not
     /// end the trip of a vehicle placed with `moveToXY`).
     pub arrivals_by_bridge: u64,
-    /// Placements onto a lane off the vehicle's route (it missed its turn), each followed by a
-    /// new route to its destination.
+    /// Placements onto any lane (not only the vehicle's route: it missed its turn), each followed
+    /// by a new route to its destination; tried again every few steps while a vehicle stays off
+    /// the road network.
     pub remaps: u64,
 }
 
