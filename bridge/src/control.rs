@@ -15,7 +15,7 @@ pub const REMAP_RETRY_STEPS: u32 = 10;
 /// Whether a vehicle `off_lane_steps` steps on no lane is to be mapped onto any lane this step.
 pub fn remap_due(off_lane_steps: u32) -> bool {
     off_lane_steps >= REMAP_AFTER_STEPS
-        && (off_lane_steps - REMAP_AFTER_STEPS) % REMAP_RETRY_STEPS == 0
+        && (off_lane_steps - REMAP_AFTER_STEPS).is_multiple_of(REMAP_RETRY_STEPS)
 }
 
 /// What to do with one controlled vehicle this step.
