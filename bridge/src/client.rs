@@ -7,7 +7,8 @@
 //! caller's to drive with SUMO; the request is kept one more step to tell a late answer from a
 //! missing one. When the daemon is gone (no server, or many deadlines missed in a row) the ports
 //! are dropped and a cheap non-blocking Status probe runs every ~0.5 s of wall time; when it is
-//! answered the session is opened again (new id, map uploaded again).
+//! answered the session is opened again (new id, map uploaded again). Meanwhile each step still
+//! takes budget + grace, spent probing, so the simulation keeps its pace instead of racing ahead.
 
 use hilo_wire::service::{self, ControlService, Ipc, ServiceNames, StepService, WakeService};
 use hilo_wire::{
@@ -204,6 +205,7 @@ pub struct DaemonClient {
     stale: Option<StepPending>,
     misses_in_row: u32,
     abandoned: Option<u64>,
+    map: Vec<MapElement>,
     last_round_trip: Option<Duration>,
     stats: ClientStats,
 }
@@ -225,6 +227,7 @@ impl DaemonClient {
             stale: None,
             misses_in_row: 0,
             abandoned: None,
+            map: Vec::new(),
             last_round_trip: None,
             stats: ClientStats::default(),
         }
@@ -369,6 +372,9 @@ impl DaemonClient {
 
     /// Opens a session, uploading `map`; blocks up to the configured open timeout.
     pub fn open(&mut self, map: &[MapElement]) -> Result<&SessionInfo, ClientError> {
+        if self.map.as_slice() != map {
+            self.map = map.to_vec();
+        }
         let pending = self.send_control(ControlKind::Open, 0, map)?;
         let h = Self::wait_control(&pending, self.cfg.open_timeout)?
             .ok_or(ClientError::Timeout("open"))?;
@@ -436,9 +442,9 @@ impl DaemonClient {
     }
 
     /// Without a session: advances the non-blocking reconnection (a probe every probe interval;
-    /// when one is answered, the session is opened again with `map`). Returns whether a session
-    /// is open afterwards.
-    pub fn reconnect(&mut self, map: &[MapElement]) -> bool {
+    /// when one is answered, the session is opened again with the map of the last open). Returns
+    /// whether a session is open afterwards.
+    pub fn reconnect(&mut self) -> bool {
         if self.session.is_some() {
             return true;
         }
@@ -463,18 +469,20 @@ impl DaemonClient {
             Probe::Waiting { pending, since } => match pending.receive() {
                 Ok(Some(_)) => {
                     drop(pending);
+                    let map = std::mem::take(&mut self.map);
                     if let Some(old) = self.abandoned.take()
                         && let Ok(p) = self.send_control(ControlKind::Close, old, &[])
                     {
                         let _ = Self::wait_control(&p, self.cfg.probe_timeout);
                     }
-                    match self.open(map) {
+                    match self.open(&map) {
                         Ok(s) => tracing::info!("reconnected to hilod: session {}", s.session),
                         Err(e) => {
                             tracing::warn!("hilod answered but the session did not open: {e}");
                             self.disconnect();
                         }
                     }
+                    self.map = map;
                 }
                 Ok(None) if now.duration_since(since) < self.cfg.probe_timeout => {
                     self.probe = Probe::Waiting { pending, since }
@@ -489,6 +497,22 @@ impl DaemonClient {
             },
         }
         self.session.is_some()
+    }
+
+    /// Without a session, a step still takes its deadline (budget + grace), as a step whose
+    /// answer does not come: the time goes to probing for the daemon (so that the simulation does
+    /// not race ahead while the daemon restarts). Returns whether a session is open again.
+    fn wait_for_daemon(&mut self) -> bool {
+        let until = Instant::now() + self.deadline();
+        loop {
+            if self.reconnect() {
+                return true;
+            }
+            if Instant::now() >= until {
+                return false;
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
     }
 
     /// One step: loans a request of `n` agents, writes the header and lets `fill(i)` produce row
@@ -508,6 +532,10 @@ impl DaemonClient {
                 Ok(Some(_)) => self.stats.late_arrived += 1,
                 _ => self.stats.missed += 1,
             }
+        }
+        if self.session.is_none() && !self.wait_for_daemon() {
+            self.stats.offline += 1;
+            return Ok(StepAnswer::Offline);
         }
         let Some(session) = self.session.as_ref().map(|s| s.session) else {
             self.stats.offline += 1;

@@ -348,6 +348,7 @@ impl Loop {
             // Ask the daemon.
             let mut answered = false;
             let mut daemon_total_us = 0u32;
+            let mut batch = (0u32, 0u32);
             let step_sources = match client.as_mut() {
                 None => SourceCounts::default(),
                 Some(c) => {
@@ -370,6 +371,7 @@ impl Loop {
                             let h = response.user_header();
                             let t = &h.times;
                             daemon_total_us = t.total_us;
+                            batch = (t.batch_sessions, t.batch_agents);
                             for (s, v) in series.stages.iter_mut().zip([
                                 t.queue_us,
                                 t.ingest_us,
@@ -407,11 +409,7 @@ impl Loop {
                         }
                         StepAnswer::Late | StepAnswer::Offline => controls = None,
                     }
-                    let counts = control::plan(&mut scene, &order, controls, dt, &mut acts);
-                    if !answered && c.session().is_none() {
-                        c.reconnect(&map.elements);
-                    }
-                    counts
+                    control::plan(&mut scene, &order, controls, dt, &mut acts)
                 }
             };
             sources.add(&step_sources);
@@ -503,6 +501,8 @@ impl Loop {
                 sumo_ms: ms(t_end - t_metrics),
                 step_ms: ms(t_end - t0),
                 daemon_total_us,
+                batch_sessions: batch.0,
+                batch_agents: batch.1,
             };
             csv.push(&row)?;
             series.step.push(row.step_ms);

@@ -342,6 +342,10 @@ pub struct StepRow {
     pub step_ms: f64,
     /// The daemon's own total, µs (0 without an answer).
     pub daemon_total_us: u32,
+    /// Sessions in the daemon's batch this step ran in (0 without an answer).
+    pub batch_sessions: u32,
+    /// Agents in that batch.
+    pub batch_agents: u32,
 }
 
 /// Writes the per-step CSV.
@@ -357,7 +361,7 @@ impl StepCsv {
         let mut w = BufWriter::new(f);
         writeln!(
             w,
-            "step,sim_time,vehicles,controlled,answered,fallback,off_lane,mean_speed,hard_accel,sharp_turn,safety_flag,collisions,read_ms,scene_ms,daemon_ms,apply_ms,metrics_ms,sumo_ms,step_ms,daemon_total_us"
+            "step,sim_time,vehicles,controlled,answered,fallback,off_lane,mean_speed,hard_accel,sharp_turn,safety_flag,collisions,read_ms,scene_ms,daemon_ms,apply_ms,metrics_ms,sumo_ms,step_ms,daemon_total_us,batch_sessions,batch_agents"
         )
         .map_err(io_err(path))?;
         Ok(Self {
@@ -370,7 +374,7 @@ impl StepCsv {
     pub fn push(&mut self, r: &StepRow) -> Result<(), SummaryError> {
         writeln!(
             self.w,
-            "{},{:.1},{},{},{},{},{},{:.3},{},{},{},{},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{}",
+            "{},{:.1},{},{},{},{},{},{:.3},{},{},{},{},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{},{},{}",
             r.step,
             r.sim_time,
             r.vehicles,
@@ -390,7 +394,9 @@ impl StepCsv {
             r.metrics_ms,
             r.sumo_ms,
             r.step_ms,
-            r.daemon_total_us
+            r.daemon_total_us,
+            r.batch_sessions,
+            r.batch_agents
         )
         .map_err(io_err(&self.path))
     }
