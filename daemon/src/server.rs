@@ -475,6 +475,7 @@ impl Server {
             })
             .sum();
         let batch_sessions = self.batch_order.len() as u32;
+        self.stats.record_batch(batch_sessions);
 
         // Ingest, situations, commands and the expert's controls, per session.
         for &k in &self.batch_order {

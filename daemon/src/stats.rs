@@ -39,6 +39,10 @@ pub struct Stats {
     pub from_expert: u64,
     /// Whether a model is configured (the expert is then a fallback).
     pub has_model: bool,
+    /// Batches that served more than one session at once.
+    pub multi_session_batches: u64,
+    /// Most sessions served in one batch.
+    pub max_batch_sessions: u32,
     recent_us: Vec<u32>,
     next: usize,
     last_log: Instant,
@@ -57,6 +61,8 @@ impl Stats {
             from_shifted: 0,
             from_expert: 0,
             has_model: false,
+            multi_session_batches: 0,
+            max_batch_sessions: 0,
             recent_us: Vec::with_capacity(WINDOW),
             next: 0,
             last_log: Instant::now(),
@@ -80,6 +86,14 @@ impl Stats {
             self.recent_us[self.next] = us;
         }
         self.next = (self.next + 1) % WINDOW;
+    }
+
+    /// Counts one batch of `sessions` sessions.
+    pub fn record_batch(&mut self, sessions: u32) {
+        if sessions > 1 {
+            self.multi_session_batches += 1;
+        }
+        self.max_batch_sessions = self.max_batch_sessions.max(sessions);
     }
 
     /// Percentile `q` (0..=1) of recent step times, ms.
@@ -106,11 +120,13 @@ impl Stats {
     /// One-line status for the status reply.
     pub fn summary(&self, sessions: usize) -> String {
         format!(
-            "sessions={sessions} steps={} late={} model_late={} refused={} p50_ms={:.3} p99_ms={:.3} max_ms={:.3} fallback={:.4}",
+            "sessions={sessions} steps={} late={} model_late={} refused={} multi_session_batches={} max_batch_sessions={} p50_ms={:.3} p99_ms={:.3} max_ms={:.3} fallback={:.4}",
             self.steps,
             self.late,
             self.model_late,
             self.refused,
+            self.multi_session_batches,
+            self.max_batch_sessions,
             self.percentile_ms(0.5),
             self.percentile_ms(0.99),
             self.percentile_ms(1.0),

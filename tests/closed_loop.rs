@@ -1,0 +1,268 @@
+//! The closed loop with real parts: `hilod`, `hilo-sumo` driving libsumo in its embedded CPython,
+//! and iceoryx2 shared memory between them, on the shared scenarios and the default one.
+
+mod common;
+
+use common::*;
+use hilo_wire::client::{Client, ClientConfig};
+use hilo_wire::types::read_str;
+use std::collections::BTreeSet;
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+const SUMMARY_KEYS: [&str; 14] = [
+    "scenario",
+    "steps",
+    "dt",
+    "controller",
+    "vehicles_controlled_peak",
+    "km_driven",
+    "avg_speed_mps",
+    "hard_accel_per_km",
+    "sharp_turn_per_km",
+    "safety_flag_per_km",
+    "collision_per_km",
+    "collisions",
+    "daemon",
+    "bridge_step_ms",
+];
+
+fn files_in(dir: &Path) -> BTreeSet<String> {
+    std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect()
+}
+
+/// `hilo-sumo run` with the test's prefix and output folder.
+fn bridge(prefix: &str, scenario: &Path, steps: u64, out: &Path) -> Command {
+    let mut c = Command::new(bin("hilo-sumo"));
+    c.arg("run")
+        .arg("--scenario")
+        .arg(scenario)
+        .arg("--steps")
+        .arg(steps.to_string())
+        .arg("--out")
+        .arg(out)
+        .arg("--service-prefix")
+        .arg(prefix)
+        .arg("--hilod")
+        .arg(bin("hilod"))
+        .arg("--no-progress");
+    c
+}
+
+fn csv_rows(path: &Path) -> (Vec<String>, Vec<Vec<String>>) {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let mut lines = text.lines();
+    let header: Vec<String> = lines.next().unwrap().split(',').map(String::from).collect();
+    let rows = lines
+        .map(|l| l.split(',').map(String::from).collect())
+        .collect();
+    (header, rows)
+}
+
+fn column(header: &[String], name: &str) -> usize {
+    header
+        .iter()
+        .position(|h| h == name)
+        .unwrap_or_else(|| panic!("no column {name} in {header:?}"))
+}
+
+#[test]
+fn bologna_runs_closed_loop_through_a_daemon_the_bridge_starts_itself() {
+    let out = out_dir("closed-loop-bologna");
+    let scenario = shared_scenario("bologna_acosta/run.sumocfg");
+    let folder = scenario.parent().unwrap().to_path_buf();
+    let before = files_in(&folder);
+    let p = prefix("bologna");
+    let run = run_with_watchdog(
+        &mut bridge(&p, &scenario, 600, &out),
+        Duration::from_secs(600),
+    );
+    let stdout = String::from_utf8_lossy(&run.stdout);
+    assert!(
+        run.status.success(),
+        "hilo-sumo failed:\n{stdout}\n{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let s = summary(&out);
+    for key in SUMMARY_KEYS {
+        assert!(s.get(key).is_some(), "summary.json lacks `{key}`: {s}");
+    }
+    for key in ["p50", "p99", "p999", "max"] {
+        assert!(
+            s["daemon"]["step_ms"][key].as_f64().is_some(),
+            "daemon.step_ms.{key}"
+        );
+        assert!(
+            s["bridge_step_ms"][key].as_f64().is_some(),
+            "bridge_step_ms.{key}"
+        );
+    }
+    assert_eq!(s["steps"], 600);
+    assert_eq!(
+        s["controller"], "expert",
+        "no --model: the expert drives, and the summary says so"
+    );
+    assert!(s["vehicles_controlled_peak"].as_u64().unwrap() > 10, "{s}");
+    assert!(s["km_driven"].as_f64().unwrap() > 1.0, "{s}");
+    assert!(
+        s["daemon"]["sources"]["expert"].as_u64().unwrap() > 1000,
+        "the daemon answered: {s}"
+    );
+    assert!(
+        stdout.contains("collision / km"),
+        "the metrics table is printed: {stdout}"
+    );
+    // The per-step CSV has one row per step.
+    let (_, rows) = csv_rows(&out.join("steps.csv"));
+    assert_eq!(rows.len(), 600);
+    // Nothing was written into the scenario's folder.
+    assert_eq!(
+        files_in(&folder),
+        before,
+        "the run wrote into {}",
+        folder.display()
+    );
+}
+
+#[test]
+fn ingolstadt_runs_closed_loop() {
+    let out = out_dir("closed-loop-ingolstadt");
+    let p = prefix("ingolstadt");
+    let scenario = shared_scenario("ingolstadt7/ingolstadt7.sumocfg");
+    let run = run_with_watchdog(
+        &mut bridge(&p, &scenario, 300, &out),
+        Duration::from_secs(600),
+    );
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let s = summary(&out);
+    assert_eq!(s["steps"], 300);
+    assert!(s["vehicles_controlled_peak"].as_u64().unwrap() > 10, "{s}");
+    assert!(
+        s["daemon"]["sources"]["expert"].as_u64().unwrap() > 0,
+        "{s}"
+    );
+}
+
+#[test]
+fn two_bridges_are_served_by_one_daemon_at_once() {
+    let out = out_dir("closed-loop-two");
+    let p = prefix("two");
+    let _d = Daemon::start(&p, &[], &out.join("hilod.log"));
+    let a_out = out.join("a");
+    let b_out = out.join("b");
+    let mut a = bridge(&p, &default_scenario(), 400, &a_out);
+    let mut b = bridge(
+        &p,
+        &shared_scenario("bologna_acosta/run.sumocfg"),
+        400,
+        &b_out,
+    );
+    let spawn = |c: &mut Command| {
+        c.arg("--no-spawn")
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap()
+    };
+    let mut ca = spawn(&mut a);
+    let mut cb = spawn(&mut b);
+    let t = Instant::now();
+    for child in [&mut ca, &mut cb] {
+        loop {
+            if let Some(status) = child.try_wait().unwrap() {
+                assert!(status.success(), "a bridge failed");
+                break;
+            }
+            assert!(
+                t.elapsed() < Duration::from_secs(600),
+                "watchdog: bridges still running"
+            );
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+    for dir in [&a_out, &b_out] {
+        let s = summary(dir);
+        assert_eq!(s["steps"], 400);
+        assert!(
+            s["daemon"]["sources"]["expert"].as_u64().unwrap() > 0,
+            "{s}"
+        );
+    }
+    // The daemon served both sessions in one batch at least once.
+    let probe = Client::connect(&ClientConfig::new(&p, "t-two-probe", 1)).unwrap();
+    let status = read_str(&probe.status(Duration::from_secs(5)).unwrap().message);
+    let batches: u64 = status
+        .split_whitespace()
+        .find_map(|kv| kv.strip_prefix("multi_session_batches="))
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("status lacks multi_session_batches: {status}"));
+    assert!(
+        batches > 0,
+        "the daemon never ran the two sessions in one batch: {status}"
+    );
+}
+
+#[test]
+fn the_bridge_keeps_stepping_when_the_daemon_dies_and_reconnects_when_it_is_back() {
+    let out = out_dir("closed-loop-kill");
+    let p = prefix("kill");
+    let mut d = Daemon::start(&p, &[], &out.join("hilod-1.log"));
+    let run_dir = out.join("run");
+    let steps_csv = run_dir.join("steps.csv");
+    let mut child = bridge(&p, &default_scenario(), 1500, &run_dir)
+        .arg("--no-spawn")
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Let it run, kill the daemon hard, wait, start a new one on the same prefix.
+    std::thread::sleep(Duration::from_secs(3));
+    assert!(
+        child.try_wait().unwrap().is_none(),
+        "the bridge ended before the daemon was killed"
+    );
+    d.kill();
+    std::thread::sleep(Duration::from_secs(2));
+    assert!(
+        child.try_wait().unwrap().is_none(),
+        "the bridge must keep stepping without a daemon"
+    );
+    let _d2 = Daemon::start(&p, &[], &out.join("hilod-2.log"));
+    let t = Instant::now();
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break s;
+        }
+        assert!(
+            t.elapsed() < Duration::from_secs(600),
+            "watchdog: bridge still running"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    assert!(status.success(), "the bridge failed");
+    let s = summary(&run_dir);
+    assert_eq!(s["steps"], 1500, "every step was simulated");
+    assert!(s["daemon"]["reconnects"].as_u64().unwrap() >= 1, "{s}");
+    assert!(s["daemon"]["missed_responses"].as_u64().unwrap() > 0, "{s}");
+    // Answered before the kill, unanswered while it was down, answered again at the end.
+    let (h, rows) = csv_rows(&steps_csv);
+    let k = column(&h, "answered");
+    let answered: Vec<bool> = rows.iter().map(|r| r[k] == "1").collect();
+    let first_gap = answered
+        .iter()
+        .position(|a| !a)
+        .expect("some steps were not answered");
+    assert!(answered[..first_gap].iter().filter(|a| **a).count() > 10);
+    assert!(
+        answered[answered.len() - 50..].iter().all(|a| *a),
+        "answered again after the restart"
+    );
+}
