@@ -5,6 +5,11 @@
 //! it the same way. Waiting is a short spin followed by sleeps of [`POLL_SLEEP`]: on a small
 //! machine a spinning waiter would take a core away from the daemon's inference.
 //!
+//! Nothing borrows the [`Client`]: a [`PendingStep`] or [`PendingControl`] owns its channel and
+//! can be kept past the next request (e.g. to tell a late answer from a missing one), and a
+//! control request can be sent and polled without blocking ([`Client::send_status`],
+//! [`PendingControl::try_take`]).
+//!
 //! ```no_run
 //! use hilo_wire::client::{Client, ClientConfig};
 //! use hilo_wire::types::*;
@@ -33,6 +38,7 @@ use iceoryx2::pending_response::PendingResponse;
 use iceoryx2::port::client::Client as IoxClient;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
+use iceoryx2::response::Response;
 use std::time::{Duration, Instant};
 
 /// Sleep between polls once the initial spin is over.
@@ -49,6 +55,8 @@ pub struct ClientConfig {
     pub name: String,
     /// Most agents per step (sizes the request pool up front).
     pub max_agents: usize,
+    /// Map records the first open request has room for (larger maps grow the pool).
+    pub map_len: usize,
 }
 
 impl ClientConfig {
@@ -58,6 +66,7 @@ impl ClientConfig {
             prefix: prefix.into(),
             name: name.into(),
             max_agents,
+            map_len: 4096,
         }
     }
 }
@@ -97,11 +106,20 @@ pub struct Client {
     cfg: ClientConfig,
 }
 
-/// A step sent and not yet answered.
-pub struct PendingStep<'c> {
+/// A step reply in shared memory: the header and one [`AgentControl`] per agent of the request.
+pub type StepResponse = Response<Ipc, [AgentControl], StepReplyHeader>;
+
+/// A step sent and not yet answered. It owns its channel: it may outlive the [`Client`] and be
+/// kept while later requests are sent.
+pub struct PendingStep {
     pending: PendingResponse<Ipc, [AgentState], StepHeader, [AgentControl], StepReplyHeader>,
     sent: Instant,
-    _client: core::marker::PhantomData<&'c Client>,
+}
+
+/// A control request (status, open, close) sent and not yet answered; it owns its channel.
+pub struct PendingControl {
+    pending: PendingResponse<Ipc, [MapElement], ControlHeader, [u8], ControlReplyHeader>,
+    sent: Instant,
 }
 
 /// Waits on `ready` with a short spin, then sleeps, until `deadline`.
@@ -134,7 +152,7 @@ impl Client {
         let control = service::control_service(&node, &names)
             .map_err(ipc("control service"))?
             .client_builder()
-            .initial_max_slice_len(4096)
+            .initial_max_slice_len(cfg.map_len.max(1))
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
             .create()
             .map_err(ipc("control client"))?;
@@ -169,12 +187,12 @@ impl Client {
         &self.node
     }
 
-    fn control_request(
+    /// Sends a control request without waiting for its answer.
+    fn send_control(
         &self,
         header: ControlHeader,
         map: &[MapElement],
-        timeout: Duration,
-    ) -> Result<ControlReplyHeader, ClientError> {
+    ) -> Result<PendingControl, ClientError> {
         let mut req = self
             .control
             .loan_slice_uninit(map.len())
@@ -183,29 +201,50 @@ impl Client {
         let req = req.write_from_slice(map);
         let pending = req.send().map_err(ipc("control send"))?;
         let _ = self.wake.notify();
-        let deadline = Instant::now() + timeout;
-        let reply = poll(deadline, || {
-            pending
-                .receive()
-                .map(|r| r.map(|r| *r.user_header()))
-                .map_err(ipc("control receive"))
-        })?;
-        if reply.status == Status::Error as u32 {
-            return Err(ClientError::Refused {
-                code: ErrorCode::from_u32(reply.error).unwrap_or(ErrorCode::BadHeader),
-                message: read_str(&reply.message),
-            });
-        }
-        Ok(reply)
+        Ok(PendingControl {
+            pending,
+            sent: Instant::now(),
+        })
     }
 
-    /// Asks the daemon for its status; a [`ClientError::Timeout`] means no daemon answers.
-    pub fn status(&self, timeout: Duration) -> Result<ControlReplyHeader, ClientError> {
+    /// Sends a status request and returns at once: poll it with [`PendingControl::try_take`] (a
+    /// cheap probe for a daemon while doing other work) or wait with [`PendingControl::wait`].
+    pub fn send_status(&self) -> Result<PendingControl, ClientError> {
         let h = ControlHeader {
             kind: ControlKind::Status as u32,
             ..ControlHeader::default()
         };
-        self.control_request(h, &[], timeout)
+        self.send_control(h, &[])
+    }
+
+    /// Sends an open request for a session with `map` and returns at once.
+    pub fn send_open(
+        &self,
+        config: SessionConfig,
+        map: &[MapElement],
+    ) -> Result<PendingControl, ClientError> {
+        let mut h = ControlHeader {
+            kind: ControlKind::Open as u32,
+            config,
+            ..ControlHeader::default()
+        };
+        write_str(&mut h.name, &self.cfg.name);
+        self.send_control(h, map)
+    }
+
+    /// Sends a close request for `session` and returns at once.
+    pub fn send_close(&self, session: u64) -> Result<PendingControl, ClientError> {
+        let h = ControlHeader {
+            kind: ControlKind::Close as u32,
+            session,
+            ..ControlHeader::default()
+        };
+        self.send_control(h, &[])
+    }
+
+    /// Asks the daemon for its status; a [`ClientError::Timeout`] means no daemon answers.
+    pub fn status(&self, timeout: Duration) -> Result<ControlReplyHeader, ClientError> {
+        self.send_status()?.wait(Instant::now() + timeout)
     }
 
     /// Opens a session with `map`; the reply carries the session id, capacity and budget.
@@ -215,13 +254,7 @@ impl Client {
         map: &[MapElement],
         timeout: Duration,
     ) -> Result<ControlReplyHeader, ClientError> {
-        let mut h = ControlHeader {
-            kind: ControlKind::Open as u32,
-            config,
-            ..ControlHeader::default()
-        };
-        write_str(&mut h.name, &self.cfg.name);
-        self.control_request(h, map, timeout)
+        self.send_open(config, map)?.wait(Instant::now() + timeout)
     }
 
     /// Closes a session.
@@ -230,12 +263,7 @@ impl Client {
         session: u64,
         timeout: Duration,
     ) -> Result<ControlReplyHeader, ClientError> {
-        let h = ControlHeader {
-            kind: ControlKind::Close as u32,
-            session,
-            ..ControlHeader::default()
-        };
-        self.control_request(h, &[], timeout)
+        self.send_close(session)?.wait(Instant::now() + timeout)
     }
 
     /// Sends one step of `n` agents; `fill` writes the header and every agent in place in shared
@@ -244,7 +272,7 @@ impl Client {
         &self,
         n: usize,
         fill: impl FnOnce(&mut StepHeader, &mut [MaybeUninit<AgentState>]),
-    ) -> Result<PendingStep<'_>, ClientError> {
+    ) -> Result<PendingStep, ClientError> {
         if n > self.cfg.max_agents {
             return Err(ClientError::Capacity(n, self.cfg.max_agents));
         }
@@ -266,15 +294,62 @@ impl Client {
         Ok(PendingStep {
             pending,
             sent: Instant::now(),
-            _client: core::marker::PhantomData,
         })
     }
 }
 
-impl PendingStep<'_> {
+impl PendingControl {
     /// When the request was sent.
     pub fn sent(&self) -> Instant {
         self.sent
+    }
+
+    /// Returns the reply if it is already there, without waiting; a reply with status Error is
+    /// [`ClientError::Refused`].
+    pub fn try_take(&self) -> Result<Option<ControlReplyHeader>, ClientError> {
+        let Some(r) = self.pending.receive().map_err(ipc("control receive"))? else {
+            return Ok(None);
+        };
+        let reply = *r.user_header();
+        if reply.status == Status::Error as u32 {
+            return Err(ClientError::Refused {
+                code: ErrorCode::from_u32(reply.error).unwrap_or(ErrorCode::BadHeader),
+                message: read_str(&reply.message),
+            });
+        }
+        Ok(Some(reply))
+    }
+
+    /// Waits for the reply until `deadline` (see [`PendingControl::try_take`]).
+    pub fn wait(self, deadline: Instant) -> Result<ControlReplyHeader, ClientError> {
+        poll(deadline, || self.try_take())
+    }
+}
+
+impl PendingStep {
+    /// When the request was sent.
+    pub fn sent(&self) -> Instant {
+        self.sent
+    }
+
+    /// Whether a daemon's server port received the request: `false` means no daemon is there.
+    pub fn reached_a_server(&self) -> bool {
+        self.pending.number_of_server_connections() > 0
+    }
+
+    /// Whether the daemon can still answer (its server port has not gone away).
+    pub fn is_connected(&self) -> bool {
+        self.pending.is_connected()
+    }
+
+    /// Returns the reply in place in shared memory if it is already there, without waiting.
+    pub fn try_receive(&self) -> Result<Option<StepResponse>, ClientError> {
+        self.pending.receive().map_err(ipc("step receive"))
+    }
+
+    /// Waits for the reply until `deadline` and returns it in place in shared memory.
+    pub fn wait_response(&self, deadline: Instant) -> Result<StepResponse, ClientError> {
+        poll(deadline, || self.try_receive())
     }
 
     /// Waits for the reply until `deadline`; the controls are copied into `controls`.
@@ -283,15 +358,7 @@ impl PendingStep<'_> {
         deadline: Instant,
         controls: &mut Vec<AgentControl>,
     ) -> Result<StepReplyHeader, ClientError> {
-        poll(deadline, || match self.pending.receive() {
-            Ok(Some(r)) => {
-                controls.clear();
-                controls.extend_from_slice(r.payload());
-                Ok(Some(*r.user_header()))
-            }
-            Ok(None) => Ok(None),
-            Err(e) => Err(ClientError::Ipc(format!("step receive: {e:?}"))),
-        })
+        Ok(copy_reply(&self.wait_response(deadline)?, controls))
     }
 
     /// Returns the reply if it is already there, without waiting.
@@ -299,14 +366,50 @@ impl PendingStep<'_> {
         &self,
         controls: &mut Vec<AgentControl>,
     ) -> Result<Option<StepReplyHeader>, ClientError> {
-        match self.pending.receive() {
-            Ok(Some(r)) => {
-                controls.clear();
-                controls.extend_from_slice(r.payload());
-                Ok(Some(*r.user_header()))
-            }
-            Ok(None) => Ok(None),
-            Err(e) => Err(ClientError::Ipc(format!("step receive: {e:?}"))),
-        }
+        Ok(self.try_receive()?.map(|r| copy_reply(&r, controls)))
+    }
+}
+
+/// Copies a reply's controls into `controls` and returns its header.
+fn copy_reply(r: &StepResponse, controls: &mut Vec<AgentControl>) -> StepReplyHeader {
+    controls.clear();
+    controls.extend_from_slice(r.payload());
+    *r.user_header()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn lonely_client(test: &str) -> Client {
+        let prefix = format!("hilo-wire-test-{}-{test}", std::process::id());
+        Client::connect(&ClientConfig::new(&prefix, &format!("wire-{test}"), 2))
+            .expect("ports can be created without a daemon")
+    }
+
+    #[test]
+    fn a_pending_step_can_outlive_its_client() {
+        let client = lonely_client("outlive");
+        let pending = client
+            .send_step(1, |_, agents| {
+                agents[0].write(AgentState::default());
+            })
+            .unwrap();
+        drop(client);
+        assert!(!pending.reached_a_server());
+        assert!(pending.try_take(&mut Vec::new()).unwrap().is_none());
+    }
+
+    #[test]
+    fn a_status_probe_without_a_daemon_returns_at_once_and_times_out_when_waited_on() {
+        let client = lonely_client("probe");
+        let probe = client.send_status().unwrap();
+        assert!(probe.try_take().unwrap().is_none());
+        let deadline = Instant::now() + Duration::from_millis(5);
+        assert!(matches!(probe.wait(deadline), Err(ClientError::Timeout(_))));
+        assert!(matches!(
+            client.status(Duration::from_millis(5)),
+            Err(ClientError::Timeout(_))
+        ));
     }
 }
