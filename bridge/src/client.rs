@@ -1,83 +1,24 @@
-//! The connection to `hilod`: status probe, session open (map upload) and close, one step
-//! request per simulation step with a hard deadline, and reconnection when the daemon goes away.
+//! The bridge's session with `hilod`, on top of [`hilo_wire::client::Client`] (ports, polling,
+//! control requests): opening the session (map upload) and closing it, one step request per
+//! simulation step with a hard deadline, and reconnection when the daemon goes away.
 //!
-//! Every request is followed by a `notify()` on the wake event so that the daemon wakes up. A step
-//! waits for its answer until budget + grace: a short spin, then 50 µs sleeps between polls (on two
-//! cores a spinning waiter steals the daemon's CPU). Without an answer in time the step is the
+//! A step waits for its answer until budget + grace. Without an answer in time the step is the
 //! caller's to drive with SUMO; the request is kept one more step to tell a late answer from a
 //! missing one. When the daemon is gone (no server, or many deadlines missed in a row) the ports
-//! are dropped and a cheap non-blocking Status probe runs every ~0.5 s of wall time; when it is
-//! answered the session is opened again (new id, map uploaded again). Meanwhile each step still
+//! are opened again and a cheap non-blocking Status probe runs every ~0.5 s of wall time; when it
+//! is answered the session is opened again (new id, map uploaded again). Meanwhile each step still
 //! takes budget + grace, spent probing, so the simulation keeps its pace instead of racing ahead.
 
-use hilo_wire::service::{self, ControlService, Ipc, ServiceNames, StepService, WakeService};
-use hilo_wire::{
-    AgentControl, AgentState, ControlHeader, ControlKind, ControlReplyHeader, ErrorCode,
-    LAYOUT_VERSION, MapElement, SessionConfig, Status, StepHeader, StepReplyHeader, read_str,
-    write_str,
-};
-use iceoryx2::pending_response::PendingResponse;
-use iceoryx2::port::client::Client;
-use iceoryx2::port::notifier::Notifier;
+use hilo_wire::client::{self, Client, PendingControl, PendingStep};
+use hilo_wire::service::{Ipc, ServiceNames};
+use hilo_wire::{AgentState, ErrorCode, MapElement, SessionConfig, Status, read_str};
 use iceoryx2::prelude::*;
-use iceoryx2::response::Response;
 use std::time::{Duration, Instant};
 
-type ControlClient = Client<Ipc, [MapElement], ControlHeader, [u8], ControlReplyHeader>;
-type ControlPending = PendingResponse<Ipc, [MapElement], ControlHeader, [u8], ControlReplyHeader>;
-type StepClient = Client<Ipc, [AgentState], StepHeader, [AgentControl], StepReplyHeader>;
-type StepPending = PendingResponse<Ipc, [AgentState], StepHeader, [AgentControl], StepReplyHeader>;
-/// A step reply: header and one [`AgentControl`] per agent of the request.
-pub type StepResponse = Response<Ipc, [AgentControl], StepReplyHeader>;
+pub use hilo_wire::client::{ClientError, StepResponse};
 
-/// Polls spent spinning before the waiter starts sleeping.
-const SPIN_POLLS: u32 = 64;
-/// Sleep between polls once spinning is over.
-const POLL_SLEEP: Duration = Duration::from_micros(50);
 /// Deadlines missed in a row after which the daemon is taken for gone.
 const MISSES_BEFORE_RECONNECT: u32 = 20;
-
-/// Failure to talk to the daemon.
-#[derive(Debug, thiserror::Error)]
-pub enum ClientError {
-    /// A service could not be opened.
-    #[error(transparent)]
-    Service(#[from] service::ServiceError),
-    /// A port (client, notifier) could not be created.
-    #[error("cannot create the {port} port: {detail}")]
-    Port {
-        /// Which port.
-        port: &'static str,
-        /// iceoryx2's error.
-        detail: String,
-    },
-    /// Loaning, sending or receiving failed.
-    #[error("{op} failed: {detail}")]
-    Transport {
-        /// The operation.
-        op: &'static str,
-        /// iceoryx2's error.
-        detail: String,
-    },
-    /// The daemon refused to open a session.
-    #[error("hilod refused the session ({code:?}): {message}")]
-    Refused {
-        /// Its error code.
-        code: Option<ErrorCode>,
-        /// Its message.
-        message: String,
-    },
-    /// No answer in time.
-    #[error("hilod did not answer the {0} request in time")]
-    Timeout(&'static str),
-}
-
-fn transport(op: &'static str) -> impl FnOnce(&dyn std::fmt::Debug) -> ClientError {
-    move |e| ClientError::Transport {
-        op,
-        detail: format!("{e:?}"),
-    }
-}
 
 /// How the bridge talks to the daemon.
 #[derive(Debug, Clone)]
@@ -174,35 +115,27 @@ pub enum StepAnswer {
     Offline,
 }
 
-struct Ports {
-    control: ControlClient,
-    wake: Notifier<Ipc>,
-    step: Option<StepClient>,
-    // Kept so the services outlive their ports.
-    _services: (ControlService, StepService, WakeService),
-}
-
 enum Probe {
     Idle {
         next_at: Instant,
     },
     Waiting {
-        pending: ControlPending,
+        pending: PendingControl,
         since: Instant,
     },
 }
 
 /// The bridge's side of the protocol.
 pub struct DaemonClient {
-    node: Node<Ipc>,
-    names: ServiceNames,
+    client: Client,
+    /// The daemon went away: open the ports again before the next request.
+    reopen: bool,
     cfg: ClientConfig,
-    ports: Option<Ports>,
     session: Option<SessionInfo>,
     last_session: Option<SessionInfo>,
     ever_opened: bool,
     probe: Probe,
-    stale: Option<StepPending>,
+    stale: Option<PendingStep>,
     misses_in_row: u32,
     abandoned: Option<u64>,
     map: Vec<MapElement>,
@@ -211,13 +144,21 @@ pub struct DaemonClient {
 }
 
 impl DaemonClient {
-    /// A client on `node` for the daemon whose services are named by `names`; not connected yet.
-    pub fn new(node: Node<Ipc>, names: ServiceNames, cfg: ClientConfig) -> Self {
-        Self {
-            node,
-            names,
+    /// A client on `node` for the daemon whose services are named by `names`; no session yet.
+    pub fn new(
+        node: Node<Ipc>,
+        names: ServiceNames,
+        cfg: ClientConfig,
+    ) -> Result<Self, ClientError> {
+        let _ = node.try_cleanup_dead_nodes();
+        let wire = client::ClientConfig {
+            map_len: cfg.map_len,
+            ..client::ClientConfig::new(names.prefix(), &cfg.name, cfg.max_agents as usize)
+        };
+        Ok(Self {
+            client: Client::connect_on(node, &wire)?,
+            reopen: false,
             cfg,
-            ports: None,
             session: None,
             last_session: None,
             ever_opened: false,
@@ -230,12 +171,12 @@ impl DaemonClient {
             map: Vec::new(),
             last_round_trip: None,
             stats: ClientStats::default(),
-        }
+        })
     }
 
     /// The node (also used for signal handling by the caller).
     pub fn node(&self) -> &Node<Ipc> {
-        &self.node
+        self.client.node()
     }
 
     /// The open session, if any.
@@ -271,103 +212,44 @@ impl DaemonClient {
         }
     }
 
-    fn ports(&mut self) -> Result<&mut Ports, ClientError> {
-        if self.ports.is_none() {
-            let _ = self.node.try_cleanup_dead_nodes();
-            let control_service = service::control_service(&self.node, &self.names)?;
-            let step_service = service::step_service(&self.node, &self.names)?;
-            let wake_service = service::wake_service(&self.node, &self.names)?;
-            let control = control_service
-                .client_builder()
-                .initial_max_slice_len(self.cfg.map_len.max(1))
-                .allocation_strategy(AllocationStrategy::Static)
-                .create()
-                .map_err(|e| ClientError::Port {
-                    port: "control client",
-                    detail: format!("{e:?}"),
-                })?;
-            let wake = wake_service
-                .notifier_builder()
-                .create()
-                .map_err(|e| ClientError::Port {
-                    port: "wake notifier",
-                    detail: format!("{e:?}"),
-                })?;
-            self.ports = Some(Ports {
-                control,
-                wake,
-                step: None,
-                _services: (control_service, step_service, wake_service),
-            });
+    /// The wire client, with fresh ports if the daemon went away since the last request.
+    fn client(&mut self) -> Result<&Client, ClientError> {
+        if self.reopen {
+            self.client.reopen()?;
+            self.reopen = false;
         }
-        Ok(self
-            .ports
-            .as_mut()
-            .expect("ports were just created: this is a bug"))
+        Ok(&self.client)
     }
 
-    fn send_control(
-        &mut self,
-        kind: ControlKind,
-        session: u64,
-        payload: &[MapElement],
-    ) -> Result<ControlPending, ClientError> {
-        let cfg = self.cfg.clone();
-        let ports = self.ports()?;
-        let mut req = ports
-            .control
-            .loan_slice_uninit(payload.len())
-            .map_err(|e| transport("control loan")(&e))?;
-        let h = req.user_header_mut();
-        *h = ControlHeader {
-            layout_version: LAYOUT_VERSION,
-            kind: kind as u32,
-            session,
-            name: [0; hilo_wire::NAME_LEN],
-            config: SessionConfig {
-                max_agents: cfg.max_agents,
-                signal_slots: cfg.signal_slots,
-                dt: cfg.dt,
-                seed: cfg.seed,
-            },
-        };
-        write_str(&mut h.name, &cfg.name);
-        let req = req.write_from_slice(payload);
-        let pending = req.send().map_err(|e| transport("control send")(&e))?;
-        let _ = ports.wake.notify();
-        Ok(pending)
-    }
-
-    fn wait_control(
-        pending: &ControlPending,
-        timeout: Duration,
-    ) -> Result<Option<ControlReplyHeader>, ClientError> {
-        let start = Instant::now();
-        loop {
-            if let Some(r) = pending
-                .receive()
-                .map_err(|e| transport("control receive")(&e))?
-            {
-                return Ok(Some(*r.user_header()));
-            }
-            if start.elapsed() >= timeout {
-                return Ok(None);
-            }
-            std::thread::sleep(Duration::from_micros(500));
+    fn session_config(&self) -> SessionConfig {
+        SessionConfig {
+            max_agents: self.cfg.max_agents,
+            signal_slots: self.cfg.signal_slots,
+            dt: self.cfg.dt,
+            seed: self.cfg.seed,
         }
     }
 
     /// Asks for the daemon's status, waiting up to `timeout`; `None` when nobody answers.
     pub fn status(&mut self, timeout: Duration) -> Result<Option<DaemonStatus>, ClientError> {
-        let pending = self.send_control(ControlKind::Status, 0, &[])?;
-        Ok(
-            Self::wait_control(&pending, timeout)?.map(|h| DaemonStatus {
+        match self.client()?.status(timeout) {
+            Ok(h) => Ok(Some(DaemonStatus {
                 sessions: h.sessions,
                 motion_model: read_str(&h.motion_model),
                 budget_us: h.budget_us,
                 message: read_str(&h.message),
-            }),
-        )
+            })),
+            Err(ClientError::Timeout(_)) => Ok(None),
+            Err(e) => Err(e),
+        }
+    }
+
+    /// Closes `session`, waiting briefly for the answer (best effort).
+    fn close_session(&mut self, session: u64) {
+        let timeout = self.cfg.probe_timeout;
+        if let Ok(c) = self.client() {
+            let _ = c.close(session, timeout);
+        }
     }
 
     /// Opens a session, uploading `map`; blocks up to the configured open timeout.
@@ -375,12 +257,12 @@ impl DaemonClient {
         if self.map.as_slice() != map {
             self.map = map.to_vec();
         }
-        let pending = self.send_control(ControlKind::Open, 0, map)?;
-        let h = Self::wait_control(&pending, self.cfg.open_timeout)?
-            .ok_or(ClientError::Timeout("open"))?;
+        let config = self.session_config();
+        let timeout = self.cfg.open_timeout;
+        let h = self.client()?.open(config, map, timeout)?;
         if h.status != Status::Ok as u32 {
             return Err(ClientError::Refused {
-                code: ErrorCode::from_u32(h.error),
+                code: ErrorCode::from_u32(h.error).unwrap_or(ErrorCode::BadHeader),
                 message: read_str(&h.message),
             });
         }
@@ -396,21 +278,6 @@ impl DaemonClient {
             policy_model: read_str(&h.policy_model),
             message: read_str(&h.message),
         };
-        let step_service = service::step_service(&self.node, &self.names)?;
-        let step = step_service
-            .client_builder()
-            .initial_max_slice_len(info.max_agents.max(1) as usize)
-            .allocation_strategy(AllocationStrategy::Static)
-            .create()
-            .map_err(|e| ClientError::Port {
-                port: "step client",
-                detail: format!("{e:?}"),
-            })?;
-        let ports = self
-            .ports
-            .as_mut()
-            .expect("ports exist after a control request: this is a bug");
-        ports.step = Some(step);
         if self.ever_opened {
             self.stats.reconnects += 1;
         }
@@ -420,12 +287,11 @@ impl DaemonClient {
         Ok(self.session.insert(info))
     }
 
-    /// Closes the session (best effort: waits briefly for the answer) and drops the ports.
+    /// Closes the session (best effort: waits briefly for the answer); the next request opens
+    /// fresh ports.
     pub fn close(&mut self) {
-        if let Some(s) = self.session.take()
-            && let Ok(p) = self.send_control(ControlKind::Close, s.session, &[])
-        {
-            let _ = Self::wait_control(&p, self.cfg.probe_timeout);
+        if let Some(s) = self.session.take() {
+            self.close_session(s.session);
         }
         self.disconnect();
     }
@@ -435,7 +301,7 @@ impl DaemonClient {
             self.stats.missed += 1;
         }
         self.session = None;
-        self.ports = None;
+        self.reopen = true;
         self.probe = Probe::Idle {
             next_at: Instant::now() + self.cfg.probe_interval,
         };
@@ -451,7 +317,7 @@ impl DaemonClient {
         let now = Instant::now();
         match std::mem::replace(&mut self.probe, Probe::Idle { next_at: now }) {
             Probe::Idle { next_at } if now < next_at => self.probe = Probe::Idle { next_at },
-            Probe::Idle { .. } => match self.send_control(ControlKind::Status, 0, &[]) {
+            Probe::Idle { .. } => match self.client().and_then(Client::send_status) {
                 Ok(pending) => {
                     self.probe = Probe::Waiting {
                         pending,
@@ -460,20 +326,19 @@ impl DaemonClient {
                 }
                 Err(e) => {
                     tracing::debug!("reconnect probe: {e}");
-                    self.ports = None;
+                    self.reopen = true;
                     self.probe = Probe::Idle {
                         next_at: now + self.cfg.probe_interval,
                     };
                 }
             },
-            Probe::Waiting { pending, since } => match pending.receive() {
-                Ok(Some(_)) => {
+            // Any answer, even a refusal, means a daemon is there.
+            Probe::Waiting { pending, since } => match pending.try_take() {
+                Ok(Some(_)) | Err(ClientError::Refused { .. }) => {
                     drop(pending);
                     let map = std::mem::take(&mut self.map);
-                    if let Some(old) = self.abandoned.take()
-                        && let Ok(p) = self.send_control(ControlKind::Close, old, &[])
-                    {
-                        let _ = Self::wait_control(&p, self.cfg.probe_timeout);
+                    if let Some(old) = self.abandoned.take() {
+                        self.close_session(old);
                     }
                     match self.open(&map) {
                         Ok(s) => tracing::info!("reconnected to hilod: session {}", s.session),
@@ -489,7 +354,7 @@ impl DaemonClient {
                 }
                 _ => {
                     drop(pending);
-                    self.ports = None;
+                    self.reopen = true;
                     self.probe = Probe::Idle {
                         next_at: since + self.cfg.probe_interval,
                     };
@@ -528,7 +393,7 @@ impl DaemonClient {
     ) -> Result<StepAnswer, ClientError> {
         // The previous step's unanswered request: did its answer come after all?
         if let Some(p) = self.stale.take() {
-            match p.receive() {
+            match p.try_receive() {
                 Ok(Some(_)) => self.stats.late_arrived += 1,
                 _ => self.stats.missed += 1,
             }
@@ -543,79 +408,52 @@ impl DaemonClient {
         };
         let deadline = self.deadline();
         let budget = self.budget();
-        let dt = self.cfg.dt;
-        let seed = self.cfg.seed;
-        let Some(client) = self.ports.as_ref().and_then(|p| p.step.as_ref()) else {
-            self.disconnect();
-            self.stats.offline += 1;
-            return Ok(StepAnswer::Offline);
-        };
-        let mut req = client
-            .loan_slice_uninit(n)
-            .map_err(|e| transport("step loan")(&e))?;
-        {
-            let h = req.user_header_mut();
-            h.layout_version = LAYOUT_VERSION;
+        let (dt, seed) = (self.cfg.dt, self.cfg.seed);
+        let pending = self.client()?.send_step(n, |h, agents| {
             h.flags = 0;
             h.session = session;
             h.step = step;
             h.sim_time = sim_time;
             h.dt = dt;
-            h.agents = n as u32;
             h.signal_count = signals.len() as u32;
             h.seed = seed ^ (step as u32);
             h.signals[..signals.len()].copy_from_slice(signals);
-        }
-        let req = req.write_from_fn(&mut fill);
-        let sent = Instant::now();
-        let pending = req.send().map_err(|e| transport("step send")(&e))?;
-        if let Some(p) = self.ports.as_ref() {
-            let _ = p.wake.notify();
-        }
-        if pending.number_of_server_connections() == 0 {
+            for (i, a) in agents.iter_mut().enumerate() {
+                a.write(fill(i));
+            }
+        })?;
+        if !pending.reached_a_server() {
             tracing::warn!("hilod is gone (no server): SUMO drives; reconnecting");
             self.stats.late += 1;
             self.stats.missed += 1;
             self.disconnect();
             return Ok(StepAnswer::Late);
         }
-        let mut polls = 0u32;
-        loop {
-            match pending.receive() {
-                Ok(Some(r)) => {
-                    let h = *r.user_header();
-                    self.last_round_trip = Some(sent.elapsed());
-                    self.misses_in_row = 0;
-                    if h.status == Status::Error as u32 {
-                        self.stats.refused += 1;
-                        let code = ErrorCode::from_u32(h.error);
-                        if code == Some(ErrorCode::UnknownSession) {
-                            // the daemon restarted under us: open a new session
-                            self.disconnect();
-                        }
-                        return Ok(StepAnswer::Refused {
-                            code,
-                            message: read_str(&h.message),
-                        });
+        match pending.wait_response(pending.sent() + deadline) {
+            Ok(r) => {
+                let h = *r.user_header();
+                self.last_round_trip = Some(pending.sent().elapsed());
+                self.misses_in_row = 0;
+                if h.status == Status::Error as u32 {
+                    self.stats.refused += 1;
+                    let code = ErrorCode::from_u32(h.error);
+                    if code == Some(ErrorCode::UnknownSession) {
+                        // the daemon restarted under us: open a new session
+                        self.disconnect();
                     }
-                    self.stats.answered += 1;
-                    if h.times.total_us as u128 > budget.as_micros() {
-                        self.stats.over_budget += 1;
-                    }
-                    return Ok(StepAnswer::Answered(r));
+                    return Ok(StepAnswer::Refused {
+                        code,
+                        message: read_str(&h.message),
+                    });
                 }
-                Ok(None) => {}
-                Err(e) => return Err(transport("step receive")(&e)),
+                self.stats.answered += 1;
+                if h.times.total_us as u128 > budget.as_micros() {
+                    self.stats.over_budget += 1;
+                }
+                return Ok(StepAnswer::Answered(r));
             }
-            if sent.elapsed() >= deadline {
-                break;
-            }
-            polls += 1;
-            if polls > SPIN_POLLS {
-                std::thread::sleep(POLL_SLEEP);
-            } else {
-                std::hint::spin_loop();
-            }
+            Err(ClientError::Timeout(_)) => {}
+            Err(e) => return Err(e),
         }
         self.stats.late += 1;
         self.misses_in_row += 1;

@@ -196,7 +196,7 @@ impl Loop {
             let node = own_node
                 .take()
                 .expect("the node is still ours here: this is a bug");
-            let mut c = DaemonClient::new(node, ServiceNames::new(&args.service_prefix), cfg);
+            let mut c = DaemonClient::new(node, ServiceNames::new(&args.service_prefix), cfg)?;
             if c.status(Duration::from_millis(300))?.is_none() {
                 if args.no_spawn {
                     return Err(RunError::NoDaemon(args.service_prefix.clone()));

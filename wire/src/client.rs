@@ -100,10 +100,45 @@ fn ipc<E: core::fmt::Debug>(what: &'static str) -> impl FnOnce(E) -> ClientError
 /// Ports to one daemon.
 pub struct Client {
     node: Node<Ipc>,
+    ports: Ports,
+    cfg: ClientConfig,
+}
+
+/// The three ports of a client: control and step requests, and the wake-up event.
+struct Ports {
     control: IoxClient<Ipc, [MapElement], ControlHeader, [u8], ControlReplyHeader>,
     step: IoxClient<Ipc, [AgentState], StepHeader, [AgentControl], StepReplyHeader>,
     wake: Notifier<Ipc>,
-    cfg: ClientConfig,
+}
+
+impl Ports {
+    fn open(node: &Node<Ipc>, cfg: &ClientConfig) -> Result<Self, ClientError> {
+        let names = ServiceNames::new(&cfg.prefix);
+        let control = service::control_service(node, &names)
+            .map_err(ipc("control service"))?
+            .client_builder()
+            .initial_max_slice_len(cfg.map_len.max(1))
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .create()
+            .map_err(ipc("control client"))?;
+        let step = service::step_service(node, &names)
+            .map_err(ipc("step service"))?
+            .client_builder()
+            .initial_max_slice_len(cfg.max_agents.max(1))
+            .allocation_strategy(AllocationStrategy::Static)
+            .create()
+            .map_err(ipc("step client"))?;
+        let wake = service::wake_service(node, &names)
+            .map_err(ipc("wake service"))?
+            .notifier_builder()
+            .create()
+            .map_err(ipc("wake notifier"))?;
+        Ok(Self {
+            control,
+            step,
+            wake,
+        })
+    }
 }
 
 /// A step reply in shared memory: the header and one [`AgentControl`] per agent of the request.
@@ -145,36 +180,30 @@ fn poll<T>(
 }
 
 impl Client {
-    /// Creates the ports. This succeeds whether or not a daemon is running.
+    /// Creates the ports (on a node of its own, named `cfg.name`). This succeeds whether or not
+    /// a daemon is running.
     pub fn connect(cfg: &ClientConfig) -> Result<Self, ClientError> {
         let node = service::node(&cfg.name, false).map_err(ipc("node"))?;
-        let names = ServiceNames::new(&cfg.prefix);
-        let control = service::control_service(&node, &names)
-            .map_err(ipc("control service"))?
-            .client_builder()
-            .initial_max_slice_len(cfg.map_len.max(1))
-            .allocation_strategy(AllocationStrategy::PowerOfTwo)
-            .create()
-            .map_err(ipc("control client"))?;
-        let step = service::step_service(&node, &names)
-            .map_err(ipc("step service"))?
-            .client_builder()
-            .initial_max_slice_len(cfg.max_agents.max(1))
-            .allocation_strategy(AllocationStrategy::Static)
-            .create()
-            .map_err(ipc("step client"))?;
-        let wake = service::wake_service(&node, &names)
-            .map_err(ipc("wake service"))?
-            .notifier_builder()
-            .create()
-            .map_err(ipc("wake notifier"))?;
+        Self::connect_on(node, cfg)
+    }
+
+    /// Creates the ports on `node` (e.g. one that handles signals for the caller).
+    pub fn connect_on(node: Node<Ipc>, cfg: &ClientConfig) -> Result<Self, ClientError> {
+        let ports = Ports::open(&node, cfg)?;
         Ok(Self {
             node,
-            control,
-            step,
-            wake,
+            ports,
             cfg: cfg.clone(),
         })
+    }
+
+    /// Opens the ports again, after cleaning up dead nodes, so that a daemon that restarted is
+    /// reached through fresh ports; requests still pending keep their channels. On error the old
+    /// ports stay.
+    pub fn reopen(&mut self) -> Result<(), ClientError> {
+        let _ = self.node.try_cleanup_dead_nodes();
+        self.ports = Ports::open(&self.node, &self.cfg)?;
+        Ok(())
     }
 
     /// The client's settings.
@@ -194,17 +223,16 @@ impl Client {
         map: &[MapElement],
     ) -> Result<PendingControl, ClientError> {
         let mut req = self
+            .ports
             .control
             .loan_slice_uninit(map.len())
             .map_err(ipc("control loan"))?;
         *req.user_header_mut() = header;
         let req = req.write_from_slice(map);
+        let sent = Instant::now();
         let pending = req.send().map_err(ipc("control send"))?;
-        let _ = self.wake.notify();
-        Ok(PendingControl {
-            pending,
-            sent: Instant::now(),
-        })
+        let _ = self.ports.wake.notify();
+        Ok(PendingControl { pending, sent })
     }
 
     /// Sends a status request and returns at once: poll it with [`PendingControl::try_take`] (a
@@ -276,7 +304,11 @@ impl Client {
         if n > self.cfg.max_agents {
             return Err(ClientError::Capacity(n, self.cfg.max_agents));
         }
-        let mut req = self.step.loan_slice_uninit(n).map_err(ipc("step loan"))?;
+        let mut req = self
+            .ports
+            .step
+            .loan_slice_uninit(n)
+            .map_err(ipc("step loan"))?;
         {
             let h = req.user_header_mut();
             h.layout_version = LAYOUT_VERSION;
@@ -289,12 +321,10 @@ impl Client {
         fill(unsafe { &mut *header }, req.payload_mut());
         // SAFETY: `fill` wrote every agent (the contract of this function).
         let req = unsafe { req.assume_init() };
+        let sent = Instant::now();
         let pending = req.send().map_err(ipc("step send"))?;
-        let _ = self.wake.notify();
-        Ok(PendingStep {
-            pending,
-            sent: Instant::now(),
-        })
+        let _ = self.ports.wake.notify();
+        Ok(PendingStep { pending, sent })
     }
 }
 
@@ -398,6 +428,15 @@ mod tests {
         drop(client);
         assert!(!pending.reached_a_server());
         assert!(pending.try_take(&mut Vec::new()).unwrap().is_none());
+    }
+
+    #[test]
+    fn reopening_the_ports_keeps_pending_requests() {
+        let mut client = lonely_client("reopen");
+        let probe = client.send_status().unwrap();
+        client.reopen().unwrap();
+        assert!(probe.try_take().unwrap().is_none());
+        assert!(client.send_status().unwrap().try_take().unwrap().is_none());
     }
 
     #[test]
