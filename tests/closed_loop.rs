@@ -35,24 +35,6 @@ fn files_in(dir: &Path) -> BTreeSet<String> {
         .collect()
 }
 
-/// `hilo-sumo run` with the test's prefix and output folder.
-fn bridge(prefix: &str, scenario: &Path, steps: u64, out: &Path) -> Command {
-    let mut c = Command::new(bin("hilo-sumo"));
-    c.arg("run")
-        .arg("--scenario")
-        .arg(scenario)
-        .arg("--steps")
-        .arg(steps.to_string())
-        .arg("--out")
-        .arg(out)
-        .arg("--service-prefix")
-        .arg(prefix)
-        .arg("--hilod")
-        .arg(bin("hilod"))
-        .arg("--no-progress");
-    c
-}
-
 fn csv_rows(path: &Path) -> (Vec<String>, Vec<Vec<String>>) {
     let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     let mut lines = text.lines();
@@ -250,8 +232,14 @@ fn the_bridge_keeps_stepping_when_the_daemon_dies_and_reconnects_when_it_is_back
     assert!(status.success(), "the bridge failed");
     let s = summary(&run_dir);
     assert_eq!(s["steps"], 1500, "every step was simulated");
-    assert!(s["daemon"]["reconnects"].as_u64().unwrap() >= 1, "{s}");
-    assert!(s["daemon"]["missed_responses"].as_u64().unwrap() > 0, "{s}");
+    let d = &s["daemon"];
+    assert_eq!(d["motion_model"], "expert");
+    assert!(d["reconnects"].as_u64().unwrap() >= 1, "{s}");
+    assert!(d["late_responses"].as_u64().unwrap() >= 1, "{s}");
+    assert!(d["missed_responses"].as_u64().unwrap() > 0, "{s}");
+    // SUMO drove while the daemon was down, the expert before and after.
+    assert!(d["sources"]["sumo"].as_u64().unwrap() > 0, "{s}");
+    assert!(d["sources"]["expert"].as_u64().unwrap() > 0, "{s}");
     // Answered before the kill, unanswered while it was down, answered again at the end.
     let (h, rows) = csv_rows(&steps_csv);
     let k = column(&h, "answered");

@@ -7,7 +7,7 @@
 use hilo_wire::client::{Client, ClientConfig};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
-use std::time::{Duration, Instant};
+use std::time::{Duration, Instant, SystemTime};
 
 /// Repository root.
 pub fn root() -> PathBuf {
@@ -64,6 +64,44 @@ pub fn model(name: &str) -> PathBuf {
     let p = dir.join(name);
     assert!(p.exists(), "{} missing: run `make models`", p.display());
     p
+}
+
+/// `hilo-sumo run` with the test's prefix and output folder, and the `hilod` under test for it to
+/// start when none answers.
+pub fn bridge(prefix: &str, scenario: &Path, steps: u64, out: &Path) -> Command {
+    let mut c = Command::new(bin("hilo-sumo"));
+    c.arg("run")
+        .arg("--scenario")
+        .arg(scenario)
+        .arg("--steps")
+        .arg(steps.to_string())
+        .arg("--out")
+        .arg(out)
+        .arg("--service-prefix")
+        .arg(prefix)
+        .arg("--hilod")
+        .arg(bin("hilod"))
+        .arg("--no-progress");
+    c
+}
+
+/// Name, size and modification time of every file in `dir`, sorted: two equal listings mean
+/// nothing was written there in between.
+pub fn listing(dir: &Path) -> Vec<(String, u64, SystemTime)> {
+    let mut v: Vec<_> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| {
+            let e = e.unwrap();
+            let m = e.metadata().unwrap();
+            (
+                e.file_name().to_string_lossy().into_owned(),
+                m.len(),
+                m.modified().unwrap(),
+            )
+        })
+        .collect();
+    v.sort();
+    v
 }
 
 /// A running `hilod`, killed on drop.

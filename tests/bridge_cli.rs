@@ -1,0 +1,109 @@
+//! `hilo-sumo run` on its own: SUMO drivers (no daemon), a shared scenario's declared outputs, a
+//! clear failure without a daemon, and the daemon the bridge starts and stops itself. The closed
+//! loop through a daemon is in `closed_loop.rs`.
+
+mod common;
+
+use common::*;
+use std::process::Command;
+use std::time::Duration;
+
+/// [`bridge`] with only warnings logged.
+fn quiet_bridge(
+    test: &str,
+    scenario: &std::path::Path,
+    steps: u64,
+    out: &std::path::Path,
+) -> Command {
+    let mut c = bridge(&prefix(test), scenario, steps, out);
+    c.args(["--log", "warn"]);
+    c
+}
+
+#[test]
+fn sumo_drivers_run_writes_the_results_and_nothing_next_to_the_scenario() {
+    let sc = default_scenario();
+    let before = listing(sc.parent().unwrap());
+    let out = out_dir("bridge-sumo-drivers");
+    let o = run_with_watchdog(
+        quiet_bridge("sumo-drivers", &sc, 300, &out).args(["--controller", "sumo"]),
+        Duration::from_secs(120),
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("hard accel / km"));
+    let s = summary(&out);
+    assert_eq!(s["controller"], "sumo");
+    assert_eq!(s["steps"], 300);
+    assert!(s["km_driven"].as_f64().unwrap() > 1.0);
+    assert!(s["vehicles_controlled_peak"].as_u64().unwrap() > 50);
+    let csv = std::fs::read_to_string(out.join("steps.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 301);
+    assert!(out.join("sumo/sumo.log").exists());
+    assert_eq!(
+        listing(sc.parent().unwrap()),
+        before,
+        "the scenario folder changed"
+    );
+}
+
+#[test]
+fn a_shared_scenario_with_declared_outputs_writes_them_into_the_run_folder() {
+    let sc = shared_scenario("bologna_acosta/run.sumocfg");
+    let before = listing(sc.parent().unwrap());
+    let out = out_dir("bridge-bologna-outputs");
+    let o = run_with_watchdog(
+        quiet_bridge("bologna-outputs", &sc, 100, &out).args(["--controller", "sumo"]),
+        Duration::from_secs(120),
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for f in ["tripinfos.xml", "e1_output.xml", "sumo.log"] {
+        assert!(
+            out.join("sumo").join(f).exists(),
+            "{f} not in the run folder"
+        );
+    }
+    assert_eq!(
+        listing(sc.parent().unwrap()),
+        before,
+        "the scenario folder changed"
+    );
+}
+
+#[test]
+fn without_a_daemon_and_with_no_spawn_the_run_fails_clearly() {
+    let out = out_dir("bridge-no-daemon");
+    let o = run_with_watchdog(
+        quiet_bridge("none", &default_scenario(), 10, &out).arg("--no-spawn"),
+        Duration::from_secs(60),
+    );
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("no hilod answers"));
+}
+
+#[test]
+fn the_bridge_starts_hilod_when_none_answers_and_stops_it_at_the_end() {
+    let out = out_dir("bridge-spawn");
+    let o = run_with_watchdog(
+        &mut quiet_bridge("spawn", &default_scenario(), 200, &out),
+        Duration::from_secs(120),
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let s = summary(&out);
+    assert_eq!(s["controller"], "expert");
+    assert_eq!(s["daemon"]["late_responses"], 0);
+    assert!(s["daemon"]["sources"]["expert"].as_u64().unwrap() > 0);
+    let log = std::fs::read_to_string(out.join("hilod.log")).unwrap();
+    assert!(log.contains("session closed"), "{log}");
+    // stopped: nothing answers on the prefix any more
+    let again = run_with_watchdog(
+        quiet_bridge(
+            "spawn",
+            &default_scenario(),
+            1,
+            &out_dir("bridge-spawn-after"),
+        )
+        .arg("--no-spawn"),
+        Duration::from_secs(60),
+    );
+    assert!(!again.status.success(), "a daemon still answers");
+}
