@@ -5,31 +5,38 @@
 mod common;
 
 use common::*;
-use std::process::Command;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
 use std::time::Duration;
 
 /// [`bridge`] with only warnings logged.
-fn quiet_bridge(
-    test: &str,
-    scenario: &std::path::Path,
-    steps: u64,
-    out: &std::path::Path,
-) -> Command {
+fn quiet_bridge(test: &str, scenario: &Path, steps: u64, out: &Path) -> Command {
     let mut c = bridge(&prefix(test), scenario, steps, out);
     c.args(["--log", "warn"]);
     c
 }
 
-#[test]
-fn sumo_drivers_run_writes_the_results_and_nothing_next_to_the_scenario() {
-    let sc = default_scenario();
-    let before = listing(sc.parent().unwrap());
-    let out = out_dir("bridge-sumo-drivers");
+/// `hilo-sumo run --controller sumo` (no daemon) on `scenario` into a fresh folder named for
+/// `test`; asserts that it succeeded and wrote nothing next to the scenario.
+fn run_sumo_drivers(test: &str, scenario: &Path, steps: u64) -> (Output, PathBuf) {
+    let before = listing(scenario.parent().unwrap());
+    let out = out_dir(test);
     let o = run_with_watchdog(
-        quiet_bridge("sumo-drivers", &sc, 300, &out).args(["--controller", "sumo"]),
+        quiet_bridge(test, scenario, steps, &out).args(["--controller", "sumo"]),
         Duration::from_secs(120),
     );
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(
+        listing(scenario.parent().unwrap()),
+        before,
+        "the scenario folder changed"
+    );
+    (o, out)
+}
+
+#[test]
+fn sumo_drivers_run_writes_the_results_and_nothing_next_to_the_scenario() {
+    let (o, out) = run_sumo_drivers("bridge-sumo-drivers", &default_scenario(), 300);
     assert!(String::from_utf8_lossy(&o.stdout).contains("hard accel / km"));
     let s = summary(&out);
     assert_eq!(s["controller"], "sumo");
@@ -39,34 +46,18 @@ fn sumo_drivers_run_writes_the_results_and_nothing_next_to_the_scenario() {
     let csv = std::fs::read_to_string(out.join("steps.csv")).unwrap();
     assert_eq!(csv.lines().count(), 301);
     assert!(out.join("sumo/sumo.log").exists());
-    assert_eq!(
-        listing(sc.parent().unwrap()),
-        before,
-        "the scenario folder changed"
-    );
 }
 
 #[test]
 fn a_shared_scenario_with_declared_outputs_writes_them_into_the_run_folder() {
     let sc = shared_scenario("bologna_acosta/run.sumocfg");
-    let before = listing(sc.parent().unwrap());
-    let out = out_dir("bridge-bologna-outputs");
-    let o = run_with_watchdog(
-        quiet_bridge("bologna-outputs", &sc, 100, &out).args(["--controller", "sumo"]),
-        Duration::from_secs(120),
-    );
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let (_, out) = run_sumo_drivers("bridge-bologna-outputs", &sc, 100);
     for f in ["tripinfos.xml", "e1_output.xml", "sumo.log"] {
         assert!(
             out.join("sumo").join(f).exists(),
             "{f} not in the run folder"
         );
     }
-    assert_eq!(
-        listing(sc.parent().unwrap()),
-        before,
-        "the scenario folder changed"
-    );
 }
 
 #[test]

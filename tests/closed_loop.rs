@@ -254,3 +254,145 @@ fn the_bridge_keeps_stepping_when_the_daemon_dies_and_reconnects_when_it_is_back
         "answered again after the restart"
     );
 }
+
+#[test]
+fn bad_requests_from_one_client_get_errors_while_a_real_bridge_goes_on() {
+    use hilo_wire::types::*;
+    let out = out_dir("closed-loop-bad");
+    let p = prefix("badbridge");
+    let _d = Daemon::start(&p, &[], &out.join("hilod.log"));
+    let run_dir = out.join("run");
+    let mut child = bridge(
+        &p,
+        &shared_scenario("bologna_acosta/run.sumocfg"),
+        600,
+        &run_dir,
+    )
+    .arg("--no-spawn")
+    .stdout(Stdio::null())
+    .stderr(Stdio::piped())
+    .spawn()
+    .unwrap();
+    // A second client opens its own session and sends a NaN pose and an unknown lane.
+    let bad = Client::connect(&ClientConfig::new(&p, "t-bad-client", 4)).unwrap();
+    let map = [
+        MapElement::lane(0, "x_0", 13.9, 3.2, 100.0, 0),
+        MapElement::point(0.0, 0.0),
+        MapElement::point(100.0, 0.0),
+    ];
+    let cfg = SessionConfig {
+        max_agents: 4,
+        signal_slots: 0,
+        dt: 0.1,
+        seed: 3,
+    };
+    let session = bad.open(cfg, &map, Duration::from_secs(5)).unwrap().session;
+    let car = |id: u64, x: f32, lane: u32| AgentState {
+        id,
+        flags: AGENT_CONTROLLED,
+        lane,
+        x,
+        speed: 5.0,
+        ..AgentState::default()
+    };
+    let mut controls = Vec::new();
+    for (n, agent, code, field) in [
+        (1u64, car(1, f32::NAN, 0), ErrorCode::NotFinite, "`x`"),
+        (2, car(2, 10.0, 77), ErrorCode::UnknownLane, "`lane` = 77"),
+    ] {
+        std::thread::sleep(Duration::from_millis(500));
+        let pending = bad
+            .send_step(1, |h, rows| {
+                h.session = session;
+                h.step = n;
+                rows[0].write(agent);
+            })
+            .unwrap();
+        let r = pending
+            .wait(Instant::now() + Duration::from_secs(5), &mut controls)
+            .unwrap();
+        let msg = read_str(&r.message);
+        assert_eq!(r.error, code as u32, "{msg}");
+        assert!(
+            msg.contains(field) && msg.contains(&format!("id {}", agent.id)),
+            "{msg}"
+        );
+        assert_eq!(controls[0].error, code as u32);
+    }
+    let t = Instant::now();
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break s;
+        }
+        assert!(
+            t.elapsed() < Duration::from_secs(600),
+            "watchdog: bridge still running"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    assert!(status.success());
+    let s = summary(&run_dir);
+    assert_eq!(s["steps"], 600);
+    assert_eq!(
+        s["daemon"]["refused"], 0,
+        "the bridge's own requests were never refused: {s}"
+    );
+    let (h, rows) = csv_rows(&run_dir.join("steps.csv"));
+    let k = column(&h, "answered");
+    assert!(
+        rows.iter().filter(|r| r[k] == "1").count() > 500,
+        "the bridge kept being served"
+    );
+}
+
+#[test]
+fn an_exported_model_drives_sumo_through_the_daemon_and_its_inputs_are_recorded() {
+    let out = out_dir("closed-loop-model");
+    let p = prefix("model-loop");
+    // The recorded inputs are the real ones the Python parity test checks (HILO_RECORDED_INPUTS).
+    let rec = std::env::var_os("HILO_RECORD_DIR")
+        .map_or_else(|| root().join("build/recorded"), std::path::PathBuf::from);
+    let _ = std::fs::remove_dir_all(&rec);
+    let model = model("wayformer-untrained.onnx");
+    let _d = Daemon::start(
+        &p,
+        &[
+            "--model",
+            model.to_str().unwrap(),
+            "--record-inputs",
+            rec.to_str().unwrap(),
+            "--record-every",
+            "50",
+        ],
+        &out.join("hilod.log"),
+    );
+    let run_dir = out.join("run");
+    let run = run_with_watchdog(
+        bridge(&p, &default_scenario(), 300, &run_dir).arg("--no-spawn"),
+        Duration::from_secs(600),
+    );
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let s = summary(&run_dir);
+    assert!(
+        s["controller"]
+            .as_str()
+            .unwrap()
+            .starts_with("wayformer-untrained@"),
+        "the summary names the model: {s}"
+    );
+    let model_answers = s["daemon"]["sources"]["model"].as_u64().unwrap();
+    assert!(
+        model_answers > 1000,
+        "the model answered the controlled vehicles: {s}"
+    );
+    let recorded = std::fs::read_dir(&rec).unwrap().count();
+    assert!(
+        recorded >= 5,
+        "expected a recording every 50 steps, found {recorded} in {}",
+        rec.display()
+    );
+}
