@@ -509,10 +509,15 @@ impl Server {
                 signals: &sess.signals,
             };
             for i in 0..sess.agents.len() {
-                let sit = if sess.agents[i].error == ErrorCode::None {
+                let a = &sess.agents[i];
+                // Context agents need only their path (for the features); leaders, stop lines
+                // and crossings are assessed for the agents hilo drives.
+                let sit = if a.error != ErrorCode::None {
+                    Situation::none()
+                } else if a.controlled {
                     situation::assess(&scene, i, &mut self.scratch)
                 } else {
-                    Situation::none()
+                    Situation::on_path(slot.tracks.paths[i], sess.map.lane(a.state.lane).speed_limit)
                 };
                 slot.situations.push(sit);
             }

@@ -49,7 +49,16 @@ pub struct Situation {
 }
 
 impl Situation {
-    /// The situation of an agent that is not planned (refused or not controlled).
+    /// The situation of a context agent: its path and nothing assessed along it.
+    pub fn on_path(path: Path, speed_limit: f32) -> Self {
+        Self {
+            path,
+            speed_limit: speed_limit.max(1.0),
+            ..Self::none()
+        }
+    }
+
+    /// The situation of a refused agent.
     pub fn none() -> Self {
         Self {
             path: Path::on(0, 0.0),
