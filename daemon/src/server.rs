@@ -517,7 +517,10 @@ impl Server {
                 } else if a.controlled {
                     situation::assess(&scene, i, &mut self.scratch)
                 } else {
-                    Situation::on_path(slot.tracks.paths[i], sess.map.lane(a.state.lane).speed_limit)
+                    Situation::on_path(
+                        slot.tracks.paths[i],
+                        sess.map.lane(a.state.lane).speed_limit,
+                    )
                 };
                 slot.situations.push(sit);
             }
