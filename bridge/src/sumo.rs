@@ -62,6 +62,20 @@ pub enum SumoError {
     },
 }
 
+/// Calls a per-vehicle getter (`getX(vehID)`) and converts its result.
+fn call_getter<T: for<'a, 'py> FromPyObject<'a, 'py>>(
+    py: Python<'_>,
+    getter: &Py<PyAny>,
+    id: &Bound<'_, PyString>,
+    call: &'static str,
+) -> Result<T, SumoError> {
+    getter
+        .bind(py)
+        .call1((id,))
+        .and_then(|v| v.extract().map_err(Into::into))
+        .ctx(call)
+}
+
 trait Ctx<T> {
     fn ctx(self, call: &'static str) -> Result<T, SumoError>;
 }
@@ -491,20 +505,8 @@ impl Sumo {
         }
         let agent = self.next_agent;
         self.next_agent += 1;
-        let length: f64 = self
-            .f
-            .length
-            .bind(py)
-            .call1((id,))
-            .and_then(|v| v.extract())
-            .ctx("getLength")?;
-        let width: f64 = self
-            .f
-            .width
-            .bind(py)
-            .call1((id,))
-            .and_then(|v| v.extract())
-            .ctx("getWidth")?;
+        let length: f64 = call_getter(py, &self.f.length, id, "getLength")?;
+        let width: f64 = call_getter(py, &self.f.width, id, "getWidth")?;
         self.by_name.insert(name.to_string(), agent);
         self.vehicles.insert(
             agent,
@@ -531,43 +533,19 @@ impl Sumo {
         with_accel: bool,
     ) -> Result<VehicleRead, SumoError> {
         let f = &self.f;
-        let (x, y): (f64, f64) = f
-            .position
-            .bind(py)
-            .call1((id,))
-            .and_then(|v| v.extract())
-            .ctx("getPosition")?;
-        let angle_deg: f64 = f
-            .angle
-            .bind(py)
-            .call1((id,))
-            .and_then(|v| v.extract())
-            .ctx("getAngle")?;
-        let speed: f64 = f
-            .speed
-            .bind(py)
-            .call1((id,))
-            .and_then(|v| v.extract())
-            .ctx("getSpeed")?;
+        let (x, y): (f64, f64) = call_getter(py, &f.position, id, "getPosition")?;
+        let angle_deg: f64 = call_getter(py, &f.angle, id, "getAngle")?;
+        let speed: f64 = call_getter(py, &f.speed, id, "getSpeed")?;
         // The scene differences speeds once a vehicle has been seen; SUMO's own value is only
         // needed on its first step (one call fewer per vehicle and step).
         let accel: f64 = if with_accel {
-            f.accel
-                .bind(py)
-                .call1((id,))
-                .and_then(|v| v.extract())
-                .ctx("getAcceleration")?
+            call_getter(py, &f.accel, id, "getAcceleration")?
         } else {
             f64::NAN
         };
         let lane = f.lane_id.bind(py).call1((id,)).ctx("getLaneID")?;
         let lane = lane_index(&lane, lanes)?;
-        let lane_pos: f64 = f
-            .lane_pos
-            .bind(py)
-            .call1((id,))
-            .and_then(|v| v.extract())
-            .ctx("getLanePosition")?;
+        let lane_pos: f64 = call_getter(py, &f.lane_pos, id, "getLanePosition")?;
         Ok(VehicleRead {
             agent,
             x,
