@@ -396,3 +396,42 @@ fn an_exported_model_drives_sumo_through_the_daemon_and_its_inputs_are_recorded(
         rec.display()
     );
 }
+
+#[test]
+fn the_session_of_a_bridge_killed_mid_run_is_dropped() {
+    let out = out_dir("closed-loop-dead-peer");
+    let p = prefix("deadpeer");
+    let _d = Daemon::start(&p, &["--session-timeout-s", "1"], &out.join("hilod.log"));
+    let mut child = bridge(&p, &default_scenario(), 3000, &out.join("run"))
+        .arg("--no-spawn")
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let probe = Client::connect(&ClientConfig::new(&p, "t-dead-probe", 1)).unwrap();
+    let sessions = || {
+        let m = read_str(&probe.status(Duration::from_secs(5)).unwrap().message);
+        m.split_whitespace()
+            .find_map(|kv| kv.strip_prefix("sessions="))
+            .and_then(|v| v.parse::<u32>().ok())
+            .unwrap_or_else(|| panic!("status lacks sessions: {m}"))
+    };
+    let t = Instant::now();
+    while sessions() == 0 {
+        assert!(
+            t.elapsed() < Duration::from_secs(60),
+            "the bridge never opened its session"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    child.kill().unwrap();
+    let _ = child.wait();
+    let t = Instant::now();
+    while sessions() != 0 {
+        assert!(
+            t.elapsed() < Duration::from_secs(30),
+            "the dead bridge's session was never dropped"
+        );
+        std::thread::sleep(Duration::from_millis(200));
+    }
+}
