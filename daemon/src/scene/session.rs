@@ -281,6 +281,25 @@ impl Session {
                     .match_lane(nalgebra::Vector2::new(a.x, a.y), a.heading, OFF_LANE_MATCH)
                     .unwrap_or(NONE_U32);
             }
+            // A lane that runs against the agent's heading (the simulator mapped a swerving vehicle
+            // onto a neighbouring or opposite lane) is replaced by the best lane going its way;
+            // its route then no longer applies.
+            if (a.lane as usize) < self.map.len()
+                && a.x.is_finite()
+                && a.y.is_finite()
+                && a.heading.is_finite()
+            {
+                let p = nalgebra::Vector2::new(a.x, a.y);
+                let lane = self.map.lane(a.lane);
+                let (s, _, _) = lane.project(p);
+                let (_, dir) = lane.at(s);
+                if dir.x * a.heading.cos() + dir.y * a.heading.sin() < 0.5
+                    && let Some(l) = self.map.match_lane(p, a.heading, OFF_LANE_MATCH)
+                {
+                    matched.lane = l;
+                    matched.route_len = 0;
+                }
+            }
             let a = &matched;
             let check = validate(a, self.map.len());
             let error = match &check {
@@ -550,6 +569,40 @@ mod tests {
             s.ingest(&header(step, 1), &[agent(step, 0.0)], Instant::now());
             assert_ne!(s.agents[0].slot, NONE_U32, "step {step}");
         }
+    }
+
+    #[test]
+    fn a_lane_against_the_heading_is_replaced_by_the_one_going_its_way() {
+        use hilo_wire::types::MapElement;
+        // Lane 0 runs east along y = 0, lane 1 west along y = 3.2.
+        let map = MapIndex::build(
+            &[
+                MapElement::lane(0, "east_0", 13.9, 3.2, 100.0, 0),
+                MapElement::point(0.0, 0.0),
+                MapElement::point(100.0, 0.0),
+                MapElement::lane(1, "west_0", 13.9, 3.2, 100.0, 0),
+                MapElement::point(100.0, 3.2),
+                MapElement::point(0.0, 3.2),
+            ],
+            0,
+        )
+        .unwrap();
+        let mut s = Session::new(1, "t".into(), map, 4, 0, 0.1);
+        // Facing west near y = 2 but reported on the eastbound lane: moved to the westbound one.
+        let mut a = agent(1, 30.0);
+        a.y = 2.0;
+        a.heading = core::f32::consts::PI;
+        a.route_len = 1;
+        s.ingest(&header(1, 1), &[a], Instant::now());
+        assert_eq!(s.agents[0].state.lane, 1);
+        assert_eq!(
+            s.agents[0].state.route_len, 0,
+            "the old lane's route no longer applies"
+        );
+        // Facing east on the eastbound lane: kept.
+        let b = agent(2, 30.0);
+        s.ingest(&header(2, 1), &[b], Instant::now());
+        assert_eq!(s.agents[0].state.lane, 0);
     }
 
     #[test]
