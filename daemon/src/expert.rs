@@ -47,7 +47,9 @@ impl Idm {
     /// Acceleration at speed `v` towards `v0`, with an obstacle `gap` metres ahead moving at `v_lead`.
     pub fn accel(&self, v: f32, v0: f32, obstacle: Option<(f32, f32)>) -> f32 {
         let v0 = v0.max(0.1);
-        let free = 1.0 - (v / v0).powi(4);
+        // Above the desired speed (a lower limit or a curve ahead) slow down comfortably, not with
+        // the free-road term's runaway braking.
+        let free = (1.0 - (v / v0).powi(4)).max(-self.b / self.a_max);
         let interaction = match obstacle {
             Some((gap, v_lead)) => {
                 let s_star = self.s0
@@ -177,6 +179,13 @@ mod tests {
         });
         let (a, _) = control(&map, &me, &sit, &Command::none(), &Idm::default());
         assert!(a < -3.0, "accel {a}");
+    }
+
+    #[test]
+    fn a_lower_speed_limit_ahead_slows_down_comfortably() {
+        let idm = Idm::default();
+        let a = idm.accel(12.0, 5.0, None);
+        assert!((-idm.b - 1e-3..0.0).contains(&a), "accel {a}");
     }
 
     #[test]

@@ -38,7 +38,7 @@ pub struct Situation {
     pub leader: Option<Leader>,
     /// Distance to the nearest stop line whose signal says stop, m.
     pub stop: Option<f32>,
-    /// Speed limit of the agent's lane, m/s.
+    /// Speed limit of the agent's lane, lowered for the curves ahead, m/s.
     pub speed_limit: f32,
     /// A lane change the route needs: side and the target lane.
     pub change: Option<(Side, u32)>,
@@ -147,6 +147,11 @@ fn junction_priority(map: &MapIndex, path: &Path, signals: &[u8]) -> (bool, bool
     }
     (inside, true)
 }
+
+/// Lateral acceleration allowed in curves, m/s².
+const CURVE_LATERAL_ACCEL: f32 = 2.5;
+/// Deceleration assumed to slow down for a curve ahead, m/s².
+const CURVE_DECEL: f32 = 2.0;
 
 /// Look-ahead for crossing conflicts, m.
 const CONFLICT_HORIZON: f32 = 40.0;
@@ -344,7 +349,10 @@ pub fn assess(scene: &Scene<'_>, i: usize, scratch: &mut Scratch) -> Situation {
         path,
         leader,
         stop,
-        speed_limit: lane.speed_limit.max(1.0),
+        speed_limit: lane
+            .speed_limit
+            .min(mine.curve_speed(CURVE_LATERAL_ACCEL, CURVE_DECEL))
+            .max(1.0),
         change,
         change_blocked,
         yield_at,

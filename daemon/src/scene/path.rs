@@ -188,6 +188,28 @@ impl Samples {
         Some((along, lat))
     }
 
+    /// The highest speed at which the agent can follow the path's curves ahead: at each sample
+    /// the speed that keeps lateral acceleration under `a_lat`, relaxed by the distance left to
+    /// brake for it at `decel`.
+    pub fn curve_speed(&self, a_lat: f32, decel: f32) -> f32 {
+        let pts = self.points();
+        let mut v = f32::INFINITY;
+        // Turn over a 4 m baseline each side, so that small kinks where lanes join do not count
+        // as sharp curves.
+        for k in 2..pts.len().saturating_sub(2) {
+            let d1 = pts[k] - pts[k - 2];
+            let d2 = pts[k + 2] - pts[k];
+            let turn = (d1.x * d2.y - d1.y * d2.x).atan2(d1.dot(&d2)).abs();
+            let kappa = turn / (2.0 * SAMPLE_STEP);
+            if kappa > 1e-3 {
+                let v_here = (a_lat / kappa).sqrt();
+                let dist = k as f32 * SAMPLE_STEP;
+                v = v.min((v_here * v_here + 2.0 * decel * dist).sqrt());
+            }
+        }
+        v
+    }
+
     /// The first place where this path and `other` come within `clearance` of each other:
     /// (distance along this path, distance along `other`).
     pub fn crossing(&self, other: &Samples, clearance: f32) -> Option<(f32, f32)> {
@@ -217,6 +239,28 @@ mod tests {
         let (q, _, i) = p.at(&map, 20.0);
         assert!((q.x - 110.0).abs() < 1e-3 && i == 1);
         assert!((p.end_of(&map, 0) - 10.0).abs() < 1e-4);
+    }
+
+    #[test]
+    fn curves_ahead_limit_the_speed_and_straights_do_not() {
+        let map = MapIndex::build(&two_lane_road(), 1).unwrap();
+        let straight = Samples::of(&map, &Path::follow(&map, 0, 10.0, &[2], 100.0), 60.0);
+        assert!(straight.curve_speed(2.5, 2.0).is_infinite());
+        // A quarter circle of radius 10 m sampled as a lane.
+        let mut els = vec![hilo_wire::types::MapElement::lane(
+            0, "arc", 13.9, 3.2, 15.7, 0,
+        )];
+        for k in 0..=16 {
+            let a = core::f32::consts::FRAC_PI_2 * k as f32 / 16.0;
+            els.push(hilo_wire::types::MapElement::point(
+                10.0 * a.sin(),
+                10.0 - 10.0 * a.cos(),
+            ));
+        }
+        let arc = MapIndex::build(&els, 0).unwrap();
+        let v = Samples::of(&arc, &Path::on(0, 0.0), 15.0).curve_speed(2.5, 2.0);
+        // sqrt(2.5 · 10) = 5 m/s on the arc, a little more allowed 2 m before it.
+        assert!(v > 4.5 && v < 6.5, "curve speed {v}");
     }
 
     #[test]
