@@ -28,14 +28,14 @@ fn request_write(c: &mut Criterion) {
                         h.session = 1;
                         h.step = step;
                         for (i, r) in rows.iter_mut().enumerate() {
-                            r.write(AgentState {
+                            *r = AgentState {
                                 id: i as u64,
                                 flags: AGENT_CONTROLLED,
                                 lane: 0,
                                 x: i as f32,
                                 speed: 10.0,
                                 ..AgentState::default()
-                            });
+                            };
                         }
                     })
                     .unwrap();

@@ -305,7 +305,7 @@ fn bad_requests_from_one_client_get_errors_while_a_real_bridge_goes_on() {
             .send_step(1, |h, rows| {
                 h.session = session;
                 h.step = n;
-                rows[0].write(agent);
+                rows[0] = agent;
             })
             .unwrap();
         let r = pending

@@ -59,7 +59,7 @@ fn an_exported_model_answers_every_controlled_agent_and_records_its_inputs() {
                 h.session = open.session;
                 h.step = n;
                 for (i, o) in out.iter_mut().enumerate() {
-                    o.write(AgentState {
+                    *o = AgentState {
                         id: i as u64 + 1,
                         // The third agent is context only: it gets no control.
                         flags: if i < 2 { AGENT_CONTROLLED } else { 0 },
@@ -67,7 +67,7 @@ fn an_exported_model_answers_every_controlled_agent_and_records_its_inputs() {
                         x: 20.0 * i as f32 + n as f32,
                         speed: 10.0,
                         ..AgentState::default()
-                    });
+                    };
                 }
             })
             .unwrap();

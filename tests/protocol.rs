@@ -63,7 +63,7 @@ fn step(
         h.signal_count = 1;
         h.signals[0] = signal;
         for (o, a) in out.iter_mut().zip(agents) {
-            o.write(*a);
+            *o = *a;
         }
     })?;
     let mut controls = Vec::new();
@@ -237,7 +237,7 @@ fn a_wrong_layout_version_is_refused() {
             h.session = session;
             h.step = 1;
             h.layout_version = LAYOUT_VERSION + 7;
-            out[0].write(car(1, 10.0, 0));
+            out[0] = car(1, 10.0, 0);
         })
         .unwrap();
     let mut c = Vec::new();

@@ -419,7 +419,7 @@ impl DaemonClient {
             h.seed = seed ^ (step as u32);
             h.signals[..signals.len()].copy_from_slice(signals);
             for (i, a) in agents.iter_mut().enumerate() {
-                a.write(fill(i));
+                *a = fill(i);
             }
         })?;
         if !pending.reached_a_server() {

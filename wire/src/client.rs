@@ -22,7 +22,7 @@
 //! let pending = client.send_step(1, |h, agents| {
 //!     h.session = session;
 //!     h.step = 1;
-//!     agents[0].write(AgentState { id: 1, flags: AGENT_CONTROLLED, lane: 0, x: 10.0, speed: 5.0, ..AgentState::default() });
+//!     agents[0] = AgentState { id: 1, flags: AGENT_CONTROLLED, lane: 0, x: 10.0, speed: 5.0, ..AgentState::default() };
 //! })?;
 //! let mut controls = Vec::new();
 //! let reply = pending.wait(Instant::now() + Duration::from_millis(50), &mut controls)?;
@@ -33,7 +33,7 @@
 
 use crate::service::{self, Ipc, ServiceNames};
 use crate::types::*;
-use core::mem::MaybeUninit;
+
 use iceoryx2::pending_response::PendingResponse;
 use iceoryx2::port::client::Client as IoxClient;
 use iceoryx2::port::notifier::Notifier;
@@ -294,12 +294,13 @@ impl Client {
         self.send_close(session)?.wait(Instant::now() + timeout)
     }
 
-    /// Sends one step of `n` agents; `fill` writes the header and every agent in place in shared
-    /// memory. `layout_version` and `agents` are set for the caller.
+    /// Sends one step of `n` agents; `fill` writes the header and the agents in place in shared
+    /// memory. `layout_version` and `agents` are set for the caller; every agent starts as
+    /// [`AgentState::default`].
     pub fn send_step(
         &self,
         n: usize,
-        fill: impl FnOnce(&mut StepHeader, &mut [MaybeUninit<AgentState>]),
+        fill: impl FnOnce(&mut StepHeader, &mut [AgentState]),
     ) -> Result<PendingStep, ClientError> {
         if n > self.cfg.max_agents {
             return Err(ClientError::Capacity(n, self.cfg.max_agents));
@@ -314,13 +315,16 @@ impl Client {
             h.layout_version = LAYOUT_VERSION;
             h.agents = n as u32;
         }
+        for a in req.payload_mut() {
+            a.write(AgentState::default());
+        }
+        // SAFETY: every agent was initialised just above.
+        let mut req = unsafe { req.assume_init() };
         // The header and the payload are two disjoint places in the sample.
         let header: *mut StepHeader = req.user_header_mut();
-        // SAFETY: `header` points into the sample owned by `req`, disjoint from the payload, and
-        // both borrows end before `req` is used again.
+        // SAFETY: `header` points into the shared-memory sample owned by `req`, disjoint from the
+        // payload, and both borrows end before `req` is used again.
         fill(unsafe { &mut *header }, req.payload_mut());
-        // SAFETY: `fill` wrote every agent (the contract of this function).
-        let req = unsafe { req.assume_init() };
         let sent = Instant::now();
         let pending = req.send().map_err(ipc("step send"))?;
         let _ = self.ports.wake.notify();
@@ -422,7 +426,7 @@ mod tests {
         let client = lonely_client("outlive");
         let pending = client
             .send_step(1, |_, agents| {
-                agents[0].write(AgentState::default());
+                agents[0] = AgentState::default();
             })
             .unwrap();
         drop(client);
