@@ -156,19 +156,9 @@ fn two_bridges_are_served_by_one_daemon_at_once() {
     };
     let mut ca = spawn(&mut a);
     let mut cb = spawn(&mut b);
-    let t = Instant::now();
     for child in [&mut ca, &mut cb] {
-        loop {
-            if let Some(status) = child.try_wait().unwrap() {
-                assert!(status.success(), "a bridge failed");
-                break;
-            }
-            assert!(
-                t.elapsed() < Duration::from_secs(600),
-                "watchdog: bridges still running"
-            );
-            std::thread::sleep(Duration::from_millis(100));
-        }
+        let status = wait_with_watchdog(child, Duration::from_secs(600));
+        assert!(status.success(), "a bridge failed");
     }
     for dir in [&a_out, &b_out] {
         let s = summary(dir);
@@ -218,17 +208,7 @@ fn the_bridge_keeps_stepping_when_the_daemon_dies_and_reconnects_when_it_is_back
         "the bridge must keep stepping without a daemon"
     );
     let _d2 = Daemon::start(&p, &[], &out.join("hilod-2.log"));
-    let t = Instant::now();
-    let status = loop {
-        if let Some(s) = child.try_wait().unwrap() {
-            break s;
-        }
-        assert!(
-            t.elapsed() < Duration::from_secs(600),
-            "watchdog: bridge still running"
-        );
-        std::thread::sleep(Duration::from_millis(100));
-    };
+    let status = wait_with_watchdog(&mut child, Duration::from_secs(600));
     assert!(status.success(), "the bridge failed");
     let s = summary(&run_dir);
     assert_eq!(s["steps"], 1500, "every step was simulated");
@@ -319,17 +299,7 @@ fn bad_requests_from_one_client_get_errors_while_a_real_bridge_goes_on() {
         );
         assert_eq!(controls[0].error, code as u32);
     }
-    let t = Instant::now();
-    let status = loop {
-        if let Some(s) = child.try_wait().unwrap() {
-            break s;
-        }
-        assert!(
-            t.elapsed() < Duration::from_secs(600),
-            "watchdog: bridge still running"
-        );
-        std::thread::sleep(Duration::from_millis(100));
-    };
+    let status = wait_with_watchdog(&mut child, Duration::from_secs(600));
     assert!(status.success());
     let s = summary(&run_dir);
     assert_eq!(s["steps"], 600);

@@ -214,6 +214,24 @@ pub fn run_with_watchdog(cmd: &mut Command, limit: Duration) -> Output {
     }
 }
 
+/// Waits for a child process to exit; panics (after killing it) when it overruns `limit`.
+pub fn wait_with_watchdog(child: &mut Child, limit: Duration) -> std::process::ExitStatus {
+    let t = Instant::now();
+    loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            return s;
+        }
+        if t.elapsed() > limit {
+            let _ = child.kill();
+            panic!(
+                "watchdog: process {} still running after {limit:?}",
+                child.id()
+            );
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
 /// Reads `summary.json` of a run.
 pub fn summary(out: &Path) -> serde_json::Value {
     let p = out.join("summary.json");
