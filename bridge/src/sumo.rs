@@ -62,6 +62,23 @@ pub enum SumoError {
     },
 }
 
+/// A libsumo domain (`lane`, `trafficlight`, …) and the ids of its objects.
+fn domain_ids<'py>(
+    py: Python<'py>,
+    domain: &'static str,
+) -> Result<(Bound<'py, PyAny>, Vec<String>), SumoError> {
+    let d = py
+        .import("libsumo")
+        .map_err(SumoError::Import)?
+        .getattr(domain)
+        .ctx(domain)?;
+    let ids = d
+        .call_method0("getIDList")
+        .and_then(|v| v.extract())
+        .ctx("getIDList")?;
+    Ok((d, ids))
+}
+
 /// Calls a per-vehicle getter (`getX(vehID)`) and converts its result.
 fn call_getter<T: for<'a, 'py> FromPyObject<'a, 'py>>(
     py: Python<'_>,
@@ -824,15 +841,7 @@ impl Sumo {
 
     /// Every lane of the network, internal lanes included, in SUMO's order.
     pub fn lanes(&self, py: Python<'_>) -> Result<Vec<LaneRaw>, SumoError> {
-        let l = py
-            .import("libsumo")
-            .map_err(SumoError::Import)?
-            .getattr("lane")
-            .ctx("libsumo.lane")?;
-        let ids: Vec<String> = l
-            .call_method0("getIDList")
-            .and_then(|v| v.extract())
-            .ctx("lane.getIDList")?;
+        let (l, ids) = domain_ids(py, "lane")?;
         let mut lanes = Vec::with_capacity(ids.len());
         for id in ids {
             let call = |m: &'static str| l.call_method1(m, (&id,)).ctx(m);
@@ -870,15 +879,7 @@ impl Sumo {
 
     /// Every traffic light with its controlled links (per link index: `(from, to, via)` lanes).
     pub fn traffic_lights(&self, py: Python<'_>) -> Result<Vec<TlsRaw>, SumoError> {
-        let t = py
-            .import("libsumo")
-            .map_err(SumoError::Import)?
-            .getattr("trafficlight")
-            .ctx("libsumo.trafficlight")?;
-        let ids: Vec<String> = t
-            .call_method0("getIDList")
-            .and_then(|v| v.extract())
-            .ctx("trafficlight.getIDList")?;
+        let (t, ids) = domain_ids(py, "trafficlight")?;
         let mut out = Vec::with_capacity(ids.len());
         for id in ids {
             let links: Vec<Vec<(String, String, String)>> = t
