@@ -1,0 +1,156 @@
+"""The low-level training objective L_low = L_traj + λs·L_smooth + λc·L_coll (+ λu·L_ctrl),
+and the open-loop displacement metrics.
+
+Every term takes the predicted controls through the bicycle model (`kinematics.rollout`)
+from each agent's frame origin, so the loss sees what the bridge would execute:
+
+- **L_traj** (m): over valid future steps (`fut_valid`), the mean Euclidean distance
+  between the integrated positions and the logged `fut_pose` x, y, plus
+  `heading_weight` (m per rad) times the mean absolute wrapped heading error. The
+  distance is sqrt(d² + ε²) so that its gradient is defined at d = 0.
+- **L_smooth** (dimensionless): mean over the T_F steps of the squared change of
+  consecutive controls, acceleration as jerk divided by `jerk_scale` (m/s³) and steering
+  as a rate divided by `steer_rate_scale` (rad/s); the first step is compared with the
+  agent's acceleration now (`agent_hist` accel; steering now is not observed), which is
+  the step-to-step change the receding-horizon execution of controls[:, 0] produces.
+  Not masked: it regularises the whole output.
+- **L_coll** (m): each vehicle is `n_discs` discs of radius width/2 along its length,
+  behind the front bumper reference. For each row, valid neighbour slot (nbr_feat valid,
+  not the row itself) and future step where the neighbour is present, the hinge
+  relu(r_i + r_j + margin − ‖c_i − c_j‖) is summed over disc pairs between the agent's
+  *predicted* discs and the neighbour's *logged* discs (in the agent's frame, from both
+  rows' `origin`); L_coll is the mean over rows and steps of that sum (so it is the mean
+  total overlap per agent-step). Gradients flow only into the agent's own prediction.
+- **L_ctrl** (dimensionless, an addition to the paper's objective, weight λu): Huber of
+  the difference to the logged `fut_controls` (accel / `accel_scale`, steer /
+  `steer_scale`) on valid steps. The logged controls are the exact inverse of the logged
+  poses, so this is the same target in control space; it keeps a gradient where
+  L_traj has none (braking at standstill is clipped to speed 0 by the bicycle model).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+
+from . import schema
+from .kinematics import WIDTH_INDEX, rollout, rollout_inputs, wrap_angle
+
+ACCEL_INDEX = schema.HIST_FEATURES.index("accel")
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """Weights and scales of L_low."""
+
+    smooth_weight: float = 0.05  # λs
+    coll_weight: float = 0.5  # λc
+    control_weight: float = 0.1  # λu of L_ctrl (0 = the paper's objective exactly)
+    heading_weight: float = 1.0  # m per rad of mean absolute heading error, inside L_traj
+    jerk_scale: float = 10.0  # m/s³ of jerk counted as 1 in L_smooth (1 m/s² change per step)
+    steer_rate_scale: float = 0.5  # rad/s of steering rate counted as 1 in L_smooth
+    accel_scale: float = 1.0  # m/s² of acceleration error counted as 1 in L_ctrl
+    steer_scale: float = 0.05  # rad of steering error counted as 1 in L_ctrl
+    n_discs: int = 3  # discs per vehicle footprint in L_coll
+    coll_margin: float = 0.0  # m added to the sum of radii in L_coll
+    dist_eps: float = 0.01  # m, ε of the smoothed distance in L_traj
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class LossTerms:
+    """The terms of one batch (scalars); `total` is what is minimised."""
+
+    total: torch.Tensor
+    traj: torch.Tensor
+    smooth: torch.Tensor
+    coll: torch.Tensor
+    ctrl: torch.Tensor
+
+    def items(self) -> dict[str, float]:
+        return {k: float(getattr(self, k).detach()) for k in ("total", "traj", "smooth", "coll", "ctrl")}
+
+
+def _masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    return (x * mask).sum() / mask.sum().clamp(min=1.0)
+
+
+def trajectory_loss(poses: torch.Tensor, fut_pose: torch.Tensor, fut_valid: torch.Tensor,
+                    cfg: LossConfig) -> torch.Tensor:
+    """poses (B, T_F, 4) integrated; fut_pose (B, T_F, 4) logged; fut_valid (B, T_F). Scalar, m."""
+    d2 = (poses[..., :2] - fut_pose[..., :2]).square().sum(-1)  # (B, T_F)
+    dist = torch.sqrt(d2 + cfg.dist_eps**2)
+    heading = wrap_angle(poses[..., 2] - fut_pose[..., 2]).abs()  # (B, T_F)
+    return _masked_mean(dist + cfg.heading_weight * heading, fut_valid)
+
+
+def smoothness_loss(controls: torch.Tensor, accel_now: torch.Tensor, cfg: LossConfig,
+                    dt: float = schema.DT) -> torch.Tensor:
+    """controls (B, T_F, 2); accel_now (B,) m/s². Scalar (see module docstring)."""
+    accel = torch.cat([accel_now[:, None], controls[..., 0]], dim=1)  # (B, T_F + 1)
+    jerk = torch.diff(accel, dim=1) / (dt * cfg.jerk_scale)  # (B, T_F)
+    steer_rate = torch.diff(controls[..., 1], dim=1) / (dt * cfg.steer_rate_scale)  # (B, T_F - 1)
+    return jerk.square().mean() + steer_rate.square().mean()
+
+
+def footprint_discs(xy: torch.Tensor, heading: torch.Tensor, length: torch.Tensor,
+                    n_discs: int) -> torch.Tensor:
+    """Disc centres (..., n_discs, 2) of vehicles whose front bumper is at xy (..., 2) with
+    `heading` (...) and `length` (...): at (m + 0.5)·length/n behind the bumper."""
+    frac = (torch.arange(n_discs, dtype=xy.dtype, device=xy.device) + 0.5) / n_discs  # (n,)
+    back = length[..., None] * frac  # (..., n)
+    direction = torch.stack([torch.cos(heading), torch.sin(heading)], dim=-1)  # (..., 2)
+    return xy[..., None, :] - back[..., None] * direction[..., None, :]  # (..., n, 2)
+
+
+def collision_loss(poses: torch.Tensor, length: torch.Tensor, width: torch.Tensor,
+                   nbr_fut: torch.Tensor, nbr_fut_valid: torch.Tensor, nbr_size: torch.Tensor,
+                   cfg: LossConfig) -> torch.Tensor:
+    """poses (B, T_F, 4) predicted; length, width (B,); nbr_fut (B, K, T_F, 3) logged
+    neighbour x, y, heading in the agent frame; nbr_fut_valid (B, K, T_F); nbr_size
+    (B, K, 2) length, width. Scalar, m (see module docstring)."""
+    n = cfg.n_discs
+    b, t = poses.shape[:2]
+    own = footprint_discs(poses[..., :2], poses[..., 2], length[:, None].expand(b, t), n)  # (B, T, n, 2)
+    k = nbr_fut.shape[1]
+    nbr_len = nbr_size[..., 0][..., None].expand(b, k, t)  # (B, K, T)
+    other = footprint_discs(nbr_fut[..., :2], nbr_fut[..., 2], nbr_len, n)  # (B, K, T, n, 2)
+    diff = own[:, None, :, :, None, :] - other[:, :, :, None, :, :]  # (B, K, T, n, n, 2)
+    dist = torch.sqrt(diff.square().sum(-1) + 1e-6)  # (B, K, T, n, n)
+    radii = 0.5 * (width[:, None, None] + nbr_size[..., 1][..., None])  # (B, K, 1) r_i + r_j
+    overlap = torch.relu(radii[..., None, None] + cfg.coll_margin - dist)  # (B, K, T, n, n)
+    per_step = (overlap.sum((-1, -2)) * nbr_fut_valid).sum(1)  # (B, T)
+    return per_step.mean()
+
+
+def control_loss(controls: torch.Tensor, fut_controls: torch.Tensor, fut_valid: torch.Tensor,
+                 cfg: LossConfig) -> torch.Tensor:
+    """controls, fut_controls (B, T_F, 2); fut_valid (B, T_F). Scalar (Huber, scaled)."""
+    scale = controls.new_tensor([cfg.accel_scale, cfg.steer_scale])
+    err = torch.nn.functional.huber_loss(controls / scale, fut_controls / scale, reduction="none")
+    return _masked_mean(err.sum(-1), fut_valid)
+
+
+def low_level_loss(controls: torch.Tensor, batch: dict[str, torch.Tensor], cfg: LossConfig) -> LossTerms:
+    """L_low of predicted controls (B, T_F, 2) on a batch of `dataset.make_batch` tensors."""
+    speed0, length = rollout_inputs(batch["agent_hist"], batch["agent_attr"])
+    poses = rollout(controls, speed0, length)  # (B, T_F, 4)
+    traj = trajectory_loss(poses, batch["fut_pose"], batch["fut_valid"], cfg)
+    smooth = smoothness_loss(controls, batch["agent_hist"][:, -1, ACCEL_INDEX], cfg)
+    coll = collision_loss(poses, length, batch["agent_attr"][:, WIDTH_INDEX], batch["nbr_fut"],
+                          batch["nbr_fut_valid"], batch["nbr_size"], cfg)
+    ctrl = control_loss(controls, batch["fut_controls"], batch["fut_valid"], cfg)
+    total = traj + cfg.smooth_weight * smooth + cfg.coll_weight * coll + cfg.control_weight * ctrl
+    return LossTerms(total, traj, smooth, coll, ctrl)
+
+
+def displacement_errors(xy: torch.Tensor, fut_pose: torch.Tensor, fut_valid: torch.Tensor
+                        ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per-row ADE and FDE (m) of positions xy (B, T_F, 2) against fut_pose (B, T_F, 4),
+    and the mask (B,) of rows whose future is fully valid (only those count)."""
+    dist = torch.linalg.vector_norm(xy - fut_pose[..., :2], dim=-1)  # (B, T_F)
+    full = fut_valid.min(dim=1).values > 0  # (B,)
+    return dist.mean(1), dist[:, -1], full

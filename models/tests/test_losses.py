@@ -1,0 +1,107 @@
+"""The terms of L_low and the displacement metrics on hand-made cases."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from hilo_models import schema
+from hilo_models.kinematics import rollout
+from hilo_models.losses import (
+    LossConfig, collision_loss, control_loss, displacement_errors, footprint_discs, smoothness_loss,
+    trajectory_loss,
+)
+
+CFG = LossConfig()
+T = schema.T_F
+
+
+def straight(b: int, speed: float) -> torch.Tensor:
+    """Poses (B, T, 4) of driving straight along +x at `speed` from the origin."""
+    x = speed * schema.DT * torch.arange(1, T + 1, dtype=torch.float32)
+    poses = torch.zeros(b, T, 4)
+    poses[..., 0], poses[..., 3] = x, speed
+    return poses
+
+
+def neighbour_at(dx: float, dy: float, heading: float = 0.0, speed: float = 10.0):
+    """One neighbour slot (K = 1) whose logged future runs parallel, offset by (dx, dy)."""
+    fut = torch.zeros(1, 1, T, 3)
+    fut[0, 0, :, 0] = dx + straight(1, speed)[0, :, 0]
+    fut[0, 0, :, 1] = dy
+    fut[0, 0, :, 2] = heading
+    return fut, torch.ones(1, 1, T), torch.tensor([[[4.5, 1.8]]])
+
+
+def coll(poses, fut, valid, size) -> float:
+    return float(collision_loss(poses, torch.tensor([4.5]), torch.tensor([1.8]), fut, valid, size, CFG))
+
+
+def test_collision_loss_is_zero_when_far_apart():
+    assert coll(straight(1, 10.0), *neighbour_at(30.0, 0.0)) == 0.0  # 30 m ahead in the lane
+    assert coll(straight(1, 10.0), *neighbour_at(0.0, 3.5)) == 0.0  # next lane, side by side
+
+
+def test_collision_loss_is_positive_when_overlapping_and_grows_with_overlap():
+    slight, deep = coll(straight(1, 10.0), *neighbour_at(0.0, 1.5)), coll(straight(1, 10.0), *neighbour_at(0.0, 0.5))
+    assert 0.0 < slight < deep
+    # side by side at 1.5 m: each of the 3 aligned disc pairs overlaps by 1.8 - 1.5 = 0.3 m, others less
+    assert slight >= 3 * 0.3 - 1e-4
+
+
+def test_collision_loss_ignores_invalid_steps_and_slots():
+    fut, valid, size = neighbour_at(0.0, 0.5)
+    assert coll(straight(1, 10.0), fut, torch.zeros_like(valid), size) == 0.0
+
+
+def test_collision_gradient_pushes_the_agent_away():
+    controls = torch.zeros(1, T, 2, requires_grad=True)
+    poses = rollout(controls, torch.tensor([10.0]), torch.tensor([4.5]))
+    fut, valid, size = neighbour_at(0.0, 1.2)  # overlapping on the left
+    collision_loss(poses, torch.tensor([4.5]), torch.tensor([1.8]), fut, valid, size, CFG).backward()
+    assert controls.grad[0, :, 1].sum() > 0  # descending the loss steers right (negative steer)
+
+
+def test_footprint_discs_lie_behind_the_front_bumper():
+    discs = footprint_discs(torch.zeros(1, 2), torch.zeros(1), torch.tensor([6.0]), 3)
+    assert discs[0, :, 0].tolist() == pytest.approx([-1.0, -3.0, -5.0]) and (discs[0, :, 1] == 0).all()
+
+
+def test_smoothness_is_zero_for_constant_controls_that_continue_the_acceleration_now():
+    controls = torch.tensor([1.5, 0.1]).expand(3, T, 2)
+    assert float(smoothness_loss(controls, torch.full((3,), 1.5), CFG)) == 0.0
+    assert float(smoothness_loss(controls, torch.zeros(3), CFG)) > 0.0  # 1.5 m/s² jump at step 0
+
+
+def test_smoothness_scales_jerk_and_steering_rate():
+    controls = torch.zeros(1, T, 2)
+    controls[0, 1:, 1] = 0.05  # one steering step of 0.5 rad/s = steer_rate_scale
+    expected = 1.0 / (T - 1)
+    assert float(smoothness_loss(controls, torch.zeros(1), CFG)) == pytest.approx(expected, rel=1e-5)
+
+
+def test_trajectory_loss_is_the_mean_distance_over_valid_steps():
+    logged = straight(2, 10.0)
+    pred = logged.clone()
+    pred[0, :, 1] += 2.0  # 2 m to the left on row 0
+    valid = torch.ones(2, T)
+    valid[1] = 0.0  # row 1 does not count
+    assert float(trajectory_loss(pred, logged, valid, CFG)) == pytest.approx(2.0, abs=1e-3)
+    assert float(trajectory_loss(logged, logged, valid, CFG)) == pytest.approx(CFG.dist_eps, abs=1e-6)
+
+
+def test_control_loss_is_zero_at_the_logged_controls():
+    u = torch.randn(4, T, 2) * 0.1
+    assert float(control_loss(u, u, torch.ones(4, T), CFG)) == 0.0
+    assert float(control_loss(u + 1.0, u, torch.ones(4, T), CFG)) > 0.0
+
+
+def test_displacement_errors_count_only_rows_with_a_full_future():
+    logged = straight(2, 10.0)
+    pred = logged[..., :2].clone()
+    pred[:, -1, 0] += 2.0  # last step 2 m ahead
+    valid = torch.ones(2, T)
+    valid[1, -1] = 0.0
+    ade, fde, full = displacement_errors(pred, logged, valid)
+    assert full.tolist() == [True, False]
+    assert float(ade[0]) == pytest.approx(2.0 / T) and float(fde[0]) == pytest.approx(2.0)
