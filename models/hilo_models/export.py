@@ -1,18 +1,26 @@
 """Export a Wayformer to ONNX with the contract's metadata.
 
     python -m hilo_models.export --variant command|passive --out PATH.onnx
-        [--checkpoint CKPT.pt] [--seed 0] [--save-state STATE.pt]
+        [--checkpoint CKPT.pt [--metrics-json EVAL.json]] [--seed 0] [--save-state STATE.pt]
     python -m hilo_models.export --variant bad-schema|bad-schema-id|bad-signature --out X.onnx
 
 Without --checkpoint the model is the seeded, untrained one (`hilo.trained_on =
 untrained`); its ONNX doc_string records variant, config and seed, from which
 `parity` rebuilds the same torch weights. --save-state also writes the torch
 weights as a checkpoint (a build output: keep it under build/ or out/).
+
+From a checkpoint written by `train`, `hilo.trained_on` is its JSON summary of the
+datasets' manifests and `hilo.metrics` its JSON metrics (validation ADE/FDE, training
+steps, final losses, hyper-parameters). --metrics-json adds held-out results under
+`hilo.metrics["heldout"]`: an `evaluate --json` report is reduced to the results of this
+variant and the reference baselines (plus its data summary); any other JSON object is
+stored as it is.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -45,6 +53,29 @@ def export_model(
     return out
 
 
+def heldout_metrics(report: dict, variant: str) -> dict:
+    """The part of an `evaluate` report (or any JSON object) kept in `hilo.metrics`."""
+    if not isinstance(report.get("results"), list):
+        return report
+    keep = [
+        {k: v for k, v in r.items() if k != "onnx"}
+        for r in report["results"]
+        if r.get("variant") in (variant, None)
+    ]
+    data = [{k: d.get(k) for k in ("name", "scenario", "seed", "rows", "scenes")} for d in report.get("data", [])]
+    return {"data": data, "split": report.get("split"), "rows": report.get("rows"), "results": keep}
+
+
+def _read_metrics_json(path: Path) -> dict:
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise CheckpointError(f"cannot read --metrics-json {path}: {err}") from err
+    if not isinstance(data, dict):
+        raise CheckpointError(f"--metrics-json {path}: not a JSON object")
+    return data
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m hilo_models.export", description=__doc__.split("\n")[0])
     p.add_argument(
@@ -56,6 +87,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, type=Path, help="output .onnx path")
     p.add_argument("--checkpoint", type=Path, help="torch checkpoint (hilo_models.checkpoint.v1)")
     p.add_argument("--seed", type=int, default=0, help="init seed of an untrained export (default 0)")
+    p.add_argument("--metrics-json", type=Path,
+                   help="held-out results (evaluate --json) to add to hilo.metrics")
     p.add_argument("--save-state", type=Path, help="also write the torch weights as a checkpoint")
     return p
 
@@ -72,17 +105,20 @@ def main(argv: list[str] | None = None) -> int:
             if ckpt.variant != args.variant:
                 print(f"error: checkpoint is a {ckpt.variant} model, not {args.variant}", file=sys.stderr)
                 return 2
-            model, trained_on, metrics, seed = ckpt.build(), ckpt.trained_on, ckpt.metrics, None
+            model, trained_on, metrics, seed = ckpt.build(), ckpt.trained_on, dict(ckpt.metrics), None
         else:
             model = build_model(args.variant, seed=args.seed)
             trained_on, metrics, seed = UNTRAINED, {}, args.seed
+        if args.metrics_json is not None:
+            metrics["heldout"] = heldout_metrics(_read_metrics_json(args.metrics_json), args.variant)
         export_model(model, args.out, trained_on, metrics, seed=seed, checkpoint=args.checkpoint)
         if args.save_state is not None:
             save_checkpoint(args.save_state, model, trained_on, metrics)
     except (CheckpointError, ExportError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
-    print(f"wrote {args.variant} model ({trained_on}) to {args.out}")
+    origin = UNTRAINED if trained_on == UNTRAINED else f"trained, from {args.checkpoint}"
+    print(f"wrote {args.variant} model ({origin}) to {args.out}")
     return 0
 
 

@@ -1,13 +1,14 @@
 """Torch vs ONNX Runtime parity of an exported model, on recorded or synthetic inputs.
 
     python -m hilo_models.parity --onnx PATH.onnx [--checkpoint CKPT.pt | --seed N]
-        [--inputs DIR] [--synthetic 1,7,300] [--tol 1e-4]
+        [--inputs DIR [--max-scenes N]] [--synthetic 1,7,300] [--tol 1e-4]
 
 The torch model is rebuilt from --checkpoint, or from --seed (variant from the
 ONNX metadata, config from its doc_string), or, with neither, from the
 provenance the export wrote into the ONNX doc_string (untrained exports only).
---inputs DIR holds the daemon's recorded inputs (step_<session>_<step>/*.npy);
-without it, seeded synthetic batches are used. Exit status 0 iff every batch's
+--inputs DIR holds the daemon's recorded inputs (step_<session>_<step>/*.npy), or is a
+recorded-data shard (shards/shard_NNNNN) or dataset folder, whose scenes are checked one
+by one (at most --max-scenes); without it, seeded synthetic batches are used. Exit status 0 iff every batch's
 max |torch - onnxruntime| <= tol.
 """
 
@@ -98,13 +99,14 @@ def run_parity(
     inputs_dir: Path | None = None,
     synthetic_batches: tuple[int, ...] = (1, 7, 300),
     threads: int = 2,
+    max_scenes: int | None = None,
 ) -> list[ParityResult]:
-    """Parity on every recorded step under `inputs_dir`, or on synthetic batches."""
+    """Parity on every recorded step (or dataset scene) under `inputs_dir`, or on synthetic batches."""
     sess = ort_session(onnx_path, threads=threads)
     if inputs_dir is not None:
         return [
-            compare(model, sess, step.inputs, step.path.name, step.controls)
-            for step in load_recorded(inputs_dir, model.variant)
+            compare(model, sess, step.inputs, step.name, step.controls)
+            for step in load_recorded(inputs_dir, model.variant, max_scenes)
         ]
     return [
         compare(model, sess, synthetic_inputs(b, model.variant, seed=b), f"synthetic B={b}")
@@ -120,7 +122,9 @@ def _parser() -> argparse.ArgumentParser:
     src.add_argument("--seed", type=int, help="init seed of an untrained export")
     src.add_argument("--checkpoint-or-seed", dest="checkpoint_or_seed",
                      help="an integer seed or a checkpoint path")
-    p.add_argument("--inputs", type=Path, help="recorded inputs DIR (step_<session>_<step>/*.npy)")
+    p.add_argument("--inputs", type=Path,
+                   help="recorded inputs DIR (step_<session>_<step>/*.npy), or a dataset shard/folder")
+    p.add_argument("--max-scenes", type=int, help="scenes of a dataset shard/folder to check at most")
     p.add_argument("--synthetic", default="1,7,300", help="batch sizes without --inputs")
     p.add_argument("--tol", type=float, default=DEFAULT_TOL, help="max abs difference allowed")
     p.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads")
@@ -138,7 +142,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         model = rebuild_torch_model(args.onnx, checkpoint, seed)
         batches = tuple(int(b) for b in args.synthetic.split(",") if b)
-        results = run_parity(args.onnx, model, args.inputs, batches, args.threads)
+        results = run_parity(args.onnx, model, args.inputs, batches, args.threads, args.max_scenes)
     except (ParityError, CheckpointError, RecordedInputError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

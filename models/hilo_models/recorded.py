@@ -1,9 +1,13 @@
-"""Load the daemon's recorded inputs: DIR/step_<session>_<step>/<input_name>.npy.
+"""Load the daemon's recorded inputs: DIR/step_<session>_<step>/<input_name>.npy, or the
+scenes of recorded training data (a `hilo.dataset.v1` shard or dataset folder).
 
 Written by `hilod --record-inputs DIR` (docs/features.md, "Recorded inputs"):
 one folder per recorded batched run, one little-endian C-order .npy per input
-tensor, plus `controls.npy` with what the daemon's model returned. Every
-problem is a `RecordedInputError` naming the file and what is wrong.
+tensor, plus `controls.npy` with what the daemon's model returned. A dataset shard
+(`shards/shard_NNNNN`, docs/dataset.md) has the same input names for many scenes with
+shard-global `nbr_idx`; each scene becomes one step with `nbr_idx` re-based to it (a
+dataset folder: every scene of every shard). Every problem is a `RecordedInputError`
+naming the file and what is wrong.
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from . import schema
+from .dataset import Dataset, DatasetError, SceneRef, load_dataset, load_shard, make_batch
 
 STEP_DIR = re.compile(r"^step_(?P<session>.+)_(?P<step>\d+)$")  # step_<session>_<step>
 CONTROLS_FILE = "controls.npy"  # the model output the daemon recorded with the inputs
@@ -33,6 +38,12 @@ class RecordedStep:
     step: int  # <step> part of the folder name
     inputs: dict[str, np.ndarray]  # input name -> array (B, ...) of the contract's dtype
     controls: np.ndarray | None  # recorded model output (B, T_F, 2), if the file is there
+    label: str = ""  # how reports name it (default: the folder name)
+
+    @property
+    def name(self) -> str:
+        """The label, or the folder name."""
+        return self.label or self.path.name
 
     @property
     def batch(self) -> int:
@@ -111,7 +122,37 @@ def load_step(path: Path, specs: tuple[schema.TensorSpec, ...]) -> RecordedStep:
     return RecordedStep(path, m["session"], int(m["step"]), inputs, controls)
 
 
-def load_recorded(root: Path, variant: str) -> list[RecordedStep]:
-    """Every step under `root` with the inputs of `variant` (the passive variant ignores cmd_*)."""
+def is_dataset_folder(root: Path) -> bool:
+    """Whether `root` is a hilo.dataset.v1 shard (meta.json + scene_offsets.npy) or dataset
+    (manifest.json) rather than a folder of step_<session>_<step>/ folders."""
+    return (root / "manifest.json").is_file() or (root / "scene_offsets.npy").is_file()
+
+
+def load_dataset_scenes(root: Path, variant: str, max_scenes: int | None = None) -> list[RecordedStep]:
+    """The scenes of a shard or dataset folder as steps (inputs of `variant`, nbr_idx re-based)."""
+    try:
+        if (root / "manifest.json").is_file():
+            data = load_dataset(root)
+        else:
+            data = Dataset(root, {}, (load_shard(root),))
+    except DatasetError as err:
+        raise RecordedInputError(str(err)) from err
+    steps = []
+    for s, shard in enumerate(data.shards):
+        for j in range(shard.scenes):
+            if max_scenes is not None and len(steps) >= max_scenes:
+                return steps
+            batch = make_batch([data], [SceneRef(0, s, j)])
+            inputs = {name: batch[name] for name in schema.input_names(variant)}
+            steps.append(RecordedStep(shard.path, str(shard.meta.get("session", "")), int(batch["step"][0]),
+                                      inputs, None, label=f"{shard.path.name}/scene_{j}"))
+    return steps
+
+
+def load_recorded(root: Path, variant: str, max_scenes: int | None = None) -> list[RecordedStep]:
+    """Every step under `root` with the inputs of `variant` (the passive variant ignores cmd_*);
+    for a dataset shard or folder, its scenes (at most `max_scenes`)."""
+    if is_dataset_folder(root):
+        return load_dataset_scenes(root, variant, max_scenes)
     specs = schema.inputs_for(variant)
     return [load_step(p, specs) for p in find_steps(root)]
