@@ -18,11 +18,105 @@ pub struct Cli {
     pub log: String,
 }
 
-/// Subcommands (`record` and `swap` are planned).
+/// Subcommands (`swap` is planned).
 #[derive(Debug, Subcommand)]
 pub enum Command {
     /// Run a scenario closed-loop and write summary.json, steps.csv and collisions.csv.
     Run(RunArgs),
+    /// Record training data: SUMO's own drivers drive; a hilod started for the purpose writes
+    /// the model inputs, logged futures and hindsight commands (docs/dataset.md).
+    Record(RecordArgs),
+}
+
+/// `hilo-sumo record`.
+#[derive(Debug, Clone, Args)]
+pub struct RecordArgs {
+    /// The SUMO configuration to record.
+    #[arg(
+        long,
+        env = "HILO_SCENARIO",
+        default_value = "build/scenarios/grid/grid.sumocfg"
+    )]
+    pub scenario: PathBuf,
+    /// Steps to run.
+    #[arg(long, default_value_t = 3000)]
+    pub steps: u64,
+    /// Output folder: `manifest.json`, `shards/`, and the run's usual outputs.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Seed of SUMO (driver imperfection, departure speeds, …).
+    #[arg(long, default_value_t = 42)]
+    pub seed: u64,
+    /// Record every N-th step.
+    #[arg(long, default_value_t = 5)]
+    pub every: u64,
+    /// Scenes per shard.
+    #[arg(long, default_value_t = 64)]
+    pub scenes_per_shard: usize,
+    /// Seconds per step.
+    #[arg(long, default_value_t = 0.1)]
+    pub dt: f64,
+    /// Most agents per step request.
+    #[arg(long, default_value_t = 1024)]
+    pub max_agents: u32,
+    /// The hilod executable (default: next to this executable).
+    #[arg(long, env = "HILOD")]
+    pub hilod: Option<PathBuf>,
+    /// Python venv whose site-packages hold libsumo.
+    #[arg(long, env = "HILO_PYTHON_VENV")]
+    pub python_venv: Option<PathBuf>,
+    /// Extra SUMO option, appended last (repeatable).
+    #[arg(long = "sumo-arg", allow_hyphen_values = true)]
+    pub sumo_args: Vec<String>,
+    /// No progress bar.
+    #[arg(long)]
+    pub no_progress: bool,
+}
+
+/// Record mode of a run: every vehicle is sent as controlled (so the daemon plans each one as
+/// at run time) and SUMO's drivers drive them all; the daemon started for the run records.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RecordSpec {
+    /// Output folder of the dataset.
+    pub dir: PathBuf,
+    /// Record every N-th step.
+    pub every: u64,
+    /// Scenes per shard.
+    pub scenes_per_shard: usize,
+}
+
+impl RecordArgs {
+    /// The run that records: daemon controller, a private daemon, SUMO driving.
+    pub fn run_args(&self) -> RunArgs {
+        RunArgs {
+            scenario: self.scenario.clone(),
+            steps: self.steps,
+            out: Some(self.out.clone()),
+            controller: ControllerArg::Daemon,
+            control: ControlSpec::All,
+            seed: self.seed,
+            dt: self.dt,
+            service_prefix: format!("hilo-record-{}", std::process::id()),
+            max_agents: self.max_agents,
+            // SUMO drives: the answer's timing does not matter, only that every step is recorded.
+            budget_ms: 1000,
+            grace_ms: 1000,
+            hilod: self.hilod.clone(),
+            no_spawn: false,
+            spawn_timeout_s: 20,
+            model: None,
+            ort_lib: None,
+            python_venv: self.python_venv.clone(),
+            read_path: ReadPath::Getters,
+            sumo_args: self.sumo_args.clone(),
+            no_progress: self.no_progress,
+            record: Some(RecordSpec {
+                dir: self.out.clone(),
+                every: self.every,
+                scenes_per_shard: self.scenes_per_shard,
+            }),
+        }
+    }
 }
 
 /// Who drives the controlled vehicles.
@@ -105,6 +199,9 @@ pub struct RunArgs {
     /// No progress bar.
     #[arg(long)]
     pub no_progress: bool,
+    /// Record mode (set by `hilo-sumo record`).
+    #[arg(skip)]
+    pub record: Option<RecordSpec>,
 }
 
 fn parse_control(s: &str) -> Result<ControlSpec, String> {
@@ -149,7 +246,9 @@ mod tests {
             "--sumo-arg=2",
         ])
         .unwrap();
-        let Command::Run(r) = cli.command;
+        let Command::Run(r) = cli.command else {
+            panic!("run parses as run")
+        };
         assert_eq!(r.steps, 3000);
         assert_eq!(r.control, ControlSpec::Fraction(0.5));
         assert_eq!(r.sumo_args, ["--scale", "2"]);
@@ -161,8 +260,39 @@ mod tests {
         let cli =
             Cli::try_parse_from(["hilo-sumo", "run", "--scenario", "a/ingolstadt7/x.sumocfg"])
                 .unwrap();
-        let Command::Run(r) = cli.command;
+        let Command::Run(r) = cli.command else {
+            panic!("run parses as run")
+        };
         assert_eq!(r.out_dir(), PathBuf::from("out/ingolstadt7"));
+    }
+
+    #[test]
+    fn record_runs_its_own_daemon_with_sumo_driving_and_records_under_out() {
+        let cli = Cli::try_parse_from([
+            "hilo-sumo",
+            "record",
+            "--scenario",
+            "s/x.sumocfg",
+            "--out",
+            "data/x",
+            "--every",
+            "2",
+        ])
+        .unwrap();
+        let Command::Record(r) = cli.command else {
+            panic!("record parses as record")
+        };
+        let run = r.run_args();
+        assert_eq!(run.controller, ControllerArg::Daemon);
+        assert!(!run.no_spawn && run.model.is_none());
+        assert!(run.service_prefix.starts_with("hilo-record-"));
+        assert_eq!(run.out_dir(), PathBuf::from("data/x"));
+        let spec = run.record.unwrap();
+        assert_eq!((spec.every, spec.scenes_per_shard), (2, 64));
+        assert!(
+            Cli::try_parse_from(["hilo-sumo", "record"]).is_err(),
+            "--out is required"
+        );
     }
 
     #[test]

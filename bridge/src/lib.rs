@@ -7,7 +7,8 @@
 //! (the map upload and signal slots), [`scene`] (agent states), [`selection`] (which vehicles hilo
 //! controls), [`client`] (the daemon connection), [`control`] (applying controls), [`footprint`]
 //! and [`metrics`] (the closed-loop metrics), [`summary`] (result files), [`spawn`] (starting the
-//! daemon), [`run`] (the stepping loop) and [`cli`] (the command line).
+//! daemon), [`run`] (the stepping loop), [`record`] (the dataset manifest) and [`cli`] (the command
+//! line).
 //!
 //! ```
 //! use hilo_bridge::footprint::{Footprint, time_to_collision};
@@ -31,6 +32,7 @@ pub mod footprint;
 pub mod map;
 pub mod metrics;
 pub mod python;
+pub mod record;
 pub mod run;
 pub mod scene;
 pub mod selection;

@@ -46,6 +46,23 @@ fn execute(command: Command) -> anyhow::Result<()> {
                 report.out_dir.display()
             );
         }
+        Command::Record(args) => {
+            let report = hilo_bridge::run::run(&args.run_args())
+                .with_context(|| format!("recording {}", args.scenario.display()))?;
+            if let Some(why) = &report.summary.stopped_early {
+                println!("  stopped early: {why}");
+            }
+            let totals = hilo_bridge::record::write_manifest(&args, report.summary.steps)
+                .context("writing the dataset manifest")?;
+            println!(
+                "recorded {} rows in {} scenes ({} shards) from {} steps: {}/manifest.json",
+                totals.rows,
+                totals.scenes,
+                totals.shards,
+                report.summary.steps,
+                args.out.display()
+            );
+        }
     }
     Ok(())
 }

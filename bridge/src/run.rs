@@ -20,7 +20,9 @@ use crate::summary::{
 };
 use crate::sumo::{Placement, Sumo, SumoError, SumoOptions, VehicleRead};
 use hilo_wire::service::{Ipc, ServiceNames};
-use hilo_wire::{AgentControl, ErrorCode, NONE_U32, ROUTE_LANES, SIGNAL_NONE, read_str};
+use hilo_wire::{
+    AGENT_CONTROLLED, AgentControl, ErrorCode, NONE_U32, ROUTE_LANES, SIGNAL_NONE, read_str,
+};
 use iceoryx2::prelude::*;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use pyo3::prelude::*;
@@ -142,6 +144,8 @@ impl Loop {
         selector: Selector,
         node: Node<Ipc>,
     ) -> Result<Summary, RunError> {
+        // In record mode SUMO drives every vehicle; otherwise the selection is hilo's.
+        let drive = args.record.is_none();
         let venv = python::find_venv(args.python_venv.as_deref());
         let site = python::prepare(py, venv.as_deref())?;
         tracing::debug!("python site-packages: {site:?}");
@@ -208,6 +212,17 @@ impl Loop {
                     model: args.model.clone(),
                     ort_lib: args.ort_lib.clone(),
                     log: out_dir.join("hilod.log"),
+                    extra_args: match &args.record {
+                        Some(r) => vec![
+                            "--record-dataset".into(),
+                            r.dir.to_string_lossy().into_owned(),
+                            "--dataset-every".into(),
+                            r.every.to_string(),
+                            "--scenes-per-shard".into(),
+                            r.scenes_per_shard.to_string(),
+                        ],
+                        None => Vec::new(),
+                    },
                 };
                 let mut p = DaemonProcess::spawn(&spawn)?;
                 let start = Instant::now();
@@ -256,6 +271,16 @@ impl Loop {
                 s.motion_model.clone()
             };
             client = Some(c);
+        }
+        if args.record.is_some() {
+            if daemon_process.is_none() {
+                return Err(RunError::NoDaemon(
+                    "record mode needs a hilod of its own, but one already answers on its prefix"
+                        .into(),
+                ));
+            }
+            controller = "sumo (recording)".to_string();
+            tracing::info!("recording: SUMO's drivers drive every vehicle; hilod writes the data");
         }
         let dt = args.dt as f32;
         let mut scene = Scene::new(dt);
@@ -316,7 +341,7 @@ impl Loop {
                 metrics.forget(g);
             }
             scene.update(&reads, sumo.gone(), |agent| match sumo.info(agent) {
-                Some(i) => (selector.controls(&i.sumo_id), i.length, i.width),
+                Some(i) => (drive && selector.controls(&i.sumo_id), i.length, i.width),
                 None => (false, 4.5, 1.8),
             });
             for i in 0..scene.stale_routes().len() {
@@ -362,10 +387,15 @@ impl Loop {
                         .unwrap_or(args.max_agents as usize);
                     scene.request_order(max, &mut order);
                     let answer = c.step(k, sim_time, &signals, order.len(), |i| {
-                        scene
+                        let mut s = scene
                             .track(order[i])
                             .map(|t| t.state)
-                            .expect("request agents are in the scene: this is a bug")
+                            .expect("request agents are in the scene: this is a bug");
+                        if !drive {
+                            // Record mode: the daemon plans every vehicle as if it drove it.
+                            s.flags |= AGENT_CONTROLLED;
+                        }
+                        s
                     })?;
                     let controls: Option<&[AgentControl]>;
                     let response;

@@ -26,6 +26,8 @@ pub struct SpawnConfig {
     pub ort_lib: Option<PathBuf>,
     /// File that receives the daemon's stdout and stderr.
     pub log: PathBuf,
+    /// Further arguments (record mode's `--record-dataset …`).
+    pub extra_args: Vec<String>,
 }
 
 /// Failure to start the daemon.
@@ -119,6 +121,7 @@ impl DaemonProcess {
         if let Some(o) = &cfg.ort_lib {
             cmd.arg("--ort-lib").arg(o);
         }
+        cmd.args(&cfg.extra_args);
         cmd.stdin(Stdio::null())
             .stdout(Stdio::from(log))
             .stderr(Stdio::from(log_err))
@@ -207,6 +210,7 @@ mod tests {
             model: None,
             ort_lib: None,
             log: std::env::temp_dir().join("hilo-bridge-spawn-test.log"),
+            extra_args: Vec::new(),
         };
         let e = DaemonProcess::spawn(&cfg).unwrap_err();
         assert!(matches!(e, SpawnError::NotFound(_)));
@@ -231,6 +235,7 @@ mod tests {
             model: None,
             ort_lib: None,
             log: dir.join("hilod.log"),
+            extra_args: Vec::new(),
         };
         let mut d = DaemonProcess::spawn(&cfg).unwrap();
         let deadline = Instant::now() + Duration::from_secs(10);

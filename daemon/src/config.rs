@@ -43,6 +43,17 @@ pub struct Args {
     /// With `--record-inputs`, also record every N-th step of every session (0 = only flagged steps).
     #[arg(long, default_value_t = 0)]
     pub record_every: u64,
+    /// Record mode: write training data (`docs/dataset.md`) under this folder: the features of
+    /// every `--dataset-every`-th step of every session, with each agent's logged future and its
+    /// hindsight command.
+    #[arg(long)]
+    pub record_dataset: Option<PathBuf>,
+    /// With `--record-dataset`, record every N-th step.
+    #[arg(long, default_value_t = 5)]
+    pub dataset_every: u64,
+    /// With `--record-dataset`, scenes per shard.
+    #[arg(long, default_value_t = 64)]
+    pub scenes_per_shard: usize,
     /// Log filter (tracing `EnvFilter` syntax); ONNX Runtime logs under `ort`.
     #[arg(long, env = "HILO_LOG", default_value = "info,ort=warn")]
     pub log: String,
@@ -73,6 +84,8 @@ pub struct Config {
     pub record_inputs: Option<PathBuf>,
     /// Record every N-th step too (0 = only flagged steps).
     pub record_every: u64,
+    /// Record mode.
+    pub dataset: Option<crate::dataset::DatasetConfig>,
 }
 
 impl Args {
@@ -83,6 +96,10 @@ impl Args {
                 "--budget-ms {} is not in (0, 10000)",
                 self.budget_ms
             ));
+        }
+        if self.record_dataset.is_some() && (self.dataset_every == 0 || self.scenes_per_shard == 0)
+        {
+            return Err("--dataset-every and --scenes-per-shard must be at least 1".into());
         }
         if !(self.guard_margin_ms >= 0.0 && self.guard_margin_ms < self.budget_ms) {
             return Err(format!(
@@ -105,6 +122,14 @@ impl Args {
             session_timeout: Duration::from_secs_f64(self.session_timeout_s),
             record_inputs: self.record_inputs.clone(),
             record_every: self.record_every,
+            dataset: self
+                .record_dataset
+                .clone()
+                .map(|dir| crate::dataset::DatasetConfig {
+                    dir,
+                    every: self.dataset_every,
+                    scenes_per_shard: self.scenes_per_shard,
+                }),
         })
     }
 }

@@ -5,10 +5,12 @@
 //! - [`planner`]: ordering H, dependency levels and the command policy (rule-based for now);
 //! - [`motion`]: the ONNX motion model behind the [`motion::MotionModel`] seam, on its own thread;
 //! - [`expert`]: the rule-based expert (IDM + pure pursuit), last rung of the fallback ladder;
-//! - [`server`]: the serving loop, batching and the budget guard.
+//! - [`server`]: the serving loop, batching and the budget guard;
+//! - [`dataset`]: record mode, the training data written by the daemon itself.
 #![warn(missing_docs)]
 
 pub mod config;
+pub mod dataset;
 pub mod expert;
 pub mod motion;
 pub mod planner;

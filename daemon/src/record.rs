@@ -21,6 +21,13 @@ impl NpyElem for f32 {
     }
 }
 
+impl NpyElem for f64 {
+    const DESCR: &'static str = "<f8";
+    fn write_le(self, out: &mut Vec<u8>) {
+        out.extend_from_slice(&self.to_le_bytes());
+    }
+}
+
 impl NpyElem for i64 {
     const DESCR: &'static str = "<i8";
     fn write_le(self, out: &mut Vec<u8>) {
@@ -60,7 +67,8 @@ pub fn npy_bytes<T: NpyElem>(shape: &[usize], data: &[T]) -> Vec<u8> {
     out
 }
 
-fn write_file(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+/// Writes `bytes` to `path`.
+pub fn write_file(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     let mut f = std::fs::File::create(path)?;
     f.write_all(bytes)
 }

@@ -6,6 +6,7 @@
 //! ([`MotionWorker`]) so that a late model never delays a response past the budget.
 
 use crate::config::Config;
+use crate::dataset::Dataset;
 use crate::expert::{self, Idm};
 use crate::motion::MotionModel;
 use crate::motion::onnx::{OnnxMotion, OrtSettings, init_runtime};
@@ -14,7 +15,7 @@ use crate::planner::rules::RulePolicy;
 use crate::planner::situation::{self, Situation};
 use crate::planner::{Command, CommandPolicy, Planner};
 use crate::record;
-use crate::scene::featurizer::{Featurizer, SessionView};
+use crate::scene::featurizer::{FeatureBatch, Featurizer, SessionView};
 use crate::scene::map::MapIndex;
 use crate::scene::neighbors::AgentGrid;
 use crate::scene::session::{Plan, Refusal, Session};
@@ -85,6 +86,8 @@ pub struct Server {
     stats: Stats,
     scratch: situation::Scratch,
     batch_order: Vec<usize>,
+    dataset: Option<Dataset>,
+    dataset_batch: FeatureBatch,
 }
 
 impl Server {
@@ -113,6 +116,12 @@ impl Server {
                 info!("no --model: the rule-based expert drives every controlled vehicle");
                 None
             }
+        };
+        let dataset = match &cfg.dataset {
+            Some(d) => Some(Dataset::new(d.clone()).map_err(|e| {
+                ServeError::Ipc(format!("cannot record under {}: {e}", d.dir.display()))
+            })?),
+            None => None,
         };
         let node = service::node("hilod", true).map_err(ipc("node"))?;
         let cleaned = node.try_cleanup_dead_nodes();
@@ -169,6 +178,8 @@ impl Server {
             policy_id,
             scratch: situation::Scratch::default(),
             batch_order: Vec::new(),
+            dataset,
+            dataset_batch: FeatureBatch::default(),
         })
     }
 
@@ -206,6 +217,9 @@ impl Server {
             let keep = s.pending.is_some() || s.session.last_seen.elapsed() < timeout;
             if !keep {
                 warn!(session = s.session.id, name = %s.session.name, "session timed out: peer gone, resources freed");
+                if let Some(d) = self.dataset.as_mut() {
+                    d.close(s.session.id);
+                }
             }
             keep
         });
@@ -280,6 +294,9 @@ impl Server {
                 Some(ControlKind::Close) => {
                     let before = self.slots.len();
                     self.slots.retain(|s| s.session.id != h.session);
+                    if let Some(d) = self.dataset.as_mut() {
+                        d.close(h.session);
+                    }
                     if self.slots.len() < before {
                         info!(session = h.session, "session closed");
                         self.reply_control(req, |r| write_str(&mut r.message, "session closed"));
@@ -494,6 +511,9 @@ impl Server {
             slot.refusal = slot.session.ingest(req.user_header(), req.payload(), t0);
             let t1 = Instant::now();
             slot.times.ingest_us = t1.duration_since(t0).as_micros() as u32;
+            if let Some(d) = self.dataset.as_mut() {
+                d.observe(&slot.session);
+            }
 
             let sess = &slot.session;
             slot.grid.rebuild(sess.agents.iter().map(|a| {
@@ -567,6 +587,52 @@ impl Server {
         for idx in 0..self.batch_order.len() {
             let k = self.batch_order[idx];
             self.respond(k);
+        }
+
+        // Record mode, off the response path: this step's scenes with the features they had.
+        self.capture_dataset();
+    }
+
+    /// Record mode: featurizes the sessions of this batch whose step is recorded and keeps them.
+    fn capture_dataset(&mut self) {
+        let Some(dataset) = self.dataset.as_mut() else {
+            return;
+        };
+        let recorded: Vec<usize> = self
+            .batch_order
+            .iter()
+            .copied()
+            .filter(|&k| dataset.wants(&self.slots[k].session))
+            .collect();
+        if recorded.is_empty() {
+            return;
+        }
+        let views: Vec<SessionView<'_>> = recorded
+            .iter()
+            .map(|&k| {
+                let s = &self.slots[k];
+                SessionView {
+                    session: &s.session,
+                    situations: &s.situations,
+                    commands: &s.commands,
+                    grid: &s.grid,
+                }
+            })
+            .collect();
+        self.featurizer.build(&views, &mut self.dataset_batch);
+        let owner = &self.dataset_batch.owner;
+        let mut start = 0usize;
+        while start < owner.len() {
+            let v = owner[start].0;
+            let end = start + owner[start..].iter().take_while(|o| o.0 == v).count();
+            let slot = &self.slots[recorded[v as usize]];
+            dataset.capture(
+                &slot.session,
+                &slot.tracks.paths,
+                &self.dataset_batch,
+                start..end,
+            );
+            start = end;
         }
     }
 

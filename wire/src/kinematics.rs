@@ -82,9 +82,71 @@ pub fn inverse(from: Pose, to: Pose, wheelbase: f32, dt: f32) -> (f32, f32) {
     clamp_control(accel, s.asin())
 }
 
+/// The control that takes `from` as close as the model allows to the position (`x`, `y`) in one
+/// step of `dt`: speed from the distance (the pose moves with the interval's mean speed), steering
+/// so that the direction of motion points at the target.
+///
+/// Run in closed loop from the integrated pose (not the logged one), it yields controls whose
+/// rollout follows a logged trajectory, lane changes and all: training targets use it, since
+/// [`inverse`] from logged pose to logged pose drifts when the log is not a bicycle-model path.
+pub fn track(from: Pose, x: f32, y: f32, wheelbase: f32, dt: f32) -> (f32, f32) {
+    let (dx, dy) = (x - from.x, y - from.y);
+    let ahead = dx * from.heading.cos() + dy * from.heading.sin();
+    let dist = (dx * dx + dy * dy).sqrt();
+    if ahead < 0.02 && dist < 0.3 {
+        // Reached or just passed (vehicles do not reverse): stop here, wheels straight. A target
+        // farther off to the side (a turn tighter than the model can drive) is still steered at.
+        return clamp_control(-from.speed / dt, 0.0);
+    }
+    let v1 = (2.0 * dist / dt - from.speed).max(0.0);
+    let (accel, _) = clamp_control((v1 - from.speed) / dt, 0.0);
+    let v1 = (from.speed + accel * dt).max(0.0);
+    let v_mean = 0.5 * (from.speed + v1);
+    if dist < 1e-3 || v_mean < 0.05 {
+        return (accel, 0.0);
+    }
+    let dir = dy.atan2(dx);
+    // dir = heading + ½·v̄·sin(δ)/L·dt + δ: a few fixed-point steps (the middle term is small).
+    let mut steer = wrap_angle(dir - from.heading).clamp(-MAX_STEER, MAX_STEER);
+    for _ in 0..4 {
+        let turn = 0.5 * v_mean * steer.sin() / wheelbase * dt;
+        steer = wrap_angle(dir - from.heading - turn).clamp(-MAX_STEER, MAX_STEER);
+    }
+    (accel, steer)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn tracking_reaches_the_target_position_including_a_sideways_jump() {
+        let mut p = Pose {
+            x: 0.0,
+            y: 0.0,
+            heading: 0.0,
+            speed: 10.0,
+        };
+        // A logged path that moves 3.2 m to the left over 2 s (a lane change) at 10 m/s.
+        for k in 1..=20 {
+            let t = k as f32 * 0.1;
+            let (tx, ty) = (10.0 * t, 1.6 * t);
+            let (a, d) = track(p, tx, ty, 2.7, 0.1);
+            p = step(p, a, d, 2.7, 0.1);
+            assert!(
+                ((p.x - tx).powi(2) + (p.y - ty).powi(2)).sqrt() < 1e-3,
+                "step {k}: {p:?} vs ({tx}, {ty})"
+            );
+        }
+        // Standing still stays still.
+        let q = Pose { speed: 0.0, ..p };
+        let (a, d) = track(q, q.x, q.y, 2.7, 0.1);
+        assert_eq!((a, d), (0.0, 0.0));
+        // A target already passed (SUMO's speed says moving, its position does not): stop, no steering.
+        let r = Pose { speed: 0.4, ..p };
+        let (a, d) = track(r, r.x - 0.01 * r.heading.cos(), r.y, 2.7, 0.1);
+        assert!((a + 4.0).abs() < 1e-4 && d == 0.0, "{a} {d}");
+    }
 
     #[test]
     fn straight_acceleration_moves_along_the_heading() {

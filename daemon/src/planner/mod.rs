@@ -2,6 +2,7 @@
 //! the command policy that picks each agent's command (manoeuvre + waypoints) level by level, each
 //! level seeing the commands already chosen by the agents before it (Stackelberg order).
 
+pub mod hindsight;
 pub mod rules;
 pub mod situation;
 

@@ -34,11 +34,26 @@ pub fn waypoints(
     stop_at: Option<f32>,
 ) -> [[f32; 2]; W] {
     let mut out = [[0.0; 2]; W];
+    for (wp, s) in out.iter_mut().zip(ramp(v0, target)) {
+        let s_k = match stop_at {
+            Some(stop) => s.min((stop - 1.0).max(0.0)),
+            None => s,
+        };
+        let (p, _, _) = path.at(map, s_k);
+        *wp = [p.x, p.y];
+    }
+    out
+}
+
+/// Distances along the path of the `W` waypoints for an agent at speed `v0` ramping towards
+/// `target` (up at [`RAMP_UP`], down at [`RAMP_DOWN`]), one per `W_DT` seconds.
+pub fn ramp(v0: f32, target: f32) -> [f32; W] {
+    let mut out = [0.0; W];
     let mut v = v0;
     let mut s = 0.0;
     let sub = 4;
     let dt = W_DT / sub as f32;
-    for wp in out.iter_mut() {
+    for d in out.iter_mut() {
         for _ in 0..sub {
             let dv = target - v;
             let a = if dv >= 0.0 {
@@ -50,12 +65,7 @@ pub fn waypoints(
             s += 0.5 * (v + v1) * dt;
             v = v1;
         }
-        let s_k = match stop_at {
-            Some(stop) => s.min((stop - 1.0).max(0.0)),
-            None => s,
-        };
-        let (p, _, _) = path.at(map, s_k);
-        *wp = [p.x, p.y];
+        *d = s;
     }
     out
 }

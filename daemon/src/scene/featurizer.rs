@@ -110,7 +110,7 @@ pub struct Featurizer {
 
 /// Agent-frame transform: origin at the agent's front bumper, +x along its heading.
 #[derive(Clone, Copy)]
-struct Frame {
+pub struct Frame {
     o: Vector2<f32>,
     c: f32,
     s: f32,
@@ -118,7 +118,8 @@ struct Frame {
 }
 
 impl Frame {
-    fn new(x: f32, y: f32, h: f32) -> Self {
+    /// The frame of an agent at (`x`, `y`) heading `h`.
+    pub fn new(x: f32, y: f32, h: f32) -> Self {
         Self {
             o: Vector2::new(x, y),
             c: h.cos(),
@@ -126,7 +127,8 @@ impl Frame {
             h,
         }
     }
-    fn point(&self, p: Vector2<f32>) -> [f32; 2] {
+    /// A world point in this frame.
+    pub fn point(&self, p: Vector2<f32>) -> [f32; 2] {
         let d = p - self.o;
         [self.c * d.x + self.s * d.y, -self.s * d.x + self.c * d.y]
     }
