@@ -160,6 +160,7 @@ def main(argv: list[str] | None = None) -> int:
         if not path.is_file():
             print(f"error: model {name}: {path} does not exist", file=sys.stderr)
             return 2
+    torch.set_num_threads(1)  # the rollouts are small; leave the other core alone
     try:
         report = evaluate(args.data, models, sources, args.split, args.threads)
     except (DatasetError, ValueError) as err:

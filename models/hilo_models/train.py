@@ -1,7 +1,7 @@
 """Train the command-conditioned or passive Wayformer on recorded data (hilo.dataset.v1).
 
     python -m hilo_models.train --variant command|passive --data DIR [DIR ...] --out CKPT.pt
-        [--config default|tiny] [--seed 0] [--plots DIR] [--no-progress]
+        [--config default|tiny] [--seed 0] [--threads N] [--plots DIR] [--no-progress]
 
 Imitation of the logged futures with L_low = L_traj + λs·L_smooth + λc·L_coll (+ λu·L_ctrl;
 see losses.py), AdamW with linear warm-up and cosine decay, gradient clipping. The run
@@ -22,6 +22,7 @@ beside the checkpoint).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -65,7 +66,10 @@ class TrainConfig:
     grad_clip: float = 1.0  # max global gradient norm
     val_fraction: float = 0.1  # last share of each dataset's scenes held out for validation
     val_max_rows: int = 20_000  # validation rows scored per epoch at most (evenly spaced scenes)
-    threads: int = 2  # torch intra-op threads (fixed: part of what makes a run reproducible)
+    threads: int = 1  # torch intra-op threads (part of what makes a run reproducible). One: on the
+    #   2-core machine a second thread gains little for this small model and collapses (5-7x
+    #   slower, measured) when another process competes for a core; train the two variants
+    #   side by side instead, one core each
     commands: CommandMix = field(default_factory=CommandMix)  # command sources (command variant)
     loss: LossConfig = field(default_factory=LossConfig)  # weights of L_low
     model: WayformerConfig = field(default_factory=WayformerConfig)  # architecture
@@ -75,9 +79,9 @@ class TrainConfig:
 
 
 CONFIGS = {
-    # ~400k rows: ~6-8 epochs; sized by the measured ~3k rows/s (forward + backward + losses)
-    # on 2 cores so that command + passive train in about 30 min together.
-    "default": TrainConfig(steps=3000, rows_per_batch=512, warmup_steps=150),
+    # ~400k rows: ~8 epochs (3.1M rows); sized by the measured ~3.5-4.5k rows/s (forward,
+    # backward, losses; 1 thread): ~15 min per variant, both side by side in about that.
+    "default": TrainConfig(steps=6000, rows_per_batch=512, warmup_steps=150),
     # CI: a few thousand rows, ~1 minute; the loss must fall.
     "tiny": TrainConfig(steps=120, rows_per_batch=256, lr=3e-3, warmup_steps=10, val_max_rows=2_000),
 }
@@ -177,7 +181,7 @@ def train(variant: str, data: Sequence[Path], cfg: TrainConfig, seed: int = 0,
           f"({train_rows} rows), {len(val_scenes)} validation scenes; {cfg.steps} steps of "
           f"~{cfg.rows_per_batch} rows", file=sys.stderr)
     step, epoch, rows_seen, train_time = 0, 0, 0, 0.0
-    bar = tqdm(total=cfg.steps, desc=f"train {variant}", disable=not progress, unit="step")
+    bar = tqdm(total=cfg.steps, desc=f"train {variant}", disable=not progress, unit="step", mininterval=2.0)
     while step < cfg.steps:
         for scenes in pack_batches(datasets, train_scenes, cfg.rows_per_batch, rng):
             start = time.perf_counter()
@@ -298,6 +302,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, type=Path, help="checkpoint to write (CKPT.pt)")
     p.add_argument("--config", default="default", choices=sorted(CONFIGS), help="training recipe")
     p.add_argument("--seed", type=int, default=0, help="seed of init, shuffling and command mix")
+    p.add_argument("--threads", type=int, help="torch threads (default: the config's, 1)")
     p.add_argument("--plots", type=Path, help="folder for the PNG curves (default: beside --out)")
     p.add_argument("--no-progress", action="store_true", help="no tqdm progress bar")
     return p
@@ -306,6 +311,8 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     cfg = CONFIGS[args.config]
+    if args.threads is not None:
+        cfg = dataclasses.replace(cfg, threads=args.threads)
     try:
         model, history, metrics = train(args.variant, args.data, cfg, args.seed, not args.no_progress)
     except DatasetError as err:
