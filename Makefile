@@ -15,11 +15,26 @@ SCENARIO := build/scenarios/grid/grid.sumocfg
 STEPS ?= 3000
 MODELS := build/models
 
-.PHONY: demo test build scenario models lint unit integration pytest clean help
+# The shipped models (trained by `make train`, committed) and the data they are trained on.
+ONNX := models/onnx
+COMMAND_MODEL := $(ONNX)/wayformer-command.onnx
+PASSIVE_MODEL := $(ONNX)/wayformer-passive.onnx
+DATA := data
+TRAIN_DATA := $(DATA)/grid-s1 $(DATA)/grid-s2 $(DATA)/ingolstadt7-s1
+HELDOUT := $(DATA)/bologna_acosta-s1
+TRAIN_OUT := build/train
+INGOLSTADT := ../shared/scenarios/ingolstadt7/ingolstadt7.sumocfg
+ACOSTA := ../shared/scenarios/bologna_acosta/run.sumocfg
+RECORD := $(BIN)/hilo-sumo record --no-progress
+
+.PHONY: demo test build scenario models lint unit integration pytest clean help data train eval
 
 help:
-	@echo "make demo   set up everything, then run the default scenario ($(STEPS) steps) through hilod"
+	@echo "make demo   set up everything, then run the default scenario ($(STEPS) steps) with the trained model"
 	@echo "make test   set up everything, then run every test (lint, unit, integration, Python)"
+	@echo "make data   record the training and held-out data (SUMO's drivers, through hilod)"
+	@echo "make train  record the data if needed, train both shipped models, export them with cards"
+	@echo "make eval   closed- and open-loop evaluation table (out/eval/table.{md,json,png})"
 
 $(VENV)/.runtime: requirements/runtime.txt
 	test -x $(PY) || $(PY_BOOT) -m venv $(VENV)
@@ -39,7 +54,49 @@ $(SCENARIO): scripts/make_scenario.py $(VENV)/.runtime
 scenario: $(SCENARIO)
 
 demo: build $(SCENARIO)
-	$(BIN)/hilo-sumo run --scenario $(SCENARIO) --steps $(STEPS) --out out/demo
+	$(BIN)/hilo-sumo run --scenario $(SCENARIO) --steps $(STEPS) --out out/demo --model $(COMMAND_MODEL)
+
+# Recorded data (docs/dataset.md): SUMO's own drivers, features written by hilod itself.
+# Trained on the default scenario (two seeds) and ingolstadt7, every other scene perturbed (how to
+# get back to the lane); bologna_acosta is held out, recorded as it happened.
+$(DATA)/grid-s%/manifest.json: $(SCENARIO) | build
+	$(RECORD) --scenario $(SCENARIO) --steps 3000 --seed $* --perturb --out $(DATA)/grid-s$*
+
+$(DATA)/ingolstadt7-s1/manifest.json: | build
+	$(RECORD) --scenario $(INGOLSTADT) --steps 15000 --seed 1 --perturb --out $(DATA)/ingolstadt7-s1
+
+$(DATA)/bologna_acosta-s1/manifest.json: | build
+	$(RECORD) --scenario $(ACOSTA) --steps 3000 --seed 1 --out $(DATA)/bologna_acosta-s1
+
+data: $(addsuffix /manifest.json,$(TRAIN_DATA) $(HELDOUT))
+
+# Both shipped models, side by side (one core each), then held-out evaluation, export, cards.
+train: $(VENV)/.train data
+	mkdir -p $(TRAIN_OUT)
+	cd models && \
+	( ../$(PY) -m hilo_models.train --variant command --config default --seed 0 --threads 1 \
+	    --data $(addprefix ../,$(TRAIN_DATA)) --out ../$(TRAIN_OUT)/command.pt --plots ../$(TRAIN_OUT) \
+	    > ../$(TRAIN_OUT)/command.log 2>&1 & \
+	  ../$(PY) -m hilo_models.train --variant passive --config default --seed 0 --threads 1 \
+	    --data $(addprefix ../,$(TRAIN_DATA)) --out ../$(TRAIN_OUT)/passive.pt --plots ../$(TRAIN_OUT) \
+	    > ../$(TRAIN_OUT)/passive.log 2>&1 & \
+	  wait -n && wait -n ) || { tail -20 ../$(TRAIN_OUT)/*.log; exit 1; }
+	tail -3 $(TRAIN_OUT)/command.log $(TRAIN_OUT)/passive.log
+	mkdir -p $(ONNX)
+	cd models && for v in command passive; do \
+	  ../$(PY) -m hilo_models.export --variant $$v --checkpoint ../$(TRAIN_OUT)/$$v.pt \
+	    --out ../$(TRAIN_OUT)/$$v.onnx || exit 1; \
+	  ../$(PY) -m hilo_models.evaluate --data ../$(HELDOUT) --model $$v=../$(TRAIN_OUT)/$$v.onnx \
+	    --commands runtime,hindsight,none --json ../$(TRAIN_OUT)/$$v-heldout.json || exit 1; \
+	  ../$(PY) -m hilo_models.export --variant $$v --checkpoint ../$(TRAIN_OUT)/$$v.pt \
+	    --metrics-json ../$(TRAIN_OUT)/$$v-heldout.json --out ../$(ONNX)/wayformer-$$v.onnx || exit 1; \
+	  ../$(PY) -m hilo_models.card --onnx ../$(ONNX)/wayformer-$$v.onnx \
+	    --out ../$(ONNX)/wayformer-$$v.md --latency || exit 1; \
+	done
+
+eval: build $(SCENARIO) $(VENV)/.train $(HELDOUT)/manifest.json
+	$(PY) scripts/eval.py --out out/eval --steps $(STEPS) --command-model $(COMMAND_MODEL) \
+	  --passive-model $(PASSIVE_MODEL) --heldout-data $(HELDOUT) --bin-dir $(BIN)
 
 # Models exported for the tests: an untrained command-conditioned Wayformer (training is issue 3)
 # and one with a deliberately wrong schema, which hilod must refuse.
@@ -61,11 +118,14 @@ lint: $(VENV)/.runtime
 integration: build $(SCENARIO) models
 	rm -rf build/recorded
 	HILO_BIN_DIR=$(abspath $(BIN)) HILO_SCENARIO=$(abspath $(SCENARIO)) HILO_MODELS=$(abspath $(MODELS)) \
-	HILO_RECORD_DIR=$(abspath build/recorded) \
+	HILO_RECORD_DIR=$(abspath build/recorded) HILO_DATASET_DIR=$(abspath build/dataset-ci) \
 	$(CARGO) test --release --workspace -- --test-threads 2
 
+# Python tests, on the inputs and the small dataset the integration tests recorded: parity on
+# real inputs, and the tiny training configuration (loss falls, export, parity).
 pytest: $(VENV)/.train models
-	HILO_RECORDED_INPUTS=$(abspath build/recorded) $(PY) -m pytest models/tests -q
+	HILO_RECORDED_INPUTS=$(abspath build/recorded) HILO_DATASET=$(abspath build/dataset-ci) \
+	$(PY) -m pytest models/tests scripts -q
 
 test: lint integration pytest
 

@@ -68,6 +68,7 @@ fn record(out: &Path, steps: u64, seed: u64) -> std::process::Output {
             .arg(out)
             .arg("--scenes-per-shard")
             .arg("16")
+            .arg("--perturb")
             .arg("--hilod")
             .arg(bin("hilod"))
             .arg("--no-progress"),
@@ -90,7 +91,8 @@ const INPUTS: [(&str, &[usize]); 9] = [
     ("cmd_waypoints", &[10, 2]),
     ("cmd_attr", &[2]),
 ];
-const TARGETS: [(&str, &[usize]); 9] = [
+const TARGETS: [(&str, &[usize]); 10] = [
+    ("perturb", &[2]),
     ("hs_maneuver", &[]),
     ("hs_waypoints", &[10, 2]),
     ("hs_attr", &[2]),
@@ -116,12 +118,16 @@ fn record_writes_labelled_shards_and_a_manifest() {
     assert_eq!(m["format"], "hilo.dataset.v1");
     assert_eq!(m["schema"], "hilo.features.v1");
     assert_eq!(m["scenario"], "grid");
-    assert_eq!((m["seed"].as_u64(), m["steps"].as_u64()), (Some(1), Some(400)));
+    assert_eq!(
+        (m["seed"].as_u64(), m["steps"].as_u64()),
+        (Some(1), Some(400))
+    );
     let shards = m["shards"].as_array().unwrap();
     assert!(shards.len() >= 2, "16 scenes per shard: {m}");
     let mut rows_total = 0;
     let mut maneuvers = [0usize; 6];
     let (mut hs_valid, mut moving_rows, mut followed) = (0usize, 0usize, 0usize);
+    let mut perturbed = 0usize;
     for sh in shards {
         let dir = out.join(sh["path"].as_str().unwrap());
         let n = sh["rows"].as_u64().unwrap() as usize;
@@ -142,7 +148,10 @@ fn record_writes_labelled_shards_and_a_manifest() {
             for r in w[0]..w[1] {
                 assert_eq!(step[r as usize], step[w[0] as usize], "one step per scene");
                 for &j in &nbr[r as usize * 8..(r as usize + 1) * 8] {
-                    assert!(j >= w[0] && j < w[1], "row {r}: neighbour {j} outside its scene");
+                    assert!(
+                        j >= w[0] && j < w[1],
+                        "row {r}: neighbour {j} outside its scene"
+                    );
                 }
             }
             assert_eq!(step[w[0] as usize] % 5, 0, "every 5th step is recorded");
@@ -155,6 +164,21 @@ fn record_writes_labelled_shards_and_a_manifest() {
         let controls = Npy::read(&dir.join("fut_controls.npy")).f32s();
         let hist = Npy::read(&dir.join("agent_hist.npy")).f32s();
         let attr = Npy::read(&dir.join("agent_attr.npy")).f32s();
+        // Every other recorded scene is perturbed: moving agents displaced within the bounds.
+        let perturb = Npy::read(&dir.join("perturb.npy")).f32s();
+        for r in 0..n {
+            let (lat, dh) = (perturb[r * 2], perturb[r * 2 + 1]);
+            let odd = (step[r] / 5) % 2 == 1;
+            assert!(
+                odd || (lat, dh) == (0.0, 0.0),
+                "row {r} of step {}",
+                step[r]
+            );
+            assert!(lat.abs() <= 1.2 && dh.abs() <= 0.12, "row {r}: {lat} {dh}");
+            if lat != 0.0 {
+                perturbed += 1;
+            }
+        }
         for r in 0..n {
             let v = &valid[r * 20..(r + 1) * 20];
             let k = v.iter().take_while(|&&x| x == 1.0).count();
@@ -165,7 +189,7 @@ fn record_writes_labelled_shards_and_a_manifest() {
                 maneuvers[hs_m[r] as usize] += 1;
                 // The tracking controls, integrated with the bicycle model, follow the log.
                 let speed = hist[r * 80 + 9 * 8 + 4];
-                if speed > 2.0 {
+                if speed > 2.0 && perturb[r * 2] == 0.0 {
                     moving_rows += 1;
                     let wb = hilo_wire::kinematics::wheelbase(attr[r * 4]);
                     let mut p = hilo_wire::kinematics::Pose {
@@ -185,7 +209,15 @@ fn record_writes_labelled_shards_and_a_manifest() {
         }
     }
     assert_eq!(rows_total as u64, m["rows"].as_u64().unwrap());
-    assert!(hs_valid * 10 > rows_total * 9, "{hs_valid} of {rows_total} labelled");
+    assert_eq!(m["perturbed"], true);
+    assert!(
+        perturbed * 10 > rows_total,
+        "{perturbed} of {rows_total} rows perturbed"
+    );
+    assert!(
+        hs_valid * 10 > rows_total * 9,
+        "{hs_valid} of {rows_total} labelled"
+    );
     let kinds = maneuvers.iter().filter(|&&c| c > 0).count();
     assert!(kinds >= 4, "hindsight manoeuvres {maneuvers:?}");
     assert!(
@@ -237,6 +269,9 @@ fn record_refuses_a_missing_scenario_and_writes_nothing() {
     );
     assert!(!run.status.success());
     let err = String::from_utf8_lossy(&run.stderr);
-    assert!(err.contains("no scenario at /nonexistent/x.sumocfg"), "{err}");
+    assert!(
+        err.contains("no scenario at /nonexistent/x.sumocfg"),
+        "{err}"
+    );
     assert!(!out.join("d/manifest.json").exists());
 }

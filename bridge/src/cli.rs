@@ -53,6 +53,10 @@ pub struct RecordArgs {
     /// Scenes per shard.
     #[arg(long, default_value_t = 64)]
     pub scenes_per_shard: usize,
+    /// Record every other scene with its agents displaced (hilod `--dataset-perturb`): training
+    /// data on how to get back to the lane.
+    #[arg(long)]
+    pub perturb: bool,
     /// Seconds per step.
     #[arg(long, default_value_t = 0.1)]
     pub dt: f64,
@@ -83,6 +87,8 @@ pub struct RecordSpec {
     pub every: u64,
     /// Scenes per shard.
     pub scenes_per_shard: usize,
+    /// Perturb every other recorded scene.
+    pub perturb: bool,
 }
 
 impl RecordArgs {
@@ -114,6 +120,7 @@ impl RecordArgs {
                 dir: self.out.clone(),
                 every: self.every,
                 scenes_per_shard: self.scenes_per_shard,
+                perturb: self.perturb,
             }),
         }
     }

@@ -48,6 +48,8 @@ pub struct SourceCounts {
     pub expert: u64,
     /// SUMO's driver model (no answer, a refused request, an agent error, or no room in the request).
     pub sumo: u64,
+    /// Of `model`: those whose acceleration the daemon's safety shield capped.
+    pub shielded: u64,
 }
 
 impl SourceCounts {
@@ -57,6 +59,7 @@ impl SourceCounts {
         self.shifted += other.shifted;
         self.expert += other.expert;
         self.sumo += other.sumo;
+        self.shielded += other.shielded;
     }
 
     /// All counted vehicle-steps.
@@ -114,6 +117,10 @@ pub fn plan(
             answered.insert(agent);
             match Source::from_u32(c.source) {
                 Some(Source::Model) => counts.model += 1,
+                Some(Source::Shielded) => {
+                    counts.model += 1;
+                    counts.shielded += 1;
+                }
                 Some(Source::Shifted) => counts.shifted += 1,
                 _ => counts.expert += 1,
             }

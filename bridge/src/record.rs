@@ -98,6 +98,7 @@ pub fn write_manifest(args: &RecordArgs, steps: u64) -> Result<ManifestTotals, M
         "seed": args.seed,
         "steps": steps,
         "record_every": args.every,
+        "perturbed": args.perturb,
         "dt": args.dt,
         "scenes": scenes,
         "rows": rows,

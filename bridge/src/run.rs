@@ -213,14 +213,20 @@ impl Loop {
                     ort_lib: args.ort_lib.clone(),
                     log: out_dir.join("hilod.log"),
                     extra_args: match &args.record {
-                        Some(r) => vec![
-                            "--record-dataset".into(),
-                            r.dir.to_string_lossy().into_owned(),
-                            "--dataset-every".into(),
-                            r.every.to_string(),
-                            "--scenes-per-shard".into(),
-                            r.scenes_per_shard.to_string(),
-                        ],
+                        Some(r) => {
+                            let mut a = vec![
+                                "--record-dataset".into(),
+                                r.dir.to_string_lossy().into_owned(),
+                                "--dataset-every".into(),
+                                r.every.to_string(),
+                                "--scenes-per-shard".into(),
+                                r.scenes_per_shard.to_string(),
+                            ];
+                            if r.perturb {
+                                a.push("--dataset-perturb".into());
+                            }
+                            a
+                        }
                         None => Vec::new(),
                     },
                 };

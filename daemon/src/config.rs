@@ -43,6 +43,10 @@ pub struct Args {
     /// With `--record-inputs`, also record every N-th step of every session (0 = only flagged steps).
     #[arg(long, default_value_t = 0)]
     pub record_every: u64,
+    /// No safety shield over the motion model (by default its acceleration is capped where the
+    /// shield's IDM brakes for a leader, a red light or a give-way point; see `expert::shield`).
+    #[arg(long)]
+    pub no_shield: bool,
     /// Record mode: write training data (`docs/dataset.md`) under this folder: the features of
     /// every `--dataset-every`-th step of every session, with each agent's logged future and its
     /// hindsight command.
@@ -51,6 +55,10 @@ pub struct Args {
     /// With `--record-dataset`, record every N-th step.
     #[arg(long, default_value_t = 5)]
     pub dataset_every: u64,
+    /// With `--record-dataset`, record every other scene with its agents displaced sideways and
+    /// rotated a little (their logged future as the target: how to get back to the lane).
+    #[arg(long)]
+    pub dataset_perturb: bool,
     /// With `--record-dataset`, scenes per shard.
     #[arg(long, default_value_t = 64)]
     pub scenes_per_shard: usize,
@@ -86,6 +94,8 @@ pub struct Config {
     pub record_every: u64,
     /// Record mode.
     pub dataset: Option<crate::dataset::DatasetConfig>,
+    /// Cap the model's acceleration with the safety shield.
+    pub shield: bool,
 }
 
 impl Args {
@@ -122,6 +132,7 @@ impl Args {
             session_timeout: Duration::from_secs_f64(self.session_timeout_s),
             record_inputs: self.record_inputs.clone(),
             record_every: self.record_every,
+            shield: !self.no_shield,
             dataset: self
                 .record_dataset
                 .clone()
@@ -129,6 +140,7 @@ impl Args {
                     dir,
                     every: self.dataset_every,
                     scenes_per_shard: self.scenes_per_shard,
+                    perturb: self.dataset_perturb,
                 }),
         })
     }

@@ -31,6 +31,38 @@ pub struct DatasetConfig {
     pub every: u64,
     /// Scenes per shard.
     pub scenes_per_shard: usize,
+    /// Perturb every other recorded scene (see [`perturbation`]).
+    pub perturb: bool,
+}
+
+/// Largest lateral offset of a perturbed agent, m.
+pub const PERTURB_LATERAL: f32 = 1.2;
+/// Largest heading offset of a perturbed agent, rad.
+pub const PERTURB_HEADING: f32 = 0.12;
+/// Agents slower than this are not perturbed (they could not drive back), m/s.
+pub const PERTURB_MIN_SPEED: f32 = 1.0;
+
+/// The perturbation of agent `id` in the scene of `step`: (lateral offset m, heading offset rad),
+/// uniform within ±[`PERTURB_LATERAL`], ±[`PERTURB_HEADING`], from a hash of both (deterministic).
+///
+/// SUMO's drivers are always on the lane centreline, so a model imitating them never sees how to
+/// get back to it; in closed loop its small errors then grow. A perturbed row shows the agent
+/// displaced (its whole history moved rigidly: the same motion on a parallel, slightly rotated
+/// path) with its real logged future as the target, i.e. how to return (as in ChauffeurNet).
+pub fn perturbation(step: u64, id: u64) -> (f32, f32) {
+    let mut z = step
+        .wrapping_mul(0x9E37_79B9_7F4A_7C15)
+        .wrapping_add(id.wrapping_mul(0xBF58_476D_1CE4_E5B9));
+    let mut next = || {
+        // splitmix64
+        z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut x = z;
+        x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        x ^= x >> 31;
+        (x >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0
+    };
+    (next() * PERTURB_LATERAL, next() * PERTURB_HEADING)
 }
 
 /// The model inputs of some rows, one buffer per input of the schema (the unused one of the two
@@ -97,6 +129,7 @@ struct PendingScene {
     paths: Vec<Path>,
     row_of: HashMap<u64, usize>,
     future: Vec<[Option<FutureState>; T_F]>,
+    perturb: Vec<[f32; 2]>,
 }
 
 /// Labelled rows, accumulated until a shard is written.
@@ -117,6 +150,7 @@ struct Shard {
     agent_id: Vec<i64>,
     step: Vec<i64>,
     offsets: Vec<i64>,
+    perturb: Vec<f32>,
 }
 
 #[derive(Default)]
@@ -166,12 +200,19 @@ impl Dataset {
         session.step.is_multiple_of(self.cfg.every)
     }
 
+    /// Whether the scene of the current step is recorded perturbed (every other recorded one).
+    pub fn perturbs(&self, session: &Session) -> bool {
+        self.cfg.perturb && (session.step / self.cfg.every) % 2 == 1
+    }
+
     /// Keeps the scene of `session`'s current step: rows `rows` of `batch` (the session's, as
-    /// featurized this step) and each agent's path.
+    /// featurized this step), each agent's path, and each agent's perturbation (indexed like the
+    /// session's agents; empty when none).
     pub fn capture(
         &mut self,
         session: &Session,
         paths: &[Path],
+        perturb: &[[f32; 2]],
         batch: &FeatureBatch,
         rows: std::ops::Range<usize>,
     ) {
@@ -180,11 +221,13 @@ impl Dataset {
         let mut now = Vec::with_capacity(rows.len());
         let mut scene_paths = Vec::with_capacity(rows.len());
         let mut row_of = HashMap::with_capacity(rows.len());
+        let mut offsets = Vec::with_capacity(rows.len());
         for (r, &(_, i)) in batch.owner[rows].iter().enumerate() {
             let a = &session.agents[i as usize];
             now.push(a.state);
             scene_paths.push(paths[i as usize]);
             row_of.insert(a.state.id, r);
+            offsets.push(perturb.get(i as usize).copied().unwrap_or([0.0; 2]));
         }
         let n = now.len();
         self.sessions
@@ -198,6 +241,7 @@ impl Dataset {
                 paths: scene_paths,
                 row_of,
                 future: vec![[None; T_F]; n],
+                perturb: offsets,
             });
     }
 
@@ -305,7 +349,8 @@ impl Dataset {
                 };
                 write_file(&tmp.join(format!("{}.npy", spec.name)), &bytes)?;
             }
-            let files: [(&str, Vec<u8>); 10] = [
+            let files: [(&str, Vec<u8>); 11] = [
+                ("perturb", npy_bytes(&[n, 2], &shard.perturb)),
                 ("hs_maneuver", npy_bytes(&[n], &shard.hs_maneuver)),
                 ("hs_waypoints", npy_bytes(&[n, W, 2], &shard.hs_waypoints)),
                 ("hs_attr", npy_bytes(&[n, 2], &shard.hs_attr)),
@@ -433,6 +478,7 @@ fn label_into(map: &MapIndex, dt: f32, scene: &PendingScene, shard: &mut Shard) 
             .extend_from_slice(&[a.x as f64, a.y as f64, a.heading as f64]);
         shard.agent_id.push(a.id as i64);
         shard.step.push(scene.step as i64);
+        shard.perturb.extend_from_slice(&scene.perturb[r]);
     }
     shard.rows += n;
     shard.scenes += 1;

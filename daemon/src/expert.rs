@@ -63,6 +63,46 @@ impl Idm {
     }
 }
 
+/// The nearest obstacle ahead as (gap m, speed m/s): the leader, or a standing one — a stop line
+/// at red, a give-way point (crossing traffic first), the end of a lane whose needed lane change
+/// has no gap yet — whichever is nearer.
+fn obstacle(map: &MapIndex, sit: &Situation) -> Option<(f32, f32)> {
+    let mut obstacle = sit.leader.map(|l| (l.gap, l.speed));
+    let lane_end =
+        (sit.change.is_some() && sit.change_blocked).then(|| sit.path.end_of(map, 0) - 2.0);
+    for d in [sit.stop.map(|d| d - 1.0), sit.yield_at, lane_end]
+        .into_iter()
+        .flatten()
+    {
+        let line = (d.max(0.0), 0.0);
+        if obstacle.is_none_or(|(g, _)| line.0 < g) {
+            obstacle = Some(line);
+        }
+    }
+    obstacle
+}
+
+/// The safety shield over a learned controller: the most acceleration allowed for an agent, when
+/// the obstacle ahead (leader, red stop line, give-way point) demands braking by the shield's IDM
+/// (a short headway: it intervenes only where a careful driver would already be braking), else
+/// `None`. The model's acceleration is capped at this; its steering is kept.
+pub fn shield(map: &MapIndex, me: &AgentState, sit: &Situation, idm: &Idm) -> Option<f32> {
+    let obstacle = obstacle(map, sit)?;
+    let a = idm.accel(me.speed, sit.speed_limit.max(me.speed), Some(obstacle));
+    (a < 0.0).then_some(a.max(hilo_wire::kinematics::MIN_ACCEL))
+}
+
+impl Idm {
+    /// The shield's IDM: the expert's acceleration and braking, a shorter gap and headway.
+    pub fn shield() -> Self {
+        Self {
+            s0: 1.0,
+            headway: 0.5,
+            ..Self::default()
+        }
+    }
+}
+
 /// The expert's control for one agent: (acceleration, steering angle).
 pub fn control(
     map: &MapIndex,
@@ -77,20 +117,7 @@ pub fn control(
     } else {
         sit.speed_limit
     };
-    let mut obstacle = sit.leader.map(|l| (l.gap, l.speed));
-    // Stop lines (red), give-way points (crossing traffic first) and the end of a lane whose
-    // needed lane change has no gap yet are standing obstacles.
-    let lane_end =
-        (sit.change.is_some() && sit.change_blocked).then(|| sit.path.end_of(map, 0) - 2.0);
-    for d in [sit.stop.map(|d| d - 1.0), sit.yield_at, lane_end]
-        .into_iter()
-        .flatten()
-    {
-        let line = (d.max(0.0), 0.0);
-        if obstacle.is_none_or(|(g, _)| line.0 < g) {
-            obstacle = Some(line);
-        }
-    }
+    let obstacle = obstacle(map, sit);
     let mut accel = idm.accel(
         v,
         v0.max(if cmd.maneuver == Maneuver::Stop {
@@ -195,6 +222,35 @@ mod tests {
         me.speed = 0.0;
         let (a, _) = control(&map, &me, &sit, &Command::none(), &Idm::default());
         assert!(a <= 0.0, "accel {a}");
+    }
+
+    #[test]
+    fn the_shield_caps_only_where_braking_is_due() {
+        let idm = Idm::shield();
+        // Free road, or a leader far ahead: no cap.
+        let (map, me, mut sit) = setup(0.0, 0.0, 10.0);
+        assert_eq!(shield(&map, &me, &sit, &idm), None);
+        sit.leader = Some(Leader {
+            agent: 1,
+            gap: 40.0,
+            speed: 10.0,
+        });
+        assert_eq!(shield(&map, &me, &sit, &idm), None);
+        // Closing fast on a stopped leader: a hard cap.
+        sit.leader = Some(Leader {
+            agent: 1,
+            gap: 8.0,
+            speed: 0.0,
+        });
+        let cap = shield(&map, &me, &sit, &idm).expect("must brake");
+        assert!(cap < -4.0, "cap {cap}");
+        // A red stop line close ahead caps too; a stopped car at it may not creep on.
+        let (map, mut me, mut sit) = setup(0.0, 0.0, 6.0);
+        sit.stop = Some(6.0);
+        assert!(shield(&map, &me, &sit, &idm).is_some_and(|a| a < -1.0));
+        me.speed = 0.0;
+        sit.stop = Some(1.2);
+        assert!(shield(&map, &me, &sit, &idm).is_some_and(|a| a <= 0.0));
     }
 
     #[test]

@@ -88,6 +88,7 @@ pub struct Server {
     batch_order: Vec<usize>,
     dataset: Option<Dataset>,
     dataset_batch: FeatureBatch,
+    shield: Option<Idm>,
 }
 
 impl Server {
@@ -161,6 +162,7 @@ impl Server {
         info!(prefix = %cfg.prefix, budget_ms = cfg.budget.as_secs_f64() * 1e3, "hilod serving");
         Ok(Self {
             stats: Stats::new(cfg.budget),
+            shield: cfg.shield.then(Idm::shield),
             cfg,
             node,
             control,
@@ -593,7 +595,8 @@ impl Server {
         self.capture_dataset();
     }
 
-    /// Record mode: featurizes the sessions of this batch whose step is recorded and keeps them.
+    /// Record mode: featurizes the sessions of this batch whose step is recorded and keeps them
+    /// (perturbed ones with their agents displaced, then restored).
     fn capture_dataset(&mut self) {
         let Some(dataset) = self.dataset.as_mut() else {
             return;
@@ -606,6 +609,44 @@ impl Server {
             .collect();
         if recorded.is_empty() {
             return;
+        }
+        let mut perturbs: Vec<Vec<[f32; 2]>> = Vec::with_capacity(recorded.len());
+        let mut saved = Vec::new();
+        for &k in &recorded {
+            let session = &mut self.slots[k].session;
+            if !dataset.perturbs(session) {
+                perturbs.push(Vec::new());
+                continue;
+            }
+            let mut offsets = vec![[0.0f32; 2]; session.agents.len()];
+            for (i, off) in offsets.iter_mut().enumerate() {
+                let a = session.agents[i];
+                if a.error != ErrorCode::None || a.state.speed < crate::dataset::PERTURB_MIN_SPEED {
+                    continue;
+                }
+                let (lat, dh) = crate::dataset::perturbation(session.step, a.state.id);
+                *off = [lat, dh];
+                saved.push((k, i, a.state, session.history(a.slot).clone()));
+                let (x0, y0, h0) = (a.state.x, a.state.y, a.state.heading);
+                let (nx, ny) = (-h0.sin(), h0.cos());
+                let (c, s) = (dh.cos(), dh.sin());
+                // Rigidly: rotate about the front bumper now, then shift sideways.
+                let moved = move |x: f32, y: f32| {
+                    let (dx, dy) = (x - x0, y - y0);
+                    (
+                        x0 + lat * nx + c * dx - s * dy,
+                        y0 + lat * ny + s * dx + c * dy,
+                    )
+                };
+                session.history_mut(a.slot).map_states(|snap| {
+                    (snap.x, snap.y) = moved(snap.x, snap.y);
+                    snap.heading += dh;
+                });
+                let st = &mut session.agents[i].state;
+                (st.x, st.y) = moved(st.x, st.y);
+                st.heading += dh;
+            }
+            perturbs.push(offsets);
         }
         let views: Vec<SessionView<'_>> = recorded
             .iter()
@@ -629,10 +670,17 @@ impl Server {
             dataset.capture(
                 &slot.session,
                 &slot.tracks.paths,
+                &perturbs[v as usize],
                 &self.dataset_batch,
                 start..end,
             );
             start = end;
+        }
+        for (k, i, state, history) in saved {
+            let session = &mut self.slots[k].session;
+            session.agents[i].state = state;
+            let slot = session.agents[i].slot;
+            *session.history_mut(slot) = history;
         }
     }
 
@@ -720,11 +768,25 @@ impl Server {
             for t in 0..T_F {
                 controls[t] = [r[2 * t], r[2 * t + 1]];
             }
-            let (acc, steer) = hilo_wire::kinematics::clamp_control(controls[0][0], controls[0][1]);
+            let (mut acc, steer) =
+                hilo_wire::kinematics::clamp_control(controls[0][0], controls[0][1]);
+            let mut source = Source::Model;
+            if let Some(shield) = &self.shield
+                && let Some(cap) = expert::shield(
+                    &slot.session.map,
+                    &agent.state,
+                    &slot.situations[i as usize],
+                    shield,
+                )
+                && cap < acc
+            {
+                acc = cap;
+                source = Source::Shielded;
+            }
             let c = &mut slot.controls[i as usize];
             c.accel = acc;
             c.steer = steer;
-            c.source = Source::Model as u32;
+            c.source = source as u32;
             let step = slot.session.step;
             slot.session
                 .set_plan(agent.slot, Some(Plan { step, controls }));
@@ -791,6 +853,10 @@ impl Server {
             } else if a.controlled {
                 match Source::from_u32(c.source) {
                     Some(Source::Model) => tally.model += 1,
+                    Some(Source::Shielded) => {
+                        tally.model += 1;
+                        tally.shielded += 1;
+                    }
                     Some(Source::Shifted) => tally.shifted += 1,
                     Some(Source::Expert) => tally.expert += 1,
                     _ => {}

@@ -14,6 +14,8 @@ pub struct Tally {
     pub expert: u32,
     /// Agents with an error.
     pub errors: u32,
+    /// Of `model`: those whose acceleration the safety shield capped.
+    pub shielded: u32,
 }
 
 /// Steps kept for percentiles.
@@ -37,6 +39,8 @@ pub struct Stats {
     pub from_shifted: u64,
     /// Controlled agent-steps from the expert.
     pub from_expert: u64,
+    /// Of the model's agent-steps: those the safety shield capped.
+    pub shielded: u64,
     /// Whether a model is configured (the expert is then a fallback).
     pub has_model: bool,
     /// Batches that served more than one session at once.
@@ -60,6 +64,7 @@ impl Stats {
             from_model: 0,
             from_shifted: 0,
             from_expert: 0,
+            shielded: 0,
             has_model: false,
             multi_session_batches: 0,
             max_batch_sessions: 0,
@@ -78,6 +83,7 @@ impl Stats {
         }
         self.from_model += tally.model as u64;
         self.from_shifted += tally.shifted as u64;
+        self.shielded += tally.shielded as u64;
         self.from_expert += tally.expert as u64;
         let us = total.as_micros().min(u32::MAX as u128) as u32;
         if self.recent_us.len() < WINDOW {
@@ -120,7 +126,7 @@ impl Stats {
     /// One-line status for the status reply.
     pub fn summary(&self, sessions: usize) -> String {
         format!(
-            "sessions={sessions} steps={} late={} model_late={} refused={} multi_session_batches={} max_batch_sessions={} p50_ms={:.3} p99_ms={:.3} max_ms={:.3} fallback={:.4}",
+            "sessions={sessions} steps={} late={} model_late={} refused={} multi_session_batches={} max_batch_sessions={} p50_ms={:.3} p99_ms={:.3} max_ms={:.3} fallback={:.4} shielded={:.4}",
             self.steps,
             self.late,
             self.model_late,
@@ -130,7 +136,12 @@ impl Stats {
             self.percentile_ms(0.5),
             self.percentile_ms(0.99),
             self.percentile_ms(1.0),
-            self.fallback_fraction()
+            self.fallback_fraction(),
+            if self.from_model > 0 {
+                self.shielded as f64 / self.from_model as f64
+            } else {
+                0.0
+            }
         )
     }
 

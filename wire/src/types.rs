@@ -618,6 +618,9 @@ pub enum Source {
     Expert = 2,
     /// No control: the agent had an error.
     None = 3,
+    /// This step's model output with its acceleration capped by the daemon's safety shield (a
+    /// leader, red light or give-way point ahead demanded harder braking); steering is the model's.
+    Shielded = 4,
 }
 
 impl Source {
@@ -628,6 +631,7 @@ impl Source {
             1 => Some(Self::Shifted),
             2 => Some(Self::Expert),
             3 => Some(Self::None),
+            4 => Some(Self::Shielded),
             _ => None,
         }
     }

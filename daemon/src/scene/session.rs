@@ -64,6 +64,13 @@ impl History {
     pub fn ago(&self, k: usize) -> Option<&Snapshot> {
         (k < self.len).then(|| &self.buf[(self.head + T_H - 1 - k) % T_H])
     }
+
+    /// Applies `f` to every known state.
+    pub fn map_states(&mut self, mut f: impl FnMut(&mut Snapshot)) {
+        for k in 0..self.len {
+            f(&mut self.buf[(self.head + T_H - 1 - k) % T_H]);
+        }
+    }
 }
 
 /// The last rollout the model produced for an agent.
@@ -180,6 +187,11 @@ impl Session {
     /// History of the agent in `slot`.
     pub fn history(&self, slot: u32) -> &History {
         &self.histories[slot as usize]
+    }
+
+    /// History of the agent in `slot`, to change (record mode's perturbations).
+    pub fn history_mut(&mut self, slot: u32) -> &mut History {
+        &mut self.histories[slot as usize]
     }
 
     /// The last plan of the agent in `slot`.
