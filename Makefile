@@ -60,12 +60,15 @@ demo: build $(SCENARIO)
 # Trained on the default scenario (two seeds) and ingolstadt7, every other scene perturbed (how to
 # get back to the lane); bologna_acosta is held out, recorded as it happened.
 $(DATA)/grid-s%/manifest.json: $(SCENARIO) | build
+	rm -rf $(DATA)/grid-s$*
 	$(RECORD) --scenario $(SCENARIO) --steps 3000 --seed $* --perturb --out $(DATA)/grid-s$*
 
 $(DATA)/ingolstadt7-s1/manifest.json: | build
+	rm -rf $(DATA)/ingolstadt7-s1
 	$(RECORD) --scenario $(INGOLSTADT) --steps 15000 --seed 1 --perturb --out $(DATA)/ingolstadt7-s1
 
 $(DATA)/bologna_acosta-s1/manifest.json: | build
+	rm -rf $(DATA)/bologna_acosta-s1
 	$(RECORD) --scenario $(ACOSTA) --steps 3000 --seed 1 --out $(DATA)/bologna_acosta-s1
 
 data: $(addsuffix /manifest.json,$(TRAIN_DATA) $(HELDOUT))
