@@ -108,6 +108,7 @@ COLUMNS = (
     Column("daemon_step_p99_ms", "daemon step p99 (ms)", lambda x: f"{x:.2f}", False, True),
     Column("late_responses", "late responses", lambda x: f"{int(x)}", False, False),
     Column("fallback_fraction", "fallback fraction", _sig3, True, True),
+    Column("shielded_fraction", "shielded", _sig3, False, False),
 )
 COLUMN_BY_KEY = {c.key: c for c in COLUMNS}
 
@@ -207,6 +208,10 @@ def row_from_summary(spec: RunSpec, summary: dict[str, Any], ade: float | None,
     d = summary["daemon"]
     serving = spec.controller.uses_daemon
     step = d.get("step_ms", {})
+    sources = d.get("sources") or {}
+    shielded = None  # of the model's vehicle-steps, those whose acceleration the shield capped
+    if spec.model_path is not None and sources.get("model") and "shielded" in sources:
+        shielded = sources["shielded"] / sources["model"]
     return {
         "scenario": spec.scenario,
         "scenario_path": spec.scenario_path,
@@ -231,6 +236,7 @@ def row_from_summary(spec: RunSpec, summary: dict[str, Any], ade: float | None,
         "daemon_step_max_ms": step.get("max") if serving else None,
         "late_responses": d.get("late_responses") if serving else None,
         "fallback_fraction": d.get("fallback_fraction") if serving else None,
+        "shielded_fraction": shielded,
         "sources": d.get("sources") if serving else None,
         "stages_p50_us": d.get("stages_p50") if serving else None,
         "stopped_early": summary.get("stopped_early"),
@@ -328,8 +334,9 @@ def format_markdown(table: dict[str, Any]) -> str:
         f"{format_value(ade_col, ade['command_hindsight'])} m, "
         f"with none {format_value(ade_col, ade['command_none'])} m; constant velocity "
         f"{format_value(ade_col, ade['constant_velocity'])} m. Serving: the daemon round trip "
-        "measured by the bridge, responses later than the budget, and the fraction of "
-        "vehicle-steps not driven by the model/expert (fallback).",
+        "measured by the bridge, responses later than the budget, the fraction of "
+        "vehicle-steps not driven by the model/expert (fallback), and, of the learned models' "
+        "vehicle-steps, those whose acceleration hilod's safety shield capped (shielded).",
         "",
         _md_row(["scenario", "controller", *[c.header for c in COLUMNS]]),
         _md_row(["---", "---", *["---:" for _ in COLUMNS]]),

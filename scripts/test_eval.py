@@ -37,7 +37,8 @@ def summary(controller: str, *, speed: float = 8.2, hard: float = 26.462587, col
             "fallback_fraction": 0.0 if no_daemon else 0.000254,
             "step_ms": {"p50": 0.0 if no_daemon else 0.281248, "p99": 0.0 if no_daemon else 1.558098,
                         "p999": 1.88, "max": 1.88},
-            "sources": {"model": model_steps, "shifted": 0, "expert": 7877, "sumo": 2},
+            "sources": {"model": model_steps, "shifted": 0, "expert": 7877, "sumo": 2,
+                        "shielded": model_steps // 4},
             "stages_p50": {"total_us": 227.0}, "motion_model": "" if no_daemon else controller,
         },
         "stopped_early": None, "wall_s": 0.28,
@@ -156,6 +157,8 @@ def test_numbers_are_formatted_and_missing_values_show_as_a_dash():
               "fallback fraction"):
         assert sumo[col[h]] == ev.DASH, h  # no daemon
     assert by_label["acosta", "command Wayformer"][col["ADE (m)"]] == "0.734"
+    assert by_label["acosta", "command Wayformer"][col["shielded"]] == "0.25"
+    assert expert[col["shielded"]] == ev.DASH
     assert by_label["grid", "passive Wayformer"][col["ADE (m)"]] == "0.948"
     paper = by_label["paper", "ours"]
     assert paper[col["collision /km"]] == "2.37e-03" and paper[col["sharp turn /km"]] == "0.0472"
