@@ -126,7 +126,7 @@ def _check_ids(path: Path, data: dict) -> None:
         raise DatasetError(f"{path}: format {data.get('format')!r}, expected {FORMAT!r}")
     if data.get("schema") != schema.SCHEMA_ID:
         raise DatasetError(f"{path}: schema {data.get('schema')!r}, expected {schema.SCHEMA_ID!r}")
-    if "dt" in data and not math.isclose(float(data["dt"]), schema.DT):
+    if "dt" in data and not math.isclose(float(data["dt"]), schema.DT, abs_tol=1e-6):  # f32 0.1 is ok
         raise DatasetError(f"{path}: dt {data['dt']}, expected {schema.DT}")
     if "t_future" in data and int(data["t_future"]) != schema.T_F:
         raise DatasetError(f"{path}: t_future {data['t_future']}, expected {schema.T_F}")
@@ -230,18 +230,17 @@ def split_scenes(
     """(train, validation) scenes; see the module docstring."""
     train: list[SceneRef] = []
     val: list[SceneRef] = []
-    gap = schema.T_H + schema.T_F  # steps between the last training and first validation scene
+    gap = schema.T_H + schema.T_F  # steps that must separate training from validation scenes
     for d in range(len(datasets)):
         scenes = [r for r in all_scenes(datasets) if r.dataset == d]
-        n_val = min(len(scenes) - 1, max(1, round(val_fraction * len(scenes)))) if val_fraction > 0 else 0
-        cut = len(scenes) - n_val
-        val += scenes[cut:]
-        if n_val:
-            first_val = _scene_step(datasets, scenes[cut])
-            train += [r for r in scenes[:cut] if _scene_step(datasets, r) <= first_val - gap
-                      or _scene_step(datasets, r) > first_val]  # a later session restarts steps
-        else:
+        n_val = 0 if val_fraction <= 0 else min(len(scenes) - 1, max(1, round(val_fraction * len(scenes))))
+        if n_val == 0:
             train += scenes
+            continue
+        cut = len(scenes) - n_val
+        first_val = _scene_step(datasets, scenes[cut])
+        train += [r for r in scenes[:cut] if _scene_step(datasets, r) <= first_val - gap]
+        val += scenes[cut:]
     return train, val
 
 

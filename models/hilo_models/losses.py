@@ -22,10 +22,14 @@ from each agent's frame origin, so the loss sees what the bridge would execute:
   rows' `origin`); L_coll is the mean over rows and steps of that sum (so it is the mean
   total overlap per agent-step). Gradients flow only into the agent's own prediction.
 - **L_ctrl** (dimensionless, an addition to the paper's objective, weight λu): Huber of
-  the difference to the logged `fut_controls` (accel / `accel_scale`, steer /
-  `steer_scale`) on valid steps. The logged controls are the exact inverse of the logged
-  poses, so this is the same target in control space; it keeps a gradient where
-  L_traj has none (braking at standstill is clipped to speed 0 by the bicycle model).
+  the difference to the logged controls on valid steps, acceleration / `accel_scale` and
+  steering / `steer_scale`. The acceleration target is SUMO's own, from the logged speeds
+  (Δv/dt, the first step from the speed now), not `fut_controls`' acceleration: those
+  track the logged *positions* exactly, and since SUMO moves a vehicle by v_{k+1}·dt while
+  the bicycle model moves it by the mean speed, exact tracking rings (measured on grid-s1:
+  first-step accel 2x SUMO's, 5x the step-to-step change). The steering target is
+  `fut_controls`' (smooth). It keeps a gradient where L_traj has none (braking at
+  standstill is clipped to speed 0 by the bicycle model).
 """
 
 from __future__ import annotations
@@ -35,7 +39,7 @@ from dataclasses import asdict, dataclass
 import torch
 
 from . import schema
-from .kinematics import WIDTH_INDEX, rollout, rollout_inputs, wrap_angle
+from .kinematics import MAX_ACCEL, MIN_ACCEL, WIDTH_INDEX, rollout, rollout_inputs, wrap_angle
 
 ACCEL_INDEX = schema.HIST_FEATURES.index("accel")
 
@@ -126,11 +130,18 @@ def collision_loss(poses: torch.Tensor, length: torch.Tensor, width: torch.Tenso
     return per_step.mean()
 
 
-def control_loss(controls: torch.Tensor, fut_controls: torch.Tensor, fut_valid: torch.Tensor,
+def logged_accel(speed0: torch.Tensor, fut_pose: torch.Tensor, dt: float = schema.DT) -> torch.Tensor:
+    """SUMO's acceleration per future step (B, T_F) from the speed now (B,) and the logged
+    speeds fut_pose[..., 3], clamped to the control limits."""
+    speed = torch.cat([speed0[:, None], fut_pose[..., 3]], dim=1)  # (B, T_F + 1)
+    return torch.clamp(torch.diff(speed, dim=1) / dt, MIN_ACCEL, MAX_ACCEL)
+
+
+def control_loss(controls: torch.Tensor, target: torch.Tensor, fut_valid: torch.Tensor,
                  cfg: LossConfig) -> torch.Tensor:
-    """controls, fut_controls (B, T_F, 2); fut_valid (B, T_F). Scalar (Huber, scaled)."""
+    """controls, target (B, T_F, 2) accel, steer; fut_valid (B, T_F). Scalar (Huber, scaled)."""
     scale = controls.new_tensor([cfg.accel_scale, cfg.steer_scale])
-    err = torch.nn.functional.huber_loss(controls / scale, fut_controls / scale, reduction="none")
+    err = torch.nn.functional.huber_loss(controls / scale, target / scale, reduction="none")
     return _masked_mean(err.sum(-1), fut_valid)
 
 
@@ -142,7 +153,8 @@ def low_level_loss(controls: torch.Tensor, batch: dict[str, torch.Tensor], cfg: 
     smooth = smoothness_loss(controls, batch["agent_hist"][:, -1, ACCEL_INDEX], cfg)
     coll = collision_loss(poses, length, batch["agent_attr"][:, WIDTH_INDEX], batch["nbr_fut"],
                           batch["nbr_fut_valid"], batch["nbr_size"], cfg)
-    ctrl = control_loss(controls, batch["fut_controls"], batch["fut_valid"], cfg)
+    target = torch.stack([logged_accel(speed0, batch["fut_pose"]), batch["fut_controls"][..., 1]], dim=-1)
+    ctrl = control_loss(controls, target, batch["fut_valid"], cfg)
     total = traj + cfg.smooth_weight * smooth + cfg.coll_weight * coll + cfg.control_weight * ctrl
     return LossTerms(total, traj, smooth, coll, ctrl)
 

@@ -58,7 +58,7 @@ class TrainConfig:
 
     steps: int  # optimisation steps of the whole run (fixes the run length, not wall time)
     rows_per_batch: int  # a batch closes once its whole scenes hold at least this many rows
-    lr: float = 2e-3  # peak AdamW learning rate
+    lr: float = 3e-3  # peak AdamW learning rate (2e-3: 0.242 vs 0.236 m val ADE after 2000 steps)
     min_lr_ratio: float = 0.05  # cosine decay ends at lr * this
     warmup_steps: int = 100  # linear warm-up from 0 to lr
     weight_decay: float = 0.01  # AdamW decoupled weight decay on matrices (not biases, norms, embeddings)
@@ -83,7 +83,7 @@ CONFIGS = {
     # backward, losses; 1 thread): ~15 min per variant, both side by side in about that.
     "default": TrainConfig(steps=6000, rows_per_batch=512, warmup_steps=150),
     # CI: a few thousand rows, ~1 minute; the loss must fall.
-    "tiny": TrainConfig(steps=120, rows_per_batch=256, lr=3e-3, warmup_steps=10, val_max_rows=2_000),
+    "tiny": TrainConfig(steps=120, rows_per_batch=256, warmup_steps=10, val_max_rows=2_000),
 }
 
 
@@ -208,8 +208,10 @@ def train(variant: str, data: Sequence[Path], cfg: TrainConfig, seed: int = 0,
                 break
         epoch += 1
         if val_batches:
+            start = time.perf_counter()
             val = evaluate_batches(model, datasets, val_batches, cfg.loss, sources)
-            history["epochs"].append({"epoch": epoch, "step": step, **val})
+            timing = {"val_seconds": time.perf_counter() - start, "train_seconds": train_time}
+            history["epochs"].append({"epoch": epoch, "step": step, **val, **timing})
             tqdm.write(f"epoch {epoch} step {step}: val ADE {val['ade_runtime']:.3f} m "
                        f"FDE {val['fde_runtime']:.3f} m (runtime commands)", file=sys.stderr)
     bar.close()
@@ -233,7 +235,7 @@ def checkpoint_metrics(history: dict, cfg: TrainConfig) -> dict:
     (deterministic: no timings)."""
     val = history["epochs"][-1] if history["epochs"] else {}
     return {
-        "validation": {k: v for k, v in val.items() if k not in ("epoch", "step")},
+        "validation": {k: v for k, v in val.items() if k not in ("epoch", "step", "val_seconds", "train_seconds")},
         "train": {
             "steps": len(history["steps"]),
             "epochs": history["epochs"][-1]["epoch"] if history["epochs"] else 0,

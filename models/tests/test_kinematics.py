@@ -69,14 +69,20 @@ def test_rollout_is_differentiable():
     assert torch.isfinite(controls.grad).all() and controls.grad.abs().sum() > 0
 
 
-def test_replayed_recorded_controls_reproduce_the_logged_poses(recorded_dataset):
-    """Integrating fut_controls of real rows from the agent frame gives back fut_pose."""
+def test_replayed_recorded_controls_reproduce_the_logged_positions(recorded_dataset):
+    """Integrating fut_controls of real rows from the agent frame gives back fut_pose x, y.
+
+    The recorder's controls track the logged positions from the integrated pose
+    (`hilo_wire::kinematics::track`), so positions match except where a control saturates
+    at its limits; speeds are not tracked (SUMO moves by v_{k+1}·dt, the model by the mean
+    speed), so they are not compared.
+    """
     data = dataset.load_dataset(recorded_dataset)
-    batch = dataset.make_batch([data], dataset.all_scenes([data])[:200])
+    scenes = dataset.all_scenes([data])
+    batch = dataset.make_batch([data], scenes[:: max(1, len(scenes) // 100)])
     t = {k: torch.from_numpy(batch[k]) for k in ("agent_hist", "agent_attr", "fut_controls")}
     poses = kinematics.rollout(t["fut_controls"], *kinematics.rollout_inputs(t["agent_hist"], t["agent_attr"]))
     valid = batch["fut_valid"] > 0
     err = np.linalg.norm(poses[..., :2].numpy() - batch["fut_pose"][..., :2], axis=-1)[valid]
-    speed_err = np.abs(poses[..., 3].numpy() - batch["fut_pose"][..., 3])[valid]
-    assert np.median(err) < 0.05 and np.percentile(err, 99) < 0.5, (np.median(err), np.percentile(err, 99))
-    assert np.percentile(speed_err, 99) < 0.05
+    p50, p90, p99 = np.percentile(err, [50, 90, 99])
+    assert p50 < 0.02 and p90 < 0.1 and p99 < 1.0, (p50, p90, p99)

@@ -8,8 +8,8 @@ import torch
 from hilo_models import schema
 from hilo_models.kinematics import rollout
 from hilo_models.losses import (
-    LossConfig, collision_loss, control_loss, displacement_errors, footprint_discs, smoothness_loss,
-    trajectory_loss,
+    LossConfig, collision_loss, control_loss, displacement_errors, footprint_discs, logged_accel,
+    smoothness_loss, trajectory_loss,
 )
 
 CFG = LossConfig()
@@ -105,3 +105,11 @@ def test_displacement_errors_count_only_rows_with_a_full_future():
     ade, fde, full = displacement_errors(pred, logged, valid)
     assert full.tolist() == [True, False]
     assert float(ade[0]) == pytest.approx(2.0 / T) and float(fde[0]) == pytest.approx(2.0)
+
+
+def test_logged_acceleration_is_the_speed_change_clamped_to_the_limits():
+    fut = torch.zeros(1, T, 4)
+    fut[0, :, 3] = torch.tensor([10.2, 10.4] + [1.0] * (T - 2))  # +2, +2, then a 9.4 m/s drop
+    accel = logged_accel(torch.tensor([10.0]), fut)
+    assert accel[0, :3].tolist() == pytest.approx([2.0, 2.0, -9.0], abs=1e-4)
+    assert accel[0, 3:].abs().max() < 1e-4
