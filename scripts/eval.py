@@ -90,10 +90,12 @@ class Column:
 
 
 def _sig3(x: float) -> str:
-    """Three significant figures, plain for 0.01 ≤ |x| < 10⁴, else scientific (4.65e-03)."""
+    """Three significant figures (2.00, 0.0472), scientific below 0.01 (4.65e-03), 0 as "0"."""
     if x == 0:
         return "0"
-    return f"{x:.3g}" if 1e-2 <= abs(x) < 1e4 else f"{x:.2e}"
+    if abs(x) >= 100:
+        return f"{x:.0f}"
+    return f"{x:#.3g}".rstrip(".") if abs(x) >= 1e-2 else f"{x:.2e}"
 
 
 COLUMNS = (

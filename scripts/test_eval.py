@@ -126,6 +126,12 @@ def test_open_loop_ade_picks_runtime_commands_for_the_command_model():
     assert ev.ade_for(by_key["sumo"], ade) is None and ev.ade_for(by_key["expert"], ade) is None
 
 
+def test_three_significant_figures_keep_their_trailing_zeros():
+    cases = {0.0: "0", 2.0: "2.00", 1.9: "1.90", 26.46: "26.5", 0.092: "0.0920", 0.0472: "0.0472",
+             4.65e-3: "4.65e-03", 99.96: "100", 123.4: "123", 12345.6: "12346"}
+    assert {x: ev._sig3(x) for x in cases} == cases
+
+
 def test_every_run_and_metric_appears_in_the_markdown_table():
     md = ev.format_markdown(make_table(open_loop_report()))
     rows = table_rows(md)
@@ -157,7 +163,7 @@ def test_numbers_are_formatted_and_missing_values_show_as_a_dash():
               "fallback fraction"):
         assert sumo[col[h]] == ev.DASH, h  # no daemon
     assert by_label["acosta", "command Wayformer"][col["ADE (m)"]] == "0.734"
-    assert by_label["acosta", "command Wayformer"][col["shielded"]] == "0.25"
+    assert by_label["acosta", "command Wayformer"][col["shielded"]] == "0.250"
     assert expert[col["shielded"]] == ev.DASH
     assert by_label["grid", "passive Wayformer"][col["ADE (m)"]] == "0.948"
     paper = by_label["paper", "ours"]
