@@ -47,6 +47,7 @@ from typing import Any, Callable
 FORMAT = "hilo.eval.v1"  # `format` of table.json
 REPO = Path(__file__).resolve().parent.parent  # repository root (models/ lives here)
 DASH = "—"  # a value that does not apply or was not measured
+RUN_RECORD = "eval_run.json"  # written into each run's folder: the command line and its wall time
 
 # The paper's row ("ours"), as quoted in DESIGN.md, "Closed-loop metrics (Table 1)".
 PAPER_REFERENCE = {
@@ -500,7 +501,21 @@ def run_closed_loop(spec: RunSpec, argv: list[str], out: Path, timeout_s: float)
         summary = json.loads((run_dir / "summary.json").read_text())
     except (OSError, json.JSONDecodeError) as err:
         raise EvalError(f"{where}: exit 0 but no readable summary.json ({err}); {logs}") from err
+    (run_dir / RUN_RECORD).write_text(json.dumps({"argv": argv, "wall_s": wall}, indent=1) + "\n")
     return summary, wall
+
+
+def reuse_run(spec: RunSpec, out: Path) -> tuple[dict, float | None] | None:
+    """(summary, wall s) an earlier run left under `out`, or None without a summary.json."""
+    run_dir = spec.out_dir(out)
+    if not (run_dir / "summary.json").is_file():
+        return None
+    try:
+        summary = json.loads((run_dir / "summary.json").read_text())
+        record = json.loads((run_dir / RUN_RECORD).read_text()) if (run_dir / RUN_RECORD).is_file() else {}
+    except json.JSONDecodeError as err:
+        raise EvalError(f"run {spec.scenario}/{spec.controller.key}: unreadable output in {run_dir}: {err}")
+    return summary, record.get("wall_s")
 
 
 def run_open_loop(argv: list[str], log_path: Path, json_out: Path) -> dict:
@@ -622,11 +637,11 @@ def _main(args: argparse.Namespace) -> int:
     for n, spec in enumerate(plan_runs(scenarios, {k: str(v) for k, v in model_paths.items()})):
         where = f"{spec.scenario}/{spec.controller.key}"
         if args.skip_closed_loop:
-            path = spec.out_dir(out) / "summary.json"
-            if not path.is_file():
-                notes.append(f"run {where} left out: no {path}.")
+            reused = reuse_run(spec, out)
+            if reused is None:
+                notes.append(f"run {where} left out: no {spec.out_dir(out) / 'summary.json'}.")
                 continue
-            summary, wall = json.loads(path.read_text()), None
+            summary, wall = reused
         else:
             argv = bridge_argv(spec, args.bin_dir, args.steps, out, f"hilo-eval-{os.getpid()}-{n}")
             _log(f"run {where}: {' '.join(argv)}")

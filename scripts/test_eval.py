@@ -241,6 +241,21 @@ def test_a_run_without_summary_is_an_error(tmp_path):
                            tmp_path / "out", timeout_s=30)
 
 
+def test_a_finished_run_is_found_again_with_its_wall_time(tmp_path):
+    fake = tmp_path / "hilo-sumo"
+    # writes the summary where --out (argument 7) says, as the bridge does
+    fake.write_text(f"#!/bin/sh\nmkdir -p \"$7\" && cat {tmp_path / 's.json'} > \"$7/summary.json\"\n")
+    fake.chmod(fake.stat().st_mode | stat.S_IEXEC)
+    (tmp_path / "s.json").write_text(json.dumps(summary("sumo")))
+    spec = ev.plan_runs([("grid", "g.sumocfg")], MODELS)[0]
+    argv = ev.bridge_argv(spec, tmp_path, STEPS, tmp_path / "out", "p")
+    assert argv[6] == "--out"
+    got, wall = ev.run_closed_loop(spec, argv, tmp_path / "out", timeout_s=30)
+    assert got == summary("sumo") and wall >= 0
+    assert ev.reuse_run(spec, tmp_path / "out") == (got, wall)
+    assert ev.reuse_run(ev.plan_runs([("other", "o.sumocfg")], MODELS)[0], tmp_path / "out") is None
+
+
 def test_trained_on_names_the_datasets_and_flags_a_held_out_set_trained_on():
     assert ev.trained_on_summary("untrained", "a-s1") == ("untrained", False)
     raw = json.dumps({"datasets": [{"name": "grid-s1"}, {"name": "a-s1"}]})
