@@ -193,7 +193,9 @@ def load_dataset(path: Path) -> Dataset:
         shard = load_shard(path / entry["path"])
         for key, have in (("rows", shard.rows), ("scenes", shard.scenes)):
             if key in entry and int(entry[key]) != have:
-                raise DatasetError(f"{path / MANIFEST}: {entry['path']} {key} = {entry[key]}, shard has {have}")
+                raise DatasetError(
+                    f"{path / MANIFEST}: {entry['path']} {key} = {entry[key]}, shard has {have}"
+                )
         shards.append(shard)
     return Dataset(path, manifest, tuple(shards))
 
@@ -337,9 +339,10 @@ class CommandMix:
     none: no command (cmd_attr valid = 0, all zeros), the model's own guess.
     """
 
-    hindsight: float = 0.5  # share of rows fed their hindsight command
-    runtime: float = 0.3  # share of rows fed the run-time rule-based command
-    none: float = 0.2  # share of rows fed no command
+    hindsight: float = 0.25  # share of rows fed their hindsight command
+    runtime: float = 0.6  # share of rows fed the run-time rule-based command (what serving feeds:
+    #   with 0.3, the held-out ADE with run-time commands was worse than the passive model's)
+    none: float = 0.15  # share of rows fed no command
 
     def __post_init__(self) -> None:
         p = (self.hindsight, self.runtime, self.none)
@@ -391,7 +394,9 @@ def mix_commands(batch: dict[str, np.ndarray], mix: CommandMix, rng: np.random.G
     return src
 
 
-def iterate_scenes(datasets: Sequence[Dataset], scenes: Sequence[SceneRef]) -> Iterator[dict[str, np.ndarray]]:
+def iterate_scenes(
+    datasets: Sequence[Dataset], scenes: Sequence[SceneRef]
+) -> Iterator[dict[str, np.ndarray]]:
     """`make_batch` of each scene on its own, in order."""
     for ref in scenes:
         yield make_batch(datasets, [ref])
