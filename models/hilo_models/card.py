@@ -127,7 +127,8 @@ def render_card(path: Path, meta: dict[str, str], prov: dict, latency: list[dict
     if train:
         loss = train.get("loss", {})
         out += [
-            "L_low = L_traj + λs·L_smooth + λc·L_coll + λu·L_ctrl (`hilo_models/losses.py`): L_traj the mean "
+            "L_low = L_traj + λs·L_smooth + λc·L_coll + λu·L_ctrl (`hilo_models/losses.py`): "
+            "L_traj the mean "
             "distance (m) between the integrated and logged positions plus "
             f"{_fmt(loss.get('heading_weight'))} m/rad × heading error; L_smooth squared jerk and steering "
             "rate; L_coll the overlap of footprint discs with neighbours' logged futures; L_ctrl Huber on "
@@ -159,7 +160,8 @@ def render_card(path: Path, meta: dict[str, str], prov: dict, latency: list[dict
         out.append(f"\n({val.get('rows')} rows.)")
     held = metrics.get("heldout")
     if held and isinstance(held.get("results"), list):
-        names = ", ".join(f"{d.get('name')} ({d.get('scenario')}, seed {d.get('seed')})" for d in held.get("data", []))
+        names = ", ".join(f"{d.get('name')} ({d.get('scenario')}, seed {d.get('seed')})"
+                          for d in held.get("data", []))
         out += ["", f"Held-out recording {names}, {held.get('rows')} rows ({held.get('split')} scenes):", "",
                 "| model | commands | ADE m | FDE m |", "|---|---|---|---|"]
         for r in held["results"]:
@@ -200,7 +202,8 @@ def render_card(path: Path, meta: dict[str, str], prov: dict, latency: list[dict
         "cd models",
         f"../.venv/bin/python -m hilo_models.train --variant {variant} --data {data_args} "
         f"--config {cfg_name} --seed {train.get('seed', 0)} --out ../build/models/{variant}.pt",
-        f"../.venv/bin/python -m hilo_models.export --variant {variant} --checkpoint ../build/models/{variant}.pt "
+        f"../.venv/bin/python -m hilo_models.export --variant {variant} "
+        f"--checkpoint ../build/models/{variant}.pt "
         f"--out {path.name} [--metrics-json EVAL.json]",
         f"../.venv/bin/python -m hilo_models.card --onnx {path.name} --out {path.stem}.md --latency",
         "```",

@@ -30,7 +30,9 @@ import onnx
 import torch
 
 from . import schema
-from .dataset import COMMAND_SOURCES, DatasetError, all_scenes, commands_from, load_datasets, make_batch, split_scenes
+from .dataset import (
+    COMMAND_SOURCES, DatasetError, all_scenes, commands_from, load_datasets, make_batch, split_scenes,
+)
 from .kinematics import rollout, rollout_inputs
 from .losses import displacement_errors
 from .onnx_io import ort_session

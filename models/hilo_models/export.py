@@ -62,7 +62,8 @@ def heldout_metrics(report: dict, variant: str) -> dict:
         for r in report["results"]
         if r.get("variant") in (variant, None)
     ]
-    data = [{k: d.get(k) for k in ("name", "scenario", "seed", "rows", "scenes")} for d in report.get("data", [])]
+    keys = ("name", "scenario", "seed", "rows", "scenes")
+    data = [{k: d.get(k) for k in keys} for d in report.get("data", [])]
     return {"data": data, "split": report.get("split"), "rows": report.get("rows"), "results": keep}
 
 

@@ -8,8 +8,8 @@ ONNX metadata, config from its doc_string), or, with neither, from the
 provenance the export wrote into the ONNX doc_string (untrained exports only).
 --inputs DIR holds the daemon's recorded inputs (step_<session>_<step>/*.npy), or is a
 recorded-data shard (shards/shard_NNNNN) or dataset folder, whose scenes are checked one
-by one (at most --max-scenes); without it, seeded synthetic batches are used. Exit status 0 iff every batch's
-max |torch - onnxruntime| <= tol.
+by one (at most --max-scenes); without it, seeded synthetic batches are used. Exit
+status 0 iff every batch's max |torch - onnxruntime| <= tol.
 """
 
 from __future__ import annotations

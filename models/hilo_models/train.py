@@ -46,6 +46,7 @@ from .kinematics import rollout, rollout_inputs
 from .losses import LossConfig, displacement_errors, low_level_loss
 from .wayformer import Wayformer, build_model, count_parameters
 
+EPOCH_BOOKKEEPING = ("epoch", "step", "val_seconds", "train_seconds")  # history keys not metrics
 TENSOR_KEYS = (  # batch arrays the model and the loss read
     *schema.input_names("command"), "fut_pose", "fut_valid", "fut_controls", "nbr_fut",
     "nbr_fut_valid", "nbr_size",
@@ -58,7 +59,7 @@ class TrainConfig:
 
     steps: int  # optimisation steps of the whole run (fixes the run length, not wall time)
     rows_per_batch: int  # a batch closes once its whole scenes hold at least this many rows
-    lr: float = 3e-3  # peak AdamW learning rate (2e-3: 0.242 vs 0.236 m val ADE after 2000 steps)
+    lr: float = 3e-3  # peak AdamW learning rate (val ADE after 2000 steps: 0.236 m; 2e-3: 0.242 m)
     min_lr_ratio: float = 0.05  # cosine decay ends at lr * this
     warmup_steps: int = 100  # linear warm-up from 0 to lr
     weight_decay: float = 0.01  # AdamW decoupled weight decay on matrices (not biases, norms, embeddings)
@@ -118,7 +119,9 @@ def setup_determinism(threads: int) -> None:
     torch.backends.mha.set_fastpath_enabled(False)
 
 
-def validation_scenes(datasets: Sequence[Dataset], scenes: Sequence[SceneRef], max_rows: int) -> list[SceneRef]:
+def validation_scenes(
+    datasets: Sequence[Dataset], scenes: Sequence[SceneRef], max_rows: int
+) -> list[SceneRef]:
     """Evenly spaced validation scenes holding at most about `max_rows` rows."""
     total = sum(scene_rows(datasets, r) for r in scenes)
     if total <= max_rows:
@@ -152,7 +155,8 @@ def evaluate_batches(model: Wayformer, datasets: Sequence[Dataset], batches: Seq
                 for k, v in low_level_loss(controls, t, loss_cfg).items().items():
                     sums[f"val_{k}"] = sums.get(f"val_{k}", 0.0) + v
                 n_loss += 1
-    out = {k: v / max(rows, 1) if k.startswith(("ade", "fde")) else v / max(n_loss, 1) for k, v in sums.items()}
+    out = {k: v / max(rows, 1) if k.startswith(("ade", "fde")) else v / max(n_loss, 1)
+           for k, v in sums.items()}
     out["rows"] = rows
     return out
 
@@ -235,7 +239,7 @@ def checkpoint_metrics(history: dict, cfg: TrainConfig) -> dict:
     (deterministic: no timings)."""
     val = history["epochs"][-1] if history["epochs"] else {}
     return {
-        "validation": {k: v for k, v in val.items() if k not in ("epoch", "step", "val_seconds", "train_seconds")},
+        "validation": {k: v for k, v in val.items() if k not in EPOCH_BOOKKEEPING},
         "train": {
             "steps": len(history["steps"]),
             "epochs": history["epochs"][-1]["epoch"] if history["epochs"] else 0,
@@ -284,7 +288,8 @@ def save_plots(history: dict, folder: Path, stem: str) -> list[Path]:
 
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
     for ax, metric in zip(axes, ("ade", "fde")):
-        for key in sorted(k for k in (history["epochs"][0] if history["epochs"] else {}) if k.startswith(metric)):
+        keys = history["epochs"][0] if history["epochs"] else {}
+        for key in sorted(k for k in keys if k.startswith(metric)):
             ax.plot([e["epoch"] for e in history["epochs"]], [e[key] for e in history["epochs"]], "o-",
                     label=key.split("_", 1)[1] + " commands")
         ax.set_title(f"validation {metric.upper()} (m)")
@@ -326,11 +331,10 @@ def main(argv: list[str] | None = None) -> int:
     hist_path = args.out.with_name(f"{stem}.history.json")
     hist_path.write_text(json.dumps(history, indent=1))
     pngs = save_plots(history, args.plots or args.out.parent, stem)
-    val = metrics["validation"]
+    ade, fde = (metrics["validation"].get(f"{m}_runtime", float("nan")) for m in ("ade", "fde"))
     print(f"wrote {args.out}, {hist_path.name}, {', '.join(p.name for p in pngs)}; "
           f"{len(history['steps'])} steps in {history['train_seconds']:.0f} s "
-          f"({history['throughput_rows_per_s']:.0f} rows/s); val ADE {val.get('ade_runtime', float('nan')):.3f} m "
-          f"FDE {val.get('fde_runtime', float('nan')):.3f} m")
+          f"({history['throughput_rows_per_s']:.0f} rows/s); val ADE {ade:.3f} m FDE {fde:.3f} m")
     return 0
 
 

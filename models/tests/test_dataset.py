@@ -49,11 +49,12 @@ def test_neighbour_futures_are_the_logged_poses_in_the_agents_frame(data):
     j = batch["nbr_idx"][i, k]
     def world(row, xy):  # agent-frame point of `row` -> world
         x0, y0, h0 = batch["origin"][row]
-        return np.array([x0 + np.cos(h0) * xy[0] - np.sin(h0) * xy[1], y0 + np.sin(h0) * xy[0] + np.cos(h0) * xy[1]])
+        c, s = np.cos(h0), np.sin(h0)
+        return np.array([x0 + c * xy[0] - s * xy[1], y0 + s * xy[0] + c * xy[1]])
     for step in (0, schema.T_F - 1):
         np.testing.assert_allclose(world(i, batch["nbr_fut"][i, k, step, :2]),
                                    world(j, batch["fut_pose"][j, step, :2]), atol=1e-3)
-    assert batch["nbr_size"][i, k].tolist() == pytest.approx([batch["agent_attr"][j, 0], batch["agent_attr"][j, 1]])
+    assert batch["nbr_size"][i, k].tolist() == pytest.approx(batch["agent_attr"][j, :2].tolist())
     own = batch["nbr_idx"] == np.arange(len(batch["nbr_idx"]))[:, None]
     assert (batch["nbr_fut_valid"][own] == 0).all()  # padding slots never count
 
@@ -62,10 +63,11 @@ def test_the_split_holds_out_the_last_scenes_with_a_gap(data):
     train, val = dataset.split_scenes(data, 0.1)
     assert val == [dataset.all_scenes(data)[-1]]
     assert not set(train) & set(val)
-    first_val = data[0].shards[val[0].shard].arrays["step"][data[0].shards[val[0].shard].scene_offsets[val[0].scene]]
-    for r in train:
-        shard = data[0].shards[r.shard]
-        assert shard.arrays["step"][shard.scene_offsets[r.scene]] <= first_val - (schema.T_H + schema.T_F)
+    def step_of(ref):
+        shard = data[0].shards[ref.shard]
+        return shard.arrays["step"][shard.scene_offsets[ref.scene]]
+
+    assert all(step_of(r) <= step_of(val[0]) - (schema.T_H + schema.T_F) for r in train)
 
 
 def test_packing_is_deterministic_and_keeps_whole_scenes(data):

@@ -58,7 +58,8 @@ def test_rollout_matches_the_numpy_mirror_over_many_steps():
     x = y = h = np.zeros(b)
     v = speed0
     for k in range(t):
-        x, y, h, v = bicycle_step(x, y, h, v, controls[:, k, 0], controls[:, k, 1], np.maximum(0.6 * length, 1))
+        wb = np.maximum(0.6 * length, 1)
+        x, y, h, v = bicycle_step(x, y, h, v, controls[:, k, 0], controls[:, k, 1], wb)
         np.testing.assert_allclose(poses[:, k].numpy(), np.stack([x, y, h, v], -1), atol=1e-9)
 
 
@@ -81,7 +82,8 @@ def test_replayed_recorded_controls_reproduce_the_logged_positions(recorded_data
     scenes = dataset.all_scenes([data])
     batch = dataset.make_batch([data], scenes[:: max(1, len(scenes) // 100)])
     t = {k: torch.from_numpy(batch[k]) for k in ("agent_hist", "agent_attr", "fut_controls")}
-    poses = kinematics.rollout(t["fut_controls"], *kinematics.rollout_inputs(t["agent_hist"], t["agent_attr"]))
+    start = kinematics.rollout_inputs(t["agent_hist"], t["agent_attr"])
+    poses = kinematics.rollout(t["fut_controls"], *start)
     valid = batch["fut_valid"] > 0
     err = np.linalg.norm(poses[..., :2].numpy() - batch["fut_pose"][..., :2], axis=-1)[valid]
     p50, p90, p99 = np.percentile(err, [50, 90, 99])

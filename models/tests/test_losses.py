@@ -43,7 +43,8 @@ def test_collision_loss_is_zero_when_far_apart():
 
 
 def test_collision_loss_is_positive_when_overlapping_and_grows_with_overlap():
-    slight, deep = coll(straight(1, 10.0), *neighbour_at(0.0, 1.5)), coll(straight(1, 10.0), *neighbour_at(0.0, 0.5))
+    slight = coll(straight(1, 10.0), *neighbour_at(0.0, 1.5))
+    deep = coll(straight(1, 10.0), *neighbour_at(0.0, 0.5))
     assert 0.0 < slight < deep
     # side by side at 1.5 m: each of the 3 aligned disc pairs overlaps by 1.8 - 1.5 = 0.3 m, others less
     assert slight >= 3 * 0.3 - 1e-4

@@ -80,8 +80,10 @@ def test_evaluation_scores_models_baselines_and_replay(training_dataset, exporte
                           "--json", str(out)]) == 0
     report = json.loads(out.read_text())
     results = {(r["model"], r["commands"]): r for r in report["results"]}
-    assert set(results) == {("command", "runtime"), ("command", "hindsight"), ("command", "none"),
-                            ("passive", "ignored"), ("constant_velocity", None), ("replay_fut_controls", None)}
+    assert set(results) == {
+        ("command", "runtime"), ("command", "hindsight"), ("command", "none"), ("passive", "ignored"),
+        ("constant_velocity", None), ("replay_fut_controls", None),
+    }
     assert report["rows"] > 1000 and all(r["rows"] == report["rows"] for r in report["results"])
     assert results[("replay_fut_controls", None)]["ade"] < 1e-3
     assert results[("command", "hindsight")]["ade"] < results[("constant_velocity", None)]["ade"]
@@ -112,7 +114,8 @@ def test_the_card_of_an_untrained_model_says_so(tmp_path):
 
 
 def test_evaluate_rejects_unknown_command_sources(training_dataset, exported, capsys):
-    assert evaluate.main(["--data", str(training_dataset), "--onnx", str(exported), "--commands", "oracle"]) == 2
+    args = ["--data", str(training_dataset), "--onnx", str(exported), "--commands", "oracle"]
+    assert evaluate.main(args) == 2
     assert "unknown command source" in capsys.readouterr().err
 
 
