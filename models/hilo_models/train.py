@@ -207,7 +207,8 @@ def train(variant: str, data: Sequence[Path], cfg: TrainConfig, seed: int = 0,
                                      "grad_norm": grad_norm, **terms.items()})
             step += 1
             bar.update(1)
-            bar.set_postfix(loss=f"{terms.items()['total']:.3f}", rows_s=f"{rows_seen / train_time:.0f}")
+            bar.set_postfix(loss=f"{terms.items()['total']:.3f}", rows_s=f"{rows_seen / train_time:.0f}",
+                            refresh=False)  # no extra write per step (logs stay small)
             if step >= cfg.steps:
                 break
         epoch += 1
