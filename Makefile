@@ -27,7 +27,7 @@ INGOLSTADT := ../shared/scenarios/ingolstadt7/ingolstadt7.sumocfg
 ACOSTA := ../shared/scenarios/bologna_acosta/run.sumocfg
 RECORD := $(BIN)/hilo-sumo record --no-progress
 
-.PHONY: demo test build scenario models lint unit integration pytest clean help data train eval
+.PHONY: demo test build scenario models lint unit integration pytest clean help data train export-models eval
 
 help:
 	@echo "make demo   set up everything, then run the default scenario ($(STEPS) steps) with the trained model"
@@ -84,7 +84,11 @@ train: $(VENV)/.train data
 	    --data $(addprefix ../,$(TRAIN_DATA)) --out ../$(TRAIN_OUT)/passive.pt --plots ../$(TRAIN_OUT) \
 	    > ../$(TRAIN_OUT)/passive.log 2>&1 & \
 	  wait -n && wait -n ) || { tail -20 ../$(TRAIN_OUT)/*.log; exit 1; }
-	tail -3 $(TRAIN_OUT)/command.log $(TRAIN_OUT)/passive.log
+	tail -n 1 $(TRAIN_OUT)/command.log $(TRAIN_OUT)/passive.log
+	$(MAKE) export-models
+
+# Export both checkpoints of build/train (with their held-out metrics) and write the model cards.
+export-models: $(VENV)/.train $(HELDOUT)/manifest.json
 	mkdir -p $(ONNX)
 	cd models && for v in command passive; do \
 	  ../$(PY) -m hilo_models.export --variant $$v --checkpoint ../$(TRAIN_OUT)/$$v.pt \
