@@ -105,8 +105,8 @@ eval: build $(SCENARIO) $(VENV)/.train $(HELDOUT)/manifest.json
 	$(PY) scripts/eval.py --out out/eval --steps $(STEPS) --command-model $(COMMAND_MODEL) \
 	  --passive-model $(PASSIVE_MODEL) --heldout-data $(HELDOUT) --bin-dir $(BIN)
 
-# Models exported for the tests: an untrained command-conditioned Wayformer (training is issue 3)
-# and one with a deliberately wrong schema, which hilod must refuse.
+# Models exported for the tests: untrained command-conditioned Wayformers (two seeds: two different
+# files for the swap test) and one with a deliberately wrong schema, which hilod must refuse.
 $(MODELS)/wayformer-untrained.onnx: $(VENV)/.train $(wildcard models/hilo_models/*.py)
 	mkdir -p $(MODELS)
 	cd models && ../$(PY) -m hilo_models.export --variant command --seed 0 --out ../$@
@@ -115,7 +115,11 @@ $(MODELS)/bad-schema.onnx: $(VENV)/.train $(wildcard models/hilo_models/*.py)
 	mkdir -p $(MODELS)
 	cd models && ../$(PY) -m hilo_models.export --variant bad-schema --out ../$@
 
-models: $(MODELS)/wayformer-untrained.onnx $(MODELS)/bad-schema.onnx
+$(MODELS)/wayformer-untrained-seed1.onnx: $(VENV)/.train $(wildcard models/hilo_models/*.py)
+	mkdir -p $(MODELS)
+	cd models && ../$(PY) -m hilo_models.export --variant command --seed 1 --out ../$@
+
+models: $(MODELS)/wayformer-untrained.onnx $(MODELS)/wayformer-untrained-seed1.onnx $(MODELS)/bad-schema.onnx
 
 lint: $(VENV)/.runtime
 	$(CARGO) fmt --all --check

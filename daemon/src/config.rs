@@ -21,6 +21,10 @@ pub struct Args {
     /// expert drives.
     #[arg(long, env = "HILO_MODEL")]
     pub model: Option<PathBuf>,
+    /// Where `swap NAME` looks for NAME (default: the folder of `--model`, else `models/onnx`).
+    /// The active model's file is watched: rewritten (e.g. by `make train`), it is reloaded.
+    #[arg(long)]
+    pub model_dir: Option<PathBuf>,
     /// Path of libonnxruntime.so (default: the project venv's onnxruntime wheel).
     #[arg(long, env = "ORT_DYLIB_PATH")]
     pub ort_lib: Option<PathBuf>,
@@ -78,6 +82,8 @@ pub struct Config {
     pub margin: Duration,
     /// Motion model file.
     pub model: Option<PathBuf>,
+    /// Folder of models to swap in by name.
+    pub model_dir: PathBuf,
     /// ONNX Runtime library.
     pub ort_lib: Option<PathBuf>,
     /// Intra-op threads.
@@ -124,6 +130,13 @@ impl Args {
             prefix: self.service_prefix.clone(),
             budget: Duration::from_secs_f64(self.budget_ms / 1000.0),
             margin: Duration::from_secs_f64(self.guard_margin_ms / 1000.0),
+            model_dir: self.model_dir.clone().unwrap_or_else(|| {
+                self.model
+                    .as_ref()
+                    .and_then(|m| m.parent())
+                    .filter(|p| !p.as_os_str().is_empty())
+                    .map_or_else(|| PathBuf::from("models/onnx"), PathBuf::from)
+            }),
             model: self.model.clone(),
             ort_lib: self.ort_lib.clone(),
             threads: self.threads,

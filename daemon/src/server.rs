@@ -9,7 +9,7 @@ use crate::config::Config;
 use crate::dataset::Dataset;
 use crate::expert::{self, Idm};
 use crate::motion::MotionModel;
-use crate::motion::onnx::{OnnxMotion, OrtSettings, init_runtime};
+use crate::motion::onnx::{ModelError, OnnxMotion, OrtSettings, init_runtime};
 use crate::motion::worker::{Job, MotionWorker, Wait};
 use crate::planner::rules::RulePolicy;
 use crate::planner::situation::{self, Situation};
@@ -27,7 +27,9 @@ use iceoryx2::active_request::ActiveRequest;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::server::Server as IoxServer;
 use iceoryx2::prelude::*;
-use std::time::{Duration, Instant};
+use std::path::{Path, PathBuf};
+use std::sync::mpsc::{Receiver, TryRecvError};
+use std::time::{Duration, Instant, SystemTime};
 use tracing::{debug, info, warn};
 
 type StepRequest = ActiveRequest<Ipc, [AgentState], StepHeader, [AgentControl], StepReplyHeader>;
@@ -89,6 +91,20 @@ pub struct Server {
     dataset: Option<Dataset>,
     dataset_batch: FeatureBatch,
     shield: Option<Idm>,
+    swap: Option<PendingSwap>,
+    active: Option<(PathBuf, Option<SystemTime>)>,
+}
+
+/// A model being loaded off the serving path, and the request waiting for the outcome (none when
+/// the watcher reloads the active file).
+struct PendingSwap {
+    req: Option<ControlRequest>,
+    path: PathBuf,
+    rx: Receiver<Result<OnnxMotion, ModelError>>,
+}
+
+fn modified(path: &Path) -> Option<SystemTime> {
+    std::fs::metadata(path).and_then(|m| m.modified()).ok()
 }
 
 impl Server {
@@ -118,6 +134,10 @@ impl Server {
                 None
             }
         };
+        let active = cfg.model.clone().map(|p| {
+            let m = modified(&p);
+            (p, m)
+        });
         let dataset = match &cfg.dataset {
             Some(d) => Some(Dataset::new(d.clone()).map_err(|e| {
                 ServeError::Ipc(format!("cannot record under {}: {e}", d.dir.display()))
@@ -182,6 +202,8 @@ impl Server {
             batch_order: Vec::new(),
             dataset,
             dataset_batch: FeatureBatch::default(),
+            swap: None,
+            active,
         })
     }
 
@@ -205,6 +227,8 @@ impl Server {
             {
                 self.spare = Some(job);
             }
+            // Between two steps: a model loaded off the serving path takes over here.
+            self.finish_swap();
             if last_housekeeping.elapsed() > Duration::from_secs(1) {
                 self.housekeeping();
                 last_housekeeping = Instant::now();
@@ -229,6 +253,108 @@ impl Server {
             let _ = self.node.try_cleanup_dead_nodes();
         }
         self.stats.log_if_due();
+        self.watch_model();
+    }
+
+    /// Reloads the active model when its file was replaced (an export writes atomically).
+    fn watch_model(&mut self) {
+        if self.swap.is_some() {
+            return;
+        }
+        let Some((path, seen)) = &self.active else {
+            return;
+        };
+        let now = modified(path);
+        if now.is_some() && now != *seen {
+            info!(path = %path.display(), "the active model's file changed: reloading it");
+            let path = path.clone();
+            self.active = Some((path.clone(), now));
+            if let Err(e) = self.begin_swap(None, path) {
+                warn!("reload refused: {e}");
+            }
+        }
+    }
+
+    /// Starts loading `path` on a thread of its own (validation and warm-up included).
+    fn begin_swap(&mut self, req: Option<ControlRequest>, path: PathBuf) -> Result<(), String> {
+        if let Some(s) = &self.swap {
+            return Err(format!(
+                "a swap to {} is in progress; try again when it is done",
+                s.path.display()
+            ));
+        }
+        if !path.is_file() {
+            return Err(format!("no model file at {}", path.display()));
+        }
+        let lib = self
+            .cfg
+            .ort_lib
+            .clone()
+            .or_else(crate::config::find_ort_lib)
+            .ok_or("no ONNX Runtime library (pass --ort-lib or set ORT_DYLIB_PATH)")?;
+        let env = init_runtime(&lib).map_err(|e| e.to_string())?;
+        let settings = OrtSettings {
+            intra_threads: self.cfg.threads,
+            spinning: false,
+        };
+        let (tx, rx) = std::sync::mpsc::channel();
+        let load_path = path.clone();
+        std::thread::Builder::new()
+            .name("hilod-model-load".into())
+            .spawn(move || {
+                let _ = tx.send(OnnxMotion::load(env, &load_path, settings));
+            })
+            .map_err(|e| format!("cannot start the loader thread: {e}"))?;
+        info!(path = %path.display(), "loading a model to swap in");
+        self.swap = Some(PendingSwap { req, path, rx });
+        Ok(())
+    }
+
+    /// Switches to a model that finished loading, or reports why it cannot serve.
+    fn finish_swap(&mut self) {
+        let Some(s) = &self.swap else {
+            return;
+        };
+        let outcome = match s.rx.try_recv() {
+            Err(TryRecvError::Empty) => return,
+            Ok(r) => r.map_err(|e| e.to_string()),
+            Err(TryRecvError::Disconnected) => Err("the loader thread died".to_string()),
+        };
+        let s = self.swap.take().expect("checked above: this is a bug");
+        let old = read_str(&self.motion_id);
+        match outcome {
+            Ok(model) => {
+                let worker = MotionWorker::spawn(Box::new(model) as Box<dyn MotionModel>);
+                write_str(&mut self.motion_id, worker.id());
+                if let Some(previous) = self.worker.replace(worker) {
+                    // Its thread may still be finishing a late run: let it end off this thread.
+                    std::thread::spawn(move || drop(previous));
+                }
+                if self.spare.is_none() {
+                    self.spare = Some(Job::new());
+                }
+                self.stats.swaps += 1;
+                self.active = Some((s.path.clone(), modified(&s.path)));
+                let new = read_str(&self.motion_id);
+                info!(model = %new, previous = %old, "swapped the motion model");
+                if let Some(req) = s.req {
+                    let msg = format!("swapped to {new} (was {old})");
+                    self.reply_control(req, |r| write_str(&mut r.message, &msg));
+                }
+            }
+            Err(msg) => {
+                self.stats.swaps_refused += 1;
+                warn!(path = %s.path.display(), "model refused, {old} keeps serving: {msg}");
+                if let Some(req) = s.req {
+                    let msg = format!("refused, {old} keeps serving: {msg}");
+                    self.reply_control(req, |r| {
+                        r.status = Status::Error as u32;
+                        r.error = ErrorCode::BadModel as u32;
+                        write_str(&mut r.message, &msg);
+                    });
+                }
+            }
+        }
     }
 
     fn reply_control(&self, req: ControlRequest, fill: impl FnOnce(&mut ControlReplyHeader)) {
@@ -308,8 +434,37 @@ impl Server {
                     }
                 }
                 Some(ControlKind::Status) => {
-                    let msg = self.stats.summary(self.slots.len());
+                    let msg = format!(
+                        "model={} {}",
+                        read_str(&self.motion_id),
+                        self.stats.summary(self.slots.len())
+                    );
                     self.reply_control(req, |r| write_str(&mut r.message, &msg));
+                }
+                Some(ControlKind::Swap) => {
+                    let name = read_str(&h.name);
+                    let path = if name.contains('/') {
+                        PathBuf::from(&name)
+                    } else {
+                        self.cfg.model_dir.join(&name)
+                    };
+                    if name.is_empty() {
+                        let msg = "header field `name` is empty: name the model to swap in";
+                        self.reply_control(req, |r| refuse(r, ErrorCode::BadModel, msg));
+                    } else if let Some(s) = &self.swap {
+                        let msg = format!(
+                            "a swap to {} is in progress; try again when it is done",
+                            s.path.display()
+                        );
+                        self.reply_control(req, |r| refuse(r, ErrorCode::BadModel, &msg));
+                    } else if !path.is_file() {
+                        let msg = format!("no model file at {}", path.display());
+                        self.reply_control(req, |r| refuse(r, ErrorCode::BadModel, &msg));
+                    } else if let Err(msg) = self.begin_swap(None, path) {
+                        self.reply_control(req, |r| refuse(r, ErrorCode::BadModel, &msg));
+                    } else if let Some(s) = self.swap.as_mut() {
+                        s.req = Some(req);
+                    }
                 }
                 None => {
                     let msg = format!("header field `kind` = {} is not a control request", h.kind);

@@ -41,6 +41,10 @@ pub struct Stats {
     pub from_expert: u64,
     /// Of the model's agent-steps: those the safety shield capped.
     pub shielded: u64,
+    /// Models swapped in.
+    pub swaps: u64,
+    /// Models refused for a swap.
+    pub swaps_refused: u64,
     /// Whether a model is configured (the expert is then a fallback).
     pub has_model: bool,
     /// Batches that served more than one session at once.
@@ -65,6 +69,8 @@ impl Stats {
             from_shifted: 0,
             from_expert: 0,
             shielded: 0,
+            swaps: 0,
+            swaps_refused: 0,
             has_model: false,
             multi_session_batches: 0,
             max_batch_sessions: 0,
@@ -126,7 +132,7 @@ impl Stats {
     /// One-line status for the status reply.
     pub fn summary(&self, sessions: usize) -> String {
         format!(
-            "sessions={sessions} steps={} late={} model_late={} refused={} multi_session_batches={} max_batch_sessions={} p50_ms={:.3} p99_ms={:.3} max_ms={:.3} fallback={:.4} shielded={:.4}",
+            "sessions={sessions} steps={} late={} model_late={} refused={} multi_session_batches={} max_batch_sessions={} p50_ms={:.3} p99_ms={:.3} max_ms={:.3} fallback={:.4} shielded={:.4} swaps={} swaps_refused={}",
             self.steps,
             self.late,
             self.model_late,
@@ -141,7 +147,9 @@ impl Stats {
                 self.shielded as f64 / self.from_model as f64
             } else {
                 0.0
-            }
+            },
+            self.swaps,
+            self.swaps_refused
         )
     }
 

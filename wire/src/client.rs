@@ -270,6 +270,23 @@ impl Client {
         self.send_control(h, &[])
     }
 
+    /// Asks the daemon to swap its motion model for the one named `model` (a file of its model
+    /// directory, or a path of at most 63 bytes) and returns at once; the reply comes when the
+    /// new model serves, or with the reason it was refused.
+    pub fn send_swap(&self, model: &str) -> Result<PendingControl, ClientError> {
+        let mut h = ControlHeader {
+            kind: ControlKind::Swap as u32,
+            ..ControlHeader::default()
+        };
+        write_str(&mut h.name, model);
+        self.send_control(h, &[])
+    }
+
+    /// Swaps the daemon's motion model (see [`Client::send_swap`]) and waits for the outcome.
+    pub fn swap(&self, model: &str, timeout: Duration) -> Result<ControlReplyHeader, ClientError> {
+        self.send_swap(model)?.wait(Instant::now() + timeout)
+    }
+
     /// Asks the daemon for its status; a [`ClientError::Timeout`] means no daemon answers.
     pub fn status(&self, timeout: Duration) -> Result<ControlReplyHeader, ClientError> {
         self.send_status()?.wait(Instant::now() + timeout)

@@ -59,6 +59,11 @@ pub enum ControlKind {
     Close = 2,
     /// Ask for the daemon's status (active model, sessions); no payload.
     Status = 3,
+    /// Load the motion model named in `name` (a file of the daemon's `--model-dir`, or a path),
+    /// validate it, warm it up off the serving path and switch to it between two steps. The reply
+    /// comes when that is done: the new model's id in `motion_model`, or refused with
+    /// [`ErrorCode::BadModel`] and the reason, the old model still serving.
+    Swap = 4,
 }
 
 impl ControlKind {
@@ -68,6 +73,7 @@ impl ControlKind {
             1 => Some(Self::Open),
             2 => Some(Self::Close),
             3 => Some(Self::Status),
+            4 => Some(Self::Swap),
             _ => None,
         }
     }
@@ -276,6 +282,8 @@ pub enum ErrorCode {
     NoCapacity = 10,
     /// Two agents with the same id.
     DuplicateAgent = 11,
+    /// A model to swap in could not be loaded or does not match the schema or signature.
+    BadModel = 12,
 }
 
 impl ErrorCode {
@@ -295,6 +303,7 @@ impl ErrorCode {
             9 => BadMap,
             10 => NoCapacity,
             11 => DuplicateAgent,
+            12 => BadModel,
             _ => return Option::None,
         })
     }
