@@ -132,7 +132,7 @@ def render_card(path: Path, meta: dict[str, str], prov: dict, latency: list[dict
             "distance (m) between the integrated and logged positions plus "
             f"{_fmt(loss.get('heading_weight'))} m/rad × heading error; L_smooth squared jerk and steering "
             "rate; L_coll the overlap of footprint discs with neighbours' logged futures; L_ctrl Huber on "
-            "the logged controls.",
+            "the logged controls (acceleration from the logged speeds, steering from `fut_controls`).",
             "",
             f"λs = {loss.get('smooth_weight')}, λc = {loss.get('coll_weight')}, "
             f"λu = {loss.get('control_weight')}; AdamW lr {train.get('lr')} (warm-up "
