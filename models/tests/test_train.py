@@ -157,3 +157,21 @@ def test_parity_on_the_recorded_dataset(recorded_dataset, tmp_path):
                                     max_scenes=40)
         worst = max(results, key=lambda r: r.torch_vs_ort)
         assert worst.torch_vs_ort <= parity.DEFAULT_TOL, f"{variant}: {worst.label} {worst.torch_vs_ort:.2e}"
+
+
+def test_tiny_training_on_the_recorded_dataset(recorded_dataset, tmp_path):
+    """The CI recipe on real data: the loss falls, the export beats constant velocity on the
+    validation scenes, and torch and onnxruntime agree on a real shard."""
+    ckpt, onnx_path, report = tmp_path / "command.pt", tmp_path / "command.onnx", tmp_path / "val.json"
+    assert train.main(["--variant", "command", "--data", str(recorded_dataset), "--out", str(ckpt),
+                       "--config", "tiny", "--no-progress"]) == 0
+    totals = [s["total"] for s in json.loads((tmp_path / "command.history.json").read_text())["steps"]]
+    assert np.mean(totals[-20:]) < 0.8 * np.mean(totals[:10])
+    assert export.main(["--variant", "command", "--checkpoint", str(ckpt), "--out", str(onnx_path)]) == 0
+    assert evaluate.main(["--data", str(recorded_dataset), "--onnx", str(onnx_path), "--split", "val",
+                          "--json", str(report)]) == 0
+    ade = {r["model"]: r["ade"] for r in json.loads(report.read_text())["results"]}
+    assert ade["command"] < ade["constant_velocity"], ade
+    shard = sorted((recorded_dataset / "shards").iterdir())[-1]
+    results = parity.run_parity(onnx_path, parity.rebuild_torch_model(onnx_path, ckpt, None), shard)
+    assert max(r.torch_vs_ort for r in results) <= parity.DEFAULT_TOL
