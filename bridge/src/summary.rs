@@ -279,6 +279,19 @@ impl Summary {
             ),
             ("fallback fraction", format!("{:.4}", d.fallback_fraction)),
             (
+                "model steps capped by the shield",
+                if d.sources.model > 0 {
+                    format!(
+                        "{:.4}  ({} of {})",
+                        d.sources.shielded as f64 / d.sources.model as f64,
+                        d.sources.shielded,
+                        d.sources.model
+                    )
+                } else {
+                    "—".to_string()
+                },
+            ),
+            (
                 "bridge step p50/p99/max",
                 format!(
                     "{:.2} / {:.2} / {:.2} ms",
