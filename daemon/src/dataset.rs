@@ -10,7 +10,7 @@ use crate::record::{npy_bytes, write_file};
 use crate::scene::featurizer::{FeatureBatch, Frame};
 use crate::scene::map::MapIndex;
 use crate::scene::path::Path;
-use crate::scene::session::Session;
+use crate::scene::session::{History, Session};
 use crate::schema::{INPUTS, SCHEMA_ID, T_F, W};
 use hilo_wire::kinematics::{self, Pose, wrap_angle};
 use hilo_wire::types::{AgentState, ErrorCode, Maneuver};
@@ -63,6 +63,62 @@ pub fn perturbation(step: u64, id: u64) -> (f32, f32) {
         (x >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0
     };
     (next() * PERTURB_LATERAL, next() * PERTURB_HEADING)
+}
+
+/// The agents of one session displaced for a perturbed scene, and what to put back.
+#[derive(Default)]
+pub struct Perturbed {
+    /// (lateral m, heading rad) per agent of the session (zeros: not moved); empty when none.
+    pub offsets: Vec<[f32; 2]>,
+    saved: Vec<(usize, AgentState, History)>,
+}
+
+impl Perturbed {
+    /// Moves every agent of `session` faster than [`PERTURB_MIN_SPEED`] by its
+    /// [`perturbation`]: its state and whole history rigidly (rotated about its front bumper now,
+    /// then shifted sideways). [`Perturbed::restore`] undoes it.
+    pub fn apply(session: &mut Session) -> Self {
+        let mut p = Self {
+            offsets: vec![[0.0; 2]; session.agents.len()],
+            saved: Vec::new(),
+        };
+        for i in 0..session.agents.len() {
+            let a = session.agents[i];
+            if a.error != ErrorCode::None || a.state.speed < PERTURB_MIN_SPEED {
+                continue;
+            }
+            let (lat, dh) = perturbation(session.step, a.state.id);
+            p.offsets[i] = [lat, dh];
+            p.saved.push((i, a.state, session.history(a.slot).clone()));
+            let (x0, y0, h0) = (a.state.x, a.state.y, a.state.heading);
+            let (nx, ny) = (-h0.sin(), h0.cos());
+            let (c, s) = (dh.cos(), dh.sin());
+            let moved = move |x: f32, y: f32| {
+                let (dx, dy) = (x - x0, y - y0);
+                (
+                    x0 + lat * nx + c * dx - s * dy,
+                    y0 + lat * ny + s * dx + c * dy,
+                )
+            };
+            session.history_mut(a.slot).map_states(|snap| {
+                (snap.x, snap.y) = moved(snap.x, snap.y);
+                snap.heading += dh;
+            });
+            let st = &mut session.agents[i].state;
+            (st.x, st.y) = moved(st.x, st.y);
+            st.heading += dh;
+        }
+        p
+    }
+
+    /// Puts the moved agents back exactly as they were.
+    pub fn restore(self, session: &mut Session) {
+        for (i, state, history) in self.saved {
+            session.agents[i].state = state;
+            let slot = session.agents[i].slot;
+            *session.history_mut(slot) = history;
+        }
+    }
 }
 
 /// The model inputs of some rows, one buffer per input of the schema (the unused one of the two
@@ -163,9 +219,15 @@ struct SessionData {
 pub struct Dataset {
     cfg: DatasetConfig,
     sessions: HashMap<u64, SessionData>,
-    next_shard: usize,
-    written_rows: usize,
-    written_scenes: usize,
+    writer: ShardWriter,
+}
+
+/// Writes shards under `<dir>/shards`, numbering them, and counts what it wrote.
+struct ShardWriter {
+    dir: PathBuf,
+    next: usize,
+    rows: usize,
+    scenes: usize,
 }
 
 impl Dataset {
@@ -187,11 +249,14 @@ impl Dataset {
             .unwrap_or(0);
         info!(dir = %cfg.dir.display(), every = cfg.every, "recording training data");
         Ok(Self {
+            writer: ShardWriter {
+                dir: cfg.dir.join("shards"),
+                next: next_shard,
+                rows: 0,
+                scenes: 0,
+            },
             cfg,
             sessions: HashMap::new(),
-            next_shard,
-            written_rows: 0,
-            written_scenes: 0,
         })
     }
 
@@ -286,15 +351,8 @@ impl Dataset {
                 .expect("front checked above: this is a bug");
             label_into(&session.map, session.dt, &scene, &mut data.shard);
             if data.shard.scenes >= self.cfg.scenes_per_shard {
-                let shard = std::mem::take(&mut data.shard);
-                Self::write(
-                    &self.cfg,
-                    &mut self.next_shard,
-                    session.id,
-                    shard,
-                    &mut self.written_rows,
-                    &mut self.written_scenes,
-                );
+                self.writer
+                    .write(session.id, std::mem::take(&mut data.shard));
             }
         }
     }
@@ -302,39 +360,28 @@ impl Dataset {
     /// The session ended: scenes still waiting for their future are dropped, the rest written.
     pub fn close(&mut self, session: u64) {
         if let Some(data) = self.sessions.remove(&session) {
-            Self::write(
-                &self.cfg,
-                &mut self.next_shard,
-                session,
-                data.shard,
-                &mut self.written_rows,
-                &mut self.written_scenes,
-            );
+            self.writer.write(session, data.shard);
             info!(
                 session,
-                rows = self.written_rows,
-                scenes = self.written_scenes,
+                rows = self.writer.rows,
+                scenes = self.writer.scenes,
                 "training data written so far"
             );
         }
     }
+}
 
-    fn write(
-        cfg: &DatasetConfig,
-        next: &mut usize,
-        session: u64,
-        mut shard: Shard,
-        rows_total: &mut usize,
-        scenes_total: &mut usize,
-    ) {
+impl ShardWriter {
+    /// Writes `shard` (atomically: a `.tmp` folder renamed) if it holds any scene.
+    fn write(&mut self, session: u64, mut shard: Shard) {
         if shard.scenes == 0 {
             return;
         }
         let Some(inputs) = shard.inputs.take() else {
             return;
         };
-        let dir = cfg.dir.join("shards").join(format!("shard_{:05}", *next));
-        *next += 1;
+        let dir = self.dir.join(format!("shard_{:05}", self.next));
+        self.next += 1;
         let n = shard.rows;
         let result = (|| -> std::io::Result<()> {
             let tmp = dir.with_extension("tmp");
@@ -389,8 +436,8 @@ impl Dataset {
         })();
         match result {
             Ok(()) => {
-                *rows_total += n;
-                *scenes_total += shard.scenes;
+                self.rows += n;
+                self.scenes += shard.scenes;
             }
             Err(e) => warn!("writing {} failed: {e}", dir.display()),
         }

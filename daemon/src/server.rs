@@ -6,7 +6,7 @@
 //! ([`MotionWorker`]) so that a late model never delays a response past the budget.
 
 use crate::config::Config;
-use crate::dataset::Dataset;
+use crate::dataset::{Dataset, Perturbed};
 use crate::expert::{self, Idm};
 use crate::motion::MotionModel;
 use crate::motion::onnx::{ModelError, OnnxMotion, OrtSettings, init_runtime};
@@ -66,6 +66,18 @@ struct Slot {
     pending: Option<(StepRequest, Instant)>,
     refusal: Option<Refusal>,
     times: StageTimes,
+}
+
+impl Slot {
+    /// This session's part of a feature batch.
+    fn view(&self) -> SessionView<'_> {
+        SessionView {
+            session: &self.session,
+            situations: &self.situations,
+            commands: &self.commands,
+            grid: &self.grid,
+        }
+    }
 }
 
 /// The daemon.
@@ -269,14 +281,15 @@ impl Server {
             info!(path = %path.display(), "the active model's file changed: reloading it");
             let path = path.clone();
             self.active = Some((path.clone(), now));
-            if let Err(e) = self.begin_swap(None, path) {
+            if let Err(e) = self.begin_swap(path) {
                 warn!("reload refused: {e}");
             }
         }
     }
 
     /// Starts loading `path` on a thread of its own (validation and warm-up included).
-    fn begin_swap(&mut self, req: Option<ControlRequest>, path: PathBuf) -> Result<(), String> {
+    /// The request waiting for the outcome, if any, is attached by the caller.
+    fn begin_swap(&mut self, path: PathBuf) -> Result<(), String> {
         if let Some(s) = &self.swap {
             return Err(format!(
                 "a swap to {} is in progress; try again when it is done",
@@ -306,7 +319,11 @@ impl Server {
             })
             .map_err(|e| format!("cannot start the loader thread: {e}"))?;
         info!(path = %path.display(), "loading a model to swap in");
-        self.swap = Some(PendingSwap { req, path, rx });
+        self.swap = Some(PendingSwap {
+            req: None,
+            path,
+            rx,
+        });
         Ok(())
     }
 
@@ -451,16 +468,7 @@ impl Server {
                     if name.is_empty() {
                         let msg = "header field `name` is empty: name the model to swap in";
                         self.reply_control(req, |r| refuse(r, ErrorCode::BadModel, msg));
-                    } else if let Some(s) = &self.swap {
-                        let msg = format!(
-                            "a swap to {} is in progress; try again when it is done",
-                            s.path.display()
-                        );
-                        self.reply_control(req, |r| refuse(r, ErrorCode::BadModel, &msg));
-                    } else if !path.is_file() {
-                        let msg = format!("no model file at {}", path.display());
-                        self.reply_control(req, |r| refuse(r, ErrorCode::BadModel, &msg));
-                    } else if let Err(msg) = self.begin_swap(None, path) {
+                    } else if let Err(msg) = self.begin_swap(path) {
                         self.reply_control(req, |r| refuse(r, ErrorCode::BadModel, &msg));
                     } else if let Some(s) = self.swap.as_mut() {
                         s.req = Some(req);
@@ -750,8 +758,7 @@ impl Server {
         self.capture_dataset();
     }
 
-    /// Record mode: featurizes the sessions of this batch whose step is recorded and keeps them
-    /// (perturbed ones with their agents displaced, then restored).
+    /// Record mode: featurizes the sessions of this batch whose step is recorded and keeps them.
     fn capture_dataset(&mut self) {
         let Some(dataset) = self.dataset.as_mut() else {
             return;
@@ -765,77 +772,32 @@ impl Server {
         if recorded.is_empty() {
             return;
         }
-        let mut perturbs: Vec<Vec<[f32; 2]>> = Vec::with_capacity(recorded.len());
-        let mut saved = Vec::new();
-        for &k in &recorded {
-            let session = &mut self.slots[k].session;
-            if !dataset.perturbs(session) {
-                perturbs.push(Vec::new());
-                continue;
-            }
-            let mut offsets = vec![[0.0f32; 2]; session.agents.len()];
-            for (i, off) in offsets.iter_mut().enumerate() {
-                let a = session.agents[i];
-                if a.error != ErrorCode::None || a.state.speed < crate::dataset::PERTURB_MIN_SPEED {
-                    continue;
-                }
-                let (lat, dh) = crate::dataset::perturbation(session.step, a.state.id);
-                *off = [lat, dh];
-                saved.push((k, i, a.state, session.history(a.slot).clone()));
-                let (x0, y0, h0) = (a.state.x, a.state.y, a.state.heading);
-                let (nx, ny) = (-h0.sin(), h0.cos());
-                let (c, s) = (dh.cos(), dh.sin());
-                // Rigidly: rotate about the front bumper now, then shift sideways.
-                let moved = move |x: f32, y: f32| {
-                    let (dx, dy) = (x - x0, y - y0);
-                    (
-                        x0 + lat * nx + c * dx - s * dy,
-                        y0 + lat * ny + s * dx + c * dy,
-                    )
-                };
-                session.history_mut(a.slot).map_states(|snap| {
-                    (snap.x, snap.y) = moved(snap.x, snap.y);
-                    snap.heading += dh;
-                });
-                let st = &mut session.agents[i].state;
-                (st.x, st.y) = moved(st.x, st.y);
-                st.heading += dh;
-            }
-            perturbs.push(offsets);
-        }
-        let views: Vec<SessionView<'_>> = recorded
+        // Perturbed scenes are featurized with their agents displaced, then restored.
+        let perturbed: Vec<Perturbed> = recorded
             .iter()
             .map(|&k| {
-                let s = &self.slots[k];
-                SessionView {
-                    session: &s.session,
-                    situations: &s.situations,
-                    commands: &s.commands,
-                    grid: &s.grid,
+                let session = &mut self.slots[k].session;
+                if dataset.perturbs(session) {
+                    Perturbed::apply(session)
+                } else {
+                    Perturbed::default()
                 }
             })
             .collect();
+        let views: Vec<SessionView<'_>> = recorded.iter().map(|&k| self.slots[k].view()).collect();
         self.featurizer.build(&views, &mut self.dataset_batch);
-        let owner = &self.dataset_batch.owner;
-        let mut start = 0usize;
-        while start < owner.len() {
-            let v = owner[start].0;
-            let end = start + owner[start..].iter().take_while(|o| o.0 == v).count();
-            let slot = &self.slots[recorded[v as usize]];
+        for (v, rows) in self.dataset_batch.session_rows() {
+            let slot = &self.slots[recorded[v]];
             dataset.capture(
                 &slot.session,
                 &slot.tracks.paths,
-                &perturbs[v as usize],
+                &perturbed[v].offsets,
                 &self.dataset_batch,
-                start..end,
+                rows,
             );
-            start = end;
         }
-        for (k, i, state, history) in saved {
-            let session = &mut self.slots[k].session;
-            session.agents[i].state = state;
-            let slot = session.agents[i].slot;
-            *session.history_mut(slot) = history;
+        for (p, &k) in perturbed.into_iter().zip(&recorded) {
+            p.restore(&mut self.slots[k].session);
         }
     }
 
@@ -851,18 +813,7 @@ impl Server {
             return;
         };
         {
-            let views: Vec<SessionView<'_>> = order
-                .iter()
-                .map(|&k| {
-                    let s = &self.slots[k];
-                    SessionView {
-                        session: &s.session,
-                        situations: &s.situations,
-                        commands: &s.commands,
-                        grid: &s.grid,
-                    }
-                })
-                .collect();
+            let views: Vec<SessionView<'_>> = order.iter().map(|&k| self.slots[k].view()).collect();
             self.featurizer.build(&views, &mut job.batch);
         }
         let featurize_us = t0.elapsed().as_micros() as u32;
@@ -977,22 +928,15 @@ impl Server {
         let Some(dir) = &self.cfg.record_inputs else {
             return;
         };
-        let mut start = 0usize;
-        let owner = &job.batch.owner;
-        while start < owner.len() {
-            let v = owner[start].0;
-            let end = start + owner[start..].iter().take_while(|o| o.0 == v).count();
-            let slot = &self.slots[self.batch_order[v as usize]];
+        for (v, rows) in job.batch.session_rows() {
+            let slot = &self.slots[self.batch_order[v]];
             let every = self.cfg.record_every;
             if slot.session.record || (every > 0 && slot.session.step.is_multiple_of(every)) {
                 let d = dir.join(format!("step_{}_{}", slot.session.id, slot.session.step));
-                if let Err(e) =
-                    record::write_session_rows(&d, &job.batch, start..end, Some(&job.out))
-                {
+                if let Err(e) = record::write_session_rows(&d, &job.batch, rows, Some(&job.out)) {
                     warn!("recording to {} failed: {e}", d.display());
                 }
             }
-            start = end;
         }
     }
 

@@ -63,6 +63,18 @@ impl FeatureBatch {
         self.cmd_attr.resize(b * 2, 0.0);
     }
 
+    /// Each session's rows (they are contiguous): (session position in the batch, rows).
+    pub fn session_rows(&self) -> impl Iterator<Item = (usize, std::ops::Range<usize>)> + '_ {
+        let mut start = 0;
+        std::iter::from_fn(move || {
+            let v = self.owner.get(start)?.0;
+            let end = start + self.owner[start..].iter().take_while(|o| o.0 == v).count();
+            let rows = start..end;
+            start = end;
+            Some((v as usize, rows))
+        })
+    }
+
     /// The float input named `name`, if it is one.
     pub fn f32_input(&self, name: &str) -> Option<&[f32]> {
         Some(match name {
