@@ -153,6 +153,11 @@ impl SumoOptions {
             "--collision.action".to_string(),
             "warn".to_string(),
             "--collision.check-junctions".to_string(),
+            // SUMO's default reports a "collision" whenever a gap falls below the follower's
+            // minGap (2.5 m): a check of its own car-following models. The metric counts contacts
+            // (DESIGN.md), so only bumpers that meet or overlap are reported.
+            "--collision.mingap-factor".to_string(),
+            "0".to_string(),
             "--no-step-log".to_string(),
             "--log".to_string(),
             "sumo.log".to_string(),
@@ -1005,6 +1010,25 @@ fn lane_index(lane: &Bound<'_, PyAny>, lanes: &HashMap<String, u32>) -> Result<u
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn sumo_reports_only_contacts_and_keeps_driving_after_them() {
+        let opts = SumoOptions {
+            config: PathBuf::from("/s/grid.sumocfg"),
+            dt: 0.1,
+            seed: 1,
+            output_dir: PathBuf::from("/o"),
+            extra_args: vec![],
+        };
+        let args = opts.args().unwrap();
+        let value = |flag: &str| {
+            let i = args.iter().position(|a| a == flag).expect(flag);
+            args[i + 1].clone()
+        };
+        assert_eq!(value("--collision.mingap-factor"), "0");
+        assert_eq!(value("--collision.action"), "warn");
+        assert!(args.iter().any(|a| a == "--collision.check-junctions"));
+    }
 
     #[test]
     fn the_output_prefix_climbs_to_the_root_and_descends_into_the_run_folder() {
