@@ -1,1 +1,736 @@
-//! Transport comparison (issue 4, item 2). Owned by the transport work; see `compare`.
+//! Transport comparison (issue 4, item 2): the same step payloads and the same server loop over
+//! iceoryx2, a Unix domain socket and TCP loopback, round-trip latency side by side, and what the
+//! way the server waits costs CPU-bound work running beside it.
+//!
+//! - **Payload**: the real wire types. A request is a [`StepHeader`] and `N` [`AgentState`]s of a
+//!   synthetic scene ([`scene_agent`]), a reply a [`StepReplyHeader`] and `N` [`AgentControl`]s
+//!   ([`control_for`]: a function of every field of its agent, so the server really reads each one).
+//!   `payload_bytes` is the request's size, the same on every transport.
+//! - **Server loop**: one function (`serve`) generic over the transport: receive a request, read
+//!   every agent, write the `N` controls, reply. iceoryx2 reads the request and writes the reply in
+//!   place in shared memory; the sockets copy the bytes of the same structs in and out of the
+//!   kernel (length-prefixed frames, no serialization beyond that copy, `TCP_NODELAY`).
+//! - **iceoryx2** uses the project's real services (`hilo_wire::service::step_service` and
+//!   `wake_service` under a unique prefix) and the real client (`hilo_wire::client::Client`, which
+//!   notifies the wake event after each request). The headline entry waits the way hilod and the
+//!   bridge do ([`ServerWait::Events`], [`ClientWait::Bridge`]); the entry's `variants` hold the
+//!   other ways (busy-poll, hybrid, a spinning client).
+//! - **Cost of waiting** (`waiting`): CPU-bound threads (a stand-in for inference) run beside a
+//!   server that waits by events, by spinning or by a hybrid, while a client sends steps at a
+//!   steady pace; their throughput against the same threads alone is the price of each way.
+//!
+//! Server and client run as two threads of one process: iceoryx2 still goes through shared
+//! memory and its event (a Unix datagram socket), the sockets still through the kernel.
+//!
+//! ```no_run
+//! let opts = hilo_bench::transport::TransportOptions::default();
+//! let report = hilo_bench::transport::compare(&opts)?;
+//! println!("{}", serde_json::to_string_pretty(&report)?);
+//! # Ok::<(), anyhow::Error>(())
+//! ```
+
+mod iox;
+mod socket;
+mod waiting;
+
+pub use waiting::{WaitingMode, WaitingOptions, WaitingReport};
+
+use anyhow::{Context, Result, anyhow, ensure};
+use hilo_wire::types::{
+    AgentControl, AgentState, ErrorCode, LAYOUT_VERSION, ROUTE_LANES, Source, StageTimes,
+    StepHeader, StepReplyHeader,
+};
+use serde::Serialize;
+use serde::ser::{SerializeMap, Serializer};
+use std::collections::BTreeMap;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+/// How long an events waiter sleeps at most before looking again (hilod's `timed_wait`).
+pub const EVENT_TIMEOUT: Duration = Duration::from_millis(5);
+
+/// Session id written into every bench request.
+pub const BENCH_SESSION: u64 = 1;
+
+/// Signal slots the bench requests fill (the header always carries all of them).
+const SIGNALS: usize = 64;
+
+/// How a server waits for the next request.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ServerWait {
+    /// hilod's way: sleep on the iceoryx2 wake event (a `timed_wait` of [`EVENT_TIMEOUT`]) that
+    /// the client notifies after each request.
+    Events,
+    /// Spin on the server port, never sleeping: lowest latency, one core taken all the time.
+    BusyPoll,
+    /// Spin for this long after the last request, then sleep on the event as [`ServerWait::Events`].
+    Hybrid(Duration),
+}
+
+impl ServerWait {
+    /// A short name (`events`, `busy-poll`, `hybrid`).
+    pub fn name(self) -> &'static str {
+        match self {
+            ServerWait::Events => "events",
+            ServerWait::BusyPoll => "busy-poll",
+            ServerWait::Hybrid(_) => "hybrid",
+        }
+    }
+
+    /// A description with the spin window, for reports.
+    pub fn describe(self) -> String {
+        match self {
+            ServerWait::Events => format!(
+                "events (listener timed_wait {} ms, as hilod)",
+                EVENT_TIMEOUT.as_millis()
+            ),
+            ServerWait::BusyPoll => "busy-poll (spin on receive)".into(),
+            ServerWait::Hybrid(spin) => format!(
+                "hybrid (spin {} us after each request, then events)",
+                spin.as_micros()
+            ),
+        }
+    }
+}
+
+/// How an iceoryx2 client waits for its reply.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ClientWait {
+    /// The bridge's way: `PendingStep::wait_response` (a spin of
+    /// [`hilo_wire::client::POLL_SPIN`], then sleeps of [`hilo_wire::client::POLL_SLEEP`]).
+    Bridge,
+    /// Spin on the pending response until it is there.
+    Spin,
+}
+
+impl ClientWait {
+    /// A description for reports.
+    pub fn describe(self) -> String {
+        match self {
+            ClientWait::Bridge => format!(
+                "hilo_wire::client wait_response (spin {} us, then {} us sleeps)",
+                hilo_wire::client::POLL_SPIN.as_micros(),
+                hilo_wire::client::POLL_SLEEP.as_micros()
+            ),
+            ClientWait::Spin => "spin on the pending response".into(),
+        }
+    }
+}
+
+/// One way of carrying the step exchange.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Transport {
+    /// iceoryx2 request-response over the project's step and wake services.
+    Iceoryx2 {
+        /// How the server waits for requests.
+        server: ServerWait,
+        /// How the client waits for replies.
+        client: ClientWait,
+    },
+    /// A Unix domain stream socket, blocking reads on both sides.
+    Uds,
+    /// TCP over loopback with `TCP_NODELAY`, blocking reads on both sides.
+    Tcp,
+}
+
+impl Transport {
+    /// iceoryx2 waiting the way hilod and the bridge do.
+    pub const ICEORYX2: Transport = Transport::Iceoryx2 {
+        server: ServerWait::Events,
+        client: ClientWait::Bridge,
+    };
+}
+
+/// What to measure.
+#[derive(Debug, Clone)]
+pub struct TransportOptions {
+    /// Agents per step; one `agents_<N>` entry each (default 300 and 3000).
+    pub agents: Vec<usize>,
+    /// Timed round trips per transport and agent count.
+    pub round_trips: usize,
+    /// Round trips before the timed ones (not counted).
+    pub warmup: usize,
+    /// iceoryx2 service prefix; each run adds a suffix of its own, so runs never share services.
+    pub service_prefix: String,
+    /// Pause of the client between two round trips (the simulation's own work), so that a server
+    /// that sleeps while waiting is really asleep when the next request comes. Zero: back to back.
+    pub pause: Duration,
+    /// Spin window of the hybrid waiter.
+    pub hybrid_spin: Duration,
+    /// Also measure the other iceoryx2 ways of waiting (the entry's `variants`).
+    pub iceoryx2_variants: bool,
+    /// Longest wait for one reply before the run fails.
+    pub timeout: Duration,
+    /// The cost-of-waiting measurement (`waiting`); `None` skips it.
+    pub waiting: Option<WaitingOptions>,
+}
+
+impl Default for TransportOptions {
+    fn default() -> Self {
+        Self {
+            agents: vec![300, 3000],
+            round_trips: 2000,
+            warmup: 200,
+            service_prefix: format!("hilo-bench-transport-{}", std::process::id()),
+            pause: Duration::from_micros(100),
+            hybrid_spin: Duration::from_micros(50),
+            iceoryx2_variants: true,
+            timeout: Duration::from_secs(2),
+            waiting: Some(WaitingOptions::default()),
+        }
+    }
+}
+
+/// Two quantiles of a distribution, microseconds.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Quantiles {
+    /// Median.
+    pub p50: f64,
+    /// 99th percentile.
+    pub p99: f64,
+}
+
+/// Round-trip figures of one transport at one agent count.
+#[derive(Debug, Clone, Serialize)]
+pub struct TransportResult {
+    /// Bytes of one request (`StepHeader` + `N` × `AgentState`), the same on every transport.
+    pub payload_bytes: u64,
+    /// Round trip, client side: from filling the request to having read every control, µs.
+    pub rtt_us: Quantiles,
+    /// 99.9th percentile of the round trip, µs.
+    pub p999: f64,
+    /// Longest round trip, µs.
+    pub max: f64,
+    /// Mean round trip, µs.
+    pub mean: f64,
+    /// Bytes of one reply (`StepReplyHeader` + `N` × `AgentControl`).
+    pub response_bytes: u64,
+    /// Server side: from holding the request to the reply sent (reading every agent, writing
+    /// every control, sending; the sockets' receive copy is not in it), µs.
+    pub server_us: Quantiles,
+    /// How the server waits.
+    pub wait: String,
+    /// How the client waits.
+    pub client_wait: String,
+    /// Timed round trips.
+    pub round_trips: usize,
+    /// UDS p50 / this p50 at the same agent count (iceoryx2 entries only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub p50_speedup_vs_uds: Option<f64>,
+    /// The other ways of waiting, by name (iceoryx2 only, with
+    /// [`TransportOptions::iceoryx2_variants`]).
+    #[serde(skip_serializing_if = "BTreeMap::is_empty")]
+    pub variants: BTreeMap<String, TransportResult>,
+}
+
+/// The three transports at one agent count.
+#[derive(Debug, Clone, Serialize)]
+pub struct AgentsResult {
+    /// iceoryx2, waiting as hilod and the bridge do (other ways in `variants`).
+    pub iceoryx2: TransportResult,
+    /// Unix domain stream socket.
+    pub uds: TransportResult,
+    /// TCP loopback.
+    pub tcp: TransportResult,
+}
+
+/// The whole comparison. Serializes as `{"agents_<N>": {"iceoryx2": …, "uds": …, "tcp": …}, …,
+/// "waiting": …}`, agent counts in the order asked for.
+#[derive(Debug, Clone)]
+pub struct TransportReport {
+    /// Per agent count, in the order of [`TransportOptions::agents`].
+    pub agents: Vec<(usize, AgentsResult)>,
+    /// The cost of waiting, if measured.
+    pub waiting: Option<WaitingReport>,
+}
+
+impl Serialize for TransportReport {
+    fn serialize<S: Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        let mut m = s.serialize_map(None)?;
+        for (n, r) in &self.agents {
+            m.serialize_entry(&format!("agents_{n}"), r)?;
+        }
+        if let Some(w) = &self.waiting {
+            m.serialize_entry("waiting", w)?;
+        }
+        m.end()
+    }
+}
+
+/// Raw samples of one run.
+#[derive(Debug, Clone, Default)]
+pub struct RunSamples {
+    /// Client-side round trips, in order.
+    pub rtt: Vec<Duration>,
+    /// Server-side handling times, in order.
+    pub server: Vec<Duration>,
+}
+
+/// Bytes of a request of `agents` agents.
+pub fn request_bytes(agents: usize) -> u64 {
+    (size_of::<StepHeader>() + agents * size_of::<AgentState>()) as u64
+}
+
+/// Bytes of a reply of `agents` controls.
+pub fn response_bytes(agents: usize) -> u64 {
+    (size_of::<StepReplyHeader>() + agents * size_of::<AgentControl>()) as u64
+}
+
+/// Agent `i` of the synthetic scene at `step` (every field set, deterministic).
+pub fn scene_agent(i: usize, step: u64) -> AgentState {
+    let t = step as f32 * 0.1;
+    let s = (i as f32).mul_add(7.5, 10.0 * t);
+    let mut route = [0u32; ROUTE_LANES];
+    for (k, r) in route.iter_mut().enumerate() {
+        *r = ((i + k + 1) % 97) as u32;
+    }
+    AgentState {
+        id: 1000 + i as u64,
+        flags: u32::from(i % 4 != 3),
+        lane: (i % 97) as u32,
+        x: s,
+        y: (i % 13) as f32 * 3.2,
+        heading: (i % 628) as f32 * 0.01,
+        speed: 5.0 + (i % 11) as f32 + 0.01 * (step % 100) as f32,
+        accel: 0.1 * (i % 5) as f32 - 0.2,
+        yaw_rate: 0.001 * (i % 7) as f32,
+        length: 4.0 + 0.1 * (i % 10) as f32,
+        width: 1.8,
+        lane_pos: s % 200.0,
+        route_len: (i % (ROUTE_LANES + 1)) as u32,
+        route,
+    }
+}
+
+/// Writes the header of bench step `step` of `agents` agents.
+pub fn fill_header(h: &mut StepHeader, step: u64, agents: usize) {
+    h.layout_version = LAYOUT_VERSION;
+    h.flags = 0;
+    h.session = BENCH_SESSION;
+    h.step = step;
+    h.sim_time = step as f64 * 0.1;
+    h.dt = 0.1;
+    h.agents = agents as u32;
+    h.signal_count = SIGNALS as u32;
+    h.seed = step as u32;
+    for (k, s) in h.signals[..SIGNALS].iter_mut().enumerate() {
+        *s = ((k as u64 + step) % 6) as u8;
+    }
+}
+
+/// The control the bench server answers for `a`: a cheap function of every field of the agent.
+pub fn control_for(a: &AgentState) -> AgentControl {
+    let route = a
+        .route
+        .iter()
+        .fold(a.route_len, |h, &l| h.wrapping_mul(31).wrapping_add(l));
+    let desired = 8.0 + (a.lane % 8) as f32;
+    AgentControl {
+        id: a.id,
+        accel: ((desired - a.speed) * 0.5 - 0.1 * a.accel).clamp(-4.5, 2.5),
+        steer: (0.05 * (a.y - a.heading) - 0.1 * a.yaw_rate).clamp(-0.5, 0.5),
+        maneuver: (route ^ a.flags) % 6,
+        source: Source::Expert as u32,
+        error: ErrorCode::None as u32,
+        target_speed: desired + 1e-3 * (a.x + a.lane_pos) + 0.01 * (a.length - a.width),
+    }
+}
+
+/// The reply header the bench server writes for request `h` of `agents` agents.
+pub fn reply_header(h: &StepHeader, agents: usize) -> StepReplyHeader {
+    StepReplyHeader {
+        session: h.session,
+        step: h.step,
+        from_expert: agents as u32,
+        times: StageTimes {
+            batch_sessions: 1,
+            batch_agents: agents as u32,
+            ..StageTimes::default()
+        },
+        ..StepReplyHeader::default()
+    }
+}
+
+/// Checks a reply to bench step `step` of `agents` agents: header fields and every control.
+pub fn verify_reply(
+    step: u64,
+    agents: usize,
+    h: &StepReplyHeader,
+    controls: &[AgentControl],
+) -> Result<()> {
+    ensure!(
+        h.session == BENCH_SESSION && h.step == step,
+        "reply to session {} step {}, expected session {BENCH_SESSION} step {step}",
+        h.session,
+        h.step
+    );
+    ensure!(
+        h.from_expert as usize == agents && controls.len() == agents,
+        "reply with {} controls (header says {}), expected {agents}",
+        controls.len(),
+        h.from_expert
+    );
+    for (i, c) in controls.iter().enumerate() {
+        let want = control_for(&scene_agent(i, step));
+        ensure!(
+            *c == want,
+            "step {step}: control {i} is {c:?}, expected {want:?}"
+        );
+    }
+    Ok(())
+}
+
+/// A check of the reply to a step: `(step, header, controls)`.
+type StepCheck<'a> = dyn FnMut(u64, &StepReplyHeader, &[AgentControl]) -> Result<()> + 'a;
+
+/// A check of one reply: `(header, controls)`.
+type ReplyCheck<'a> = dyn FnMut(&StepReplyHeader, &[AgentControl]) -> Result<()> + 'a;
+
+/// Reads every control of a reply (what a client applying them touches).
+fn touch(controls: &[AgentControl]) -> u64 {
+    controls.iter().fold(0u64, |h, c| {
+        h.wrapping_add(c.id ^ u64::from(c.accel.to_bits() ^ c.steer.to_bits()))
+    })
+}
+
+/// A request in hand on the server side.
+trait Incoming {
+    /// The request's header.
+    fn header(&self) -> &StepHeader;
+    /// The request's agents.
+    fn agents(&self) -> &[AgentState];
+    /// Sends `header` and one control per agent, `control(agent)`, written straight into the
+    /// reply (in place in shared memory, or into the send buffer of a socket).
+    fn reply(
+        self,
+        header: &StepReplyHeader,
+        control: impl FnMut(&AgentState) -> AgentControl,
+    ) -> Result<()>;
+}
+
+/// The server side of a transport.
+trait ServerEnd {
+    /// A received request; it may borrow the end's buffers.
+    type Request<'a>: Incoming
+    where
+        Self: 'a;
+    /// Waits (in the end's way) for the next request; `None` when `stop` is set or the peer is gone.
+    fn receive(&mut self, stop: &AtomicBool) -> Result<Option<Self::Request<'_>>>;
+}
+
+/// The client side of a transport.
+trait ClientEnd {
+    /// Sends bench step `step` of `agents` agents, waits for the reply and reads every control;
+    /// returns that round trip's time. `check` sees the reply afterwards, outside the timed part.
+    fn round_trip(
+        &mut self,
+        step: u64,
+        agents: usize,
+        check: &mut ReplyCheck<'_>,
+    ) -> Result<Duration>;
+}
+
+/// The server loop, the same for every transport: receive, read every agent, write the controls,
+/// reply. Returns the handling time of each request.
+fn serve<E: ServerEnd>(end: &mut E, stop: &AtomicBool) -> Result<Vec<Duration>> {
+    let mut times = Vec::with_capacity(4096);
+    while let Some(req) = end.receive(stop)? {
+        let t0 = Instant::now();
+        let h = req.header();
+        let n = req.agents().len();
+        ensure!(
+            h.layout_version == LAYOUT_VERSION && h.agents as usize == n,
+            "bad request: layout version {}, header says {} agents, payload has {n}",
+            h.layout_version,
+            h.agents
+        );
+        let reply = reply_header(h, n);
+        req.reply(&reply, control_for)?;
+        times.push(t0.elapsed());
+    }
+    Ok(times)
+}
+
+/// How long a client drives its server.
+#[derive(Debug, Clone, Copy)]
+enum Length {
+    /// This many round trips.
+    Count(usize),
+    /// Round trips until this instant.
+    Until(Instant),
+}
+
+/// One run: agent count, length and pacing.
+#[derive(Debug, Clone)]
+struct RunSpec {
+    agents: usize,
+    length: Length,
+    pause: Duration,
+    timeout: Duration,
+    prefix: String,
+}
+
+static RUNS: AtomicU64 = AtomicU64::new(0);
+
+impl RunSpec {
+    fn new(opts: &TransportOptions, agents: usize, length: Length) -> Self {
+        let run = RUNS.fetch_add(1, Ordering::Relaxed);
+        Self {
+            agents,
+            length,
+            pause: opts.pause,
+            timeout: opts.timeout,
+            prefix: format!("{}-{run}", opts.service_prefix),
+        }
+    }
+}
+
+/// Runs a server thread (made by `make_server` on that thread) and a client on this one.
+fn run_pair<E, C>(
+    name: &str,
+    spec: &RunSpec,
+    make_server: impl FnOnce(&AtomicBool) -> Result<E> + Send + 'static,
+    make_client: impl FnOnce() -> Result<C>,
+    check: &mut StepCheck<'_>,
+) -> Result<RunSamples>
+where
+    E: ServerEnd,
+    C: ClientEnd,
+{
+    let stop = Arc::new(AtomicBool::new(false));
+    let (ready_tx, ready_rx) = mpsc::channel::<std::result::Result<(), String>>();
+    let server_stop = Arc::clone(&stop);
+    let server = std::thread::Builder::new()
+        .name(format!("{name}-server"))
+        .spawn(move || -> Result<Vec<Duration>> {
+            let mut end = match make_server(&server_stop) {
+                Ok(e) => e,
+                Err(e) => {
+                    let _ = ready_tx.send(Err(format!("{e:#}")));
+                    return Err(e);
+                }
+            };
+            let _ = ready_tx.send(Ok(()));
+            serve(&mut end, &server_stop)
+        })
+        .with_context(|| format!("cannot start the {name} server thread"))?;
+    let client_side = (|| -> Result<Vec<Duration>> {
+        let mut client = make_client().with_context(|| format!("{name} client"))?;
+        ready_rx
+            .recv_timeout(Duration::from_secs(10))
+            .map_err(|e| anyhow!("{name} server not ready: {e}"))?
+            .map_err(|e| anyhow!("{name} server: {e}"))?;
+        drive(&mut client, spec, check).with_context(|| format!("{name} round trips"))
+    })();
+    stop.store(true, Ordering::Release);
+    let server_side = server
+        .join()
+        .map_err(|_| anyhow!("the {name} server thread panicked"))?;
+    let rtt = client_side?;
+    let server = server_side.with_context(|| format!("{name} server"))?;
+    Ok(RunSamples { rtt, server })
+}
+
+/// Drives `client` for `spec`, checking every reply.
+fn drive<C: ClientEnd>(
+    client: &mut C,
+    spec: &RunSpec,
+    check: &mut StepCheck<'_>,
+) -> Result<Vec<Duration>> {
+    let mut rtt = Vec::with_capacity(match spec.length {
+        Length::Count(n) => n,
+        Length::Until(_) => 4096,
+    });
+    for step in 1u64.. {
+        match spec.length {
+            Length::Count(n) if rtt.len() >= n => break,
+            Length::Until(t) if Instant::now() >= t => break,
+            _ => {}
+        }
+        let d = client
+            .round_trip(step, spec.agents, &mut |h, c| check(step, h, c))
+            .with_context(|| format!("step {step} of {} agents", spec.agents))?;
+        rtt.push(d);
+        if !spec.pause.is_zero() {
+            std::thread::sleep(spec.pause);
+        }
+    }
+    Ok(rtt)
+}
+
+fn run_transport(
+    transport: Transport,
+    spec: &RunSpec,
+    check: &mut StepCheck<'_>,
+) -> Result<RunSamples> {
+    match transport {
+        Transport::Iceoryx2 { server, client } => iox::run(server, client, spec, check),
+        Transport::Uds => socket::run_uds(spec, check),
+        Transport::Tcp => socket::run_tcp(spec, check),
+    }
+}
+
+/// Runs `count` round trips of `agents` agents over `transport` with `opts`' pacing and prefix;
+/// `check(step, header, controls)` sees every reply (outside the timed part).
+pub fn round_trips(
+    transport: Transport,
+    agents: usize,
+    count: usize,
+    opts: &TransportOptions,
+    mut check: impl FnMut(u64, &StepReplyHeader, &[AgentControl]) -> Result<()>,
+) -> Result<RunSamples> {
+    let spec = RunSpec::new(opts, agents, Length::Count(count));
+    run_transport(transport, &spec, &mut check)
+}
+
+/// Nearest-rank quantile of sorted microseconds.
+fn quantile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    let rank = (q * sorted.len() as f64).ceil() as usize;
+    sorted[rank.clamp(1, sorted.len()) - 1]
+}
+
+fn sorted_us(d: &[Duration]) -> Vec<f64> {
+    let mut v: Vec<f64> = d.iter().map(|d| d.as_secs_f64() * 1e6).collect();
+    v.sort_by(f64::total_cmp);
+    v
+}
+
+fn quantiles(d: &[Duration]) -> Quantiles {
+    let v = sorted_us(d);
+    Quantiles {
+        p50: quantile(&v, 0.5),
+        p99: quantile(&v, 0.99),
+    }
+}
+
+/// One timed measurement of `transport` at `agents`: warm-up, then the timed round trips, every
+/// reply verified.
+fn measure(
+    transport: Transport,
+    agents: usize,
+    opts: &TransportOptions,
+) -> Result<TransportResult> {
+    let total = opts.warmup + opts.round_trips;
+    let samples = round_trips(transport, agents, total, opts, |step, h, c| {
+        verify_reply(step, agents, h, c)
+    })?;
+    ensure!(
+        samples.rtt.len() == total && samples.server.len() == total,
+        "{} round trips and {} served, expected {total}",
+        samples.rtt.len(),
+        samples.server.len()
+    );
+    let rtt = &samples.rtt[opts.warmup..];
+    let us = sorted_us(rtt);
+    let (wait, client_wait) = match transport {
+        Transport::Iceoryx2 { server, client } => (server.describe(), client.describe()),
+        Transport::Uds | Transport::Tcp => ("blocking read".into(), "blocking read".into()),
+    };
+    Ok(TransportResult {
+        payload_bytes: request_bytes(agents),
+        rtt_us: Quantiles {
+            p50: quantile(&us, 0.5),
+            p99: quantile(&us, 0.99),
+        },
+        p999: quantile(&us, 0.999),
+        max: us.last().copied().unwrap_or(f64::NAN),
+        mean: us.iter().sum::<f64>() / us.len().max(1) as f64,
+        response_bytes: response_bytes(agents),
+        server_us: quantiles(&samples.server[opts.warmup..]),
+        wait,
+        client_wait,
+        round_trips: rtt.len(),
+        p50_speedup_vs_uds: None,
+        variants: BTreeMap::new(),
+    })
+}
+
+/// The iceoryx2 ways of waiting measured besides the headline one, by name.
+fn variants(opts: &TransportOptions) -> Vec<(&'static str, Transport)> {
+    vec![
+        (
+            "events+client-spin",
+            Transport::Iceoryx2 {
+                server: ServerWait::Events,
+                client: ClientWait::Spin,
+            },
+        ),
+        (
+            "busy-poll",
+            Transport::Iceoryx2 {
+                server: ServerWait::BusyPoll,
+                client: ClientWait::Spin,
+            },
+        ),
+        (
+            "hybrid",
+            Transport::Iceoryx2 {
+                server: ServerWait::Hybrid(opts.hybrid_spin),
+                client: ClientWait::Bridge,
+            },
+        ),
+    ]
+}
+
+/// Runs the whole comparison: for each agent count iceoryx2 (and its variants), UDS and TCP,
+/// then the cost of waiting.
+pub fn compare(opts: &TransportOptions) -> Result<TransportReport> {
+    ensure!(opts.round_trips > 0, "round_trips must be at least 1");
+    ensure!(!opts.agents.is_empty(), "no agent counts to measure");
+    let mut agents = Vec::with_capacity(opts.agents.len());
+    for &n in &opts.agents {
+        ensure!(n > 0, "agent counts must be at least 1");
+        let uds = measure(Transport::Uds, n, opts).with_context(|| format!("UDS, {n} agents"))?;
+        let tcp = measure(Transport::Tcp, n, opts).with_context(|| format!("TCP, {n} agents"))?;
+        let mut iox = measure(Transport::ICEORYX2, n, opts)
+            .with_context(|| format!("iceoryx2, {n} agents"))?;
+        iox.p50_speedup_vs_uds = Some(uds.rtt_us.p50 / iox.rtt_us.p50);
+        if opts.iceoryx2_variants {
+            for (name, t) in variants(opts) {
+                let mut r =
+                    measure(t, n, opts).with_context(|| format!("iceoryx2 {name}, {n} agents"))?;
+                r.p50_speedup_vs_uds = Some(uds.rtt_us.p50 / r.rtt_us.p50);
+                iox.variants.insert(name.to_string(), r);
+            }
+        }
+        agents.push((
+            n,
+            AgentsResult {
+                iceoryx2: iox,
+                uds,
+                tcp,
+            },
+        ));
+    }
+    let waiting = match &opts.waiting {
+        Some(w) => Some(waiting::measure(opts, w).context("cost of waiting")?),
+        None => None,
+    };
+    Ok(TransportReport { agents, waiting })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn quantiles_are_nearest_rank() {
+        let v: Vec<f64> = (1..=100).map(f64::from).collect();
+        assert_eq!(quantile(&v, 0.5), 50.0);
+        assert_eq!(quantile(&v, 0.99), 99.0);
+        assert_eq!(quantile(&v, 1.0), 100.0);
+        assert_eq!(quantile(&[3.0], 0.5), 3.0);
+        assert!(quantile(&[], 0.5).is_nan());
+    }
+
+    #[test]
+    fn payload_sizes_follow_the_wire_types() {
+        assert_eq!(request_bytes(300), 8240 + 300 * 80);
+        assert_eq!(response_bytes(3000), 416 + 3000 * 32);
+    }
+}

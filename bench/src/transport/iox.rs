@@ -1,0 +1,202 @@
+//! The iceoryx2 ends: the project's step and wake services, a server that waits as asked, and
+//! the real client (`hilo_wire::client::Client`).
+
+use super::{
+    ClientEnd, ClientWait, EVENT_TIMEOUT, Incoming, ReplyCheck, RunSamples, RunSpec, ServerEnd,
+    ServerWait, StepCheck, fill_header, run_pair, scene_agent, touch,
+};
+use anyhow::{Context, Result, anyhow, bail};
+use hilo_wire::client::{Client, ClientConfig, StepResponse};
+use hilo_wire::service::{self, Ipc, ServiceNames};
+use hilo_wire::types::{AgentControl, AgentState, StepHeader, StepReplyHeader};
+use iceoryx2::active_request::ActiveRequest;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::server::Server;
+use iceoryx2::prelude::*;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+type StepServer = Server<Ipc, [AgentState], StepHeader, [AgentControl], StepReplyHeader>;
+type StepRequest = ActiveRequest<Ipc, [AgentState], StepHeader, [AgentControl], StepReplyHeader>;
+
+/// The server end: a step server port and, unless busy-polling, a wake listener.
+struct IoxServer {
+    server: StepServer,
+    listener: Option<Listener<Ipc>>,
+    wait: ServerWait,
+    // Dropped last, after its ports.
+    _node: Node<Ipc>,
+}
+
+impl IoxServer {
+    fn create(prefix: &str, max_agents: usize, wait: ServerWait) -> Result<Self> {
+        let node = service::node("hilo-bench-server", false).context("server node")?;
+        let names = ServiceNames::new(prefix);
+        let server = service::step_service(&node, &names)
+            .context("step service")?
+            .server_builder()
+            .initial_max_slice_len(max_agents.max(1))
+            .allocation_strategy(AllocationStrategy::Static)
+            .create()
+            .map_err(|e| anyhow!("step server under `{prefix}`: {e:?}"))?;
+        let listener = match wait {
+            ServerWait::BusyPoll => None,
+            ServerWait::Events | ServerWait::Hybrid(_) => Some(
+                service::wake_service(&node, &names)
+                    .context("wake service")?
+                    .listener_builder()
+                    .create()
+                    .map_err(|e| anyhow!("wake listener under `{prefix}`: {e:?}"))?,
+            ),
+        };
+        Ok(Self {
+            server,
+            listener,
+            wait,
+            _node: node,
+        })
+    }
+
+    fn sleep_on_event(&self) -> Result<()> {
+        if let Some(l) = &self.listener {
+            l.timed_wait(|_| {}, EVENT_TIMEOUT)
+                .map_err(|e| anyhow!("wake listener: {e:?}"))?;
+        }
+        Ok(())
+    }
+}
+
+/// A request in shared memory.
+struct IoxRequest(StepRequest);
+
+impl Incoming for IoxRequest {
+    fn header(&self) -> &StepHeader {
+        self.0.user_header()
+    }
+
+    fn agents(&self) -> &[AgentState] {
+        self.0.payload()
+    }
+
+    fn reply(
+        self,
+        header: &StepReplyHeader,
+        mut control: impl FnMut(&AgentState) -> AgentControl,
+    ) -> Result<()> {
+        let agents = self.0.payload();
+        let mut resp = self
+            .0
+            .loan_slice_uninit(agents.len())
+            .map_err(|e| anyhow!("cannot loan a reply of {} controls: {e:?}", agents.len()))?;
+        *resp.user_header_mut() = *header;
+        let resp = resp.write_from_fn(|i| control(&agents[i]));
+        resp.send().map_err(|e| anyhow!("reply not sent: {e:?}"))
+    }
+}
+
+impl ServerEnd for IoxServer {
+    type Request<'a> = IoxRequest;
+
+    fn receive(&mut self, stop: &AtomicBool) -> Result<Option<IoxRequest>> {
+        let start = Instant::now();
+        loop {
+            if let Some(r) = self
+                .server
+                .receive()
+                .map_err(|e| anyhow!("step receive: {e:?}"))?
+            {
+                return Ok(Some(IoxRequest(r)));
+            }
+            if stop.load(Ordering::Acquire) {
+                return Ok(None);
+            }
+            match self.wait {
+                ServerWait::BusyPoll => core::hint::spin_loop(),
+                ServerWait::Hybrid(spin) if start.elapsed() < spin => core::hint::spin_loop(),
+                ServerWait::Hybrid(_) | ServerWait::Events => self.sleep_on_event()?,
+            }
+        }
+    }
+}
+
+/// The client end: `hilo_wire::client::Client` (writes in place, notifies the wake event).
+struct IoxClient {
+    client: Client,
+    wait: ClientWait,
+    timeout: Duration,
+}
+
+impl IoxClient {
+    fn wait_reply(&self, pending: &hilo_wire::client::PendingStep) -> Result<StepResponse> {
+        let deadline = pending.sent() + self.timeout;
+        let reply = match self.wait {
+            ClientWait::Bridge => pending.wait_response(deadline).map_err(anyhow::Error::from),
+            ClientWait::Spin => loop {
+                if let Some(r) = pending.try_receive()? {
+                    break Ok(r);
+                }
+                if Instant::now() >= deadline {
+                    break Err(anyhow!("no reply within {:?}", self.timeout));
+                }
+                core::hint::spin_loop();
+            },
+        };
+        if reply.is_err() && !pending.reached_a_server() {
+            bail!("the request reached no iceoryx2 server");
+        }
+        reply
+    }
+}
+
+impl ClientEnd for IoxClient {
+    fn round_trip(
+        &mut self,
+        step: u64,
+        agents: usize,
+        check: &mut ReplyCheck<'_>,
+    ) -> Result<Duration> {
+        let t0 = Instant::now();
+        let pending = self
+            .client
+            .send_step(agents, |h, out| {
+                fill_header(h, step, agents);
+                for (i, a) in out.iter_mut().enumerate() {
+                    *a = scene_agent(i, step);
+                }
+            })
+            .context("send step")?;
+        let reply = self.wait_reply(&pending)?;
+        let touched = touch(reply.payload());
+        let rtt = t0.elapsed();
+        std::hint::black_box(touched);
+        check(reply.user_header(), reply.payload())?;
+        Ok(rtt)
+    }
+}
+
+/// Runs `spec` over iceoryx2 with the server waiting `server`, the client `client`.
+pub(super) fn run(
+    server: ServerWait,
+    client: ClientWait,
+    spec: &RunSpec,
+    check: &mut StepCheck<'_>,
+) -> Result<RunSamples> {
+    let prefix = spec.prefix.clone();
+    let agents = spec.agents;
+    let cfg = ClientConfig::new(&spec.prefix, "hilo-bench-client", agents);
+    let timeout = spec.timeout;
+    let name = format!("iceoryx2 {}", server.name());
+    run_pair(
+        &name,
+        spec,
+        move |_stop: &AtomicBool| IoxServer::create(&prefix, agents, server),
+        || {
+            Ok(IoxClient {
+                client: Client::connect(&cfg).context("iceoryx2 client ports")?,
+                wait: client,
+                timeout,
+            })
+        },
+        check,
+    )
+}

@@ -1,0 +1,209 @@
+//! The cost of waiting: CPU-bound "inference" threads run beside an iceoryx2 server that waits by
+//! events, by spinning or by a hybrid, while a client sends steps at a steady pace (as a
+//! simulation would between its own steps). The threads' throughput against the same threads
+//! with no server at all is what each way of waiting takes from the cores; the round trips under
+//! that load are what it buys.
+
+use super::{
+    ClientWait, Length, Quantiles, RunSpec, ServerWait, TransportOptions, iox, quantiles,
+    verify_reply,
+};
+use anyhow::{Context, Result, anyhow};
+use serde::Serialize;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+/// Settings of the cost-of-waiting measurement.
+#[derive(Debug, Clone)]
+pub struct WaitingOptions {
+    /// How long each way of waiting is measured.
+    pub per_mode: Duration,
+    /// CPU-bound threads; 0 means one per core (what inference would use).
+    pub inference_threads: usize,
+    /// Side of the square `f32` matrices of one work item (one multiply).
+    pub work_size: usize,
+    /// Agents per step of the client.
+    pub agents: usize,
+    /// The client's pause between two steps.
+    pub pause: Duration,
+}
+
+impl Default for WaitingOptions {
+    fn default() -> Self {
+        Self {
+            per_mode: Duration::from_secs(1),
+            inference_threads: 0,
+            work_size: 128,
+            agents: 300,
+            pause: Duration::from_millis(1),
+        }
+    }
+}
+
+/// One way of waiting, measured beside the CPU-bound threads.
+#[derive(Debug, Clone, Serialize)]
+pub struct WaitingMode {
+    /// Work items per second, all threads together.
+    pub items_per_s: f64,
+    /// Throughput relative to the threads alone (1 = no cost).
+    pub relative_throughput: f64,
+    /// Time of one work item, µs.
+    pub item_us: Quantiles,
+    /// Round trips of the client meanwhile, µs (absent for the threads alone).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub rtt_us: Option<Quantiles>,
+    /// Round trips done.
+    pub round_trips: usize,
+    /// How the server waited.
+    pub wait: String,
+}
+
+/// The cost of each way of waiting.
+#[derive(Debug, Clone, Serialize)]
+pub struct WaitingReport {
+    /// Cores this process may run on.
+    pub cores: usize,
+    /// CPU-bound threads.
+    pub inference_threads: usize,
+    /// What one work item is.
+    pub work_item: String,
+    /// Agents per step of the client.
+    pub agents: usize,
+    /// The client's pause between steps, µs.
+    pub pause_us: f64,
+    /// Seconds per way of waiting.
+    pub seconds_per_mode: f64,
+    /// The threads with no server and no client.
+    pub none: WaitingMode,
+    /// Server sleeping on the wake event (hilod).
+    pub events: WaitingMode,
+    /// Server spinning.
+    #[serde(rename = "busy-poll")]
+    pub busy_poll: WaitingMode,
+    /// Server spinning a while after each request, then sleeping on the event.
+    pub hybrid: WaitingMode,
+}
+
+/// `c = a · b` for `n`×`n` row-major matrices (i-k-j order, so the inner loop vectorises).
+fn matmul(a: &[f32], b: &[f32], c: &mut [f32], n: usize) {
+    c.fill(0.0);
+    for i in 0..n {
+        let out = &mut c[i * n..(i + 1) * n];
+        for k in 0..n {
+            let aik = a[i * n + k];
+            for (o, &bv) in out.iter_mut().zip(&b[k * n..(k + 1) * n]) {
+                *o += aik * bv;
+            }
+        }
+    }
+}
+
+/// Work items until `stop`: each item's time, and the thread's whole time.
+fn work(stop: &AtomicBool, n: usize) -> (Vec<Duration>, Duration) {
+    let a: Vec<f32> = (0..n * n).map(|i| (i % 17) as f32 * 0.01).collect();
+    let b: Vec<f32> = (0..n * n).map(|i| (i % 13) as f32 * 0.02).collect();
+    let mut c = vec![0.0f32; n * n];
+    let mut items = Vec::with_capacity(1 << 14);
+    let start = Instant::now();
+    while !stop.load(Ordering::Relaxed) {
+        let t = Instant::now();
+        matmul(&a, &b, &mut c, n);
+        std::hint::black_box(&mut c);
+        items.push(t.elapsed());
+    }
+    (items, start.elapsed())
+}
+
+fn measure_mode(
+    wait: Option<ServerWait>,
+    opts: &TransportOptions,
+    w: &WaitingOptions,
+    threads: usize,
+) -> Result<(WaitingMode, f64)> {
+    let stop = Arc::new(AtomicBool::new(false));
+    let workers: Vec<_> = (0..threads)
+        .map(|k| {
+            let stop = Arc::clone(&stop);
+            let n = w.work_size;
+            std::thread::Builder::new()
+                .name(format!("inference-{k}"))
+                .spawn(move || work(&stop, n))
+                .context("cannot start a work thread")
+        })
+        .collect::<Result<_>>()?;
+    let run = match wait {
+        None => {
+            std::thread::sleep(w.per_mode);
+            Ok(None)
+        }
+        Some(server) => {
+            let spec = RunSpec {
+                pause: w.pause,
+                ..RunSpec::new(opts, w.agents, Length::Until(Instant::now() + w.per_mode))
+            };
+            let agents = w.agents;
+            iox::run(server, ClientWait::Bridge, &spec, &mut |step, h, c| {
+                verify_reply(step, agents, h, c)
+            })
+            .map(Some)
+        }
+    };
+    stop.store(true, Ordering::Relaxed);
+    let mut items = Vec::new();
+    let mut elapsed = 0.0;
+    for t in workers {
+        let (i, e) = t.join().map_err(|_| anyhow!("a work thread panicked"))?;
+        items.extend(i);
+        elapsed += e.as_secs_f64();
+    }
+    let samples = run?;
+    let items_per_s = items.len() as f64 / (elapsed / threads.max(1) as f64);
+    Ok((
+        WaitingMode {
+            items_per_s,
+            relative_throughput: f64::NAN,
+            item_us: quantiles(&items),
+            rtt_us: samples.as_ref().map(|s| quantiles(&s.rtt)),
+            round_trips: samples.as_ref().map_or(0, |s| s.rtt.len()),
+            wait: wait.map_or_else(|| "no server".into(), ServerWait::describe),
+        },
+        items_per_s,
+    ))
+}
+
+/// Measures the threads alone, then beside each way of waiting.
+pub(super) fn measure(opts: &TransportOptions, w: &WaitingOptions) -> Result<WaitingReport> {
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let threads = if w.inference_threads == 0 {
+        cores
+    } else {
+        w.inference_threads
+    };
+    let (mut none, base) = measure_mode(None, opts, w, threads).context("threads alone")?;
+    let with = |wait: ServerWait| -> Result<WaitingMode> {
+        let (mut m, ips) =
+            measure_mode(Some(wait), opts, w, threads).with_context(|| wait.describe())?;
+        m.relative_throughput = ips / base;
+        Ok(m)
+    };
+    let events = with(ServerWait::Events)?;
+    let busy_poll = with(ServerWait::BusyPoll)?;
+    let hybrid = with(ServerWait::Hybrid(opts.hybrid_spin))?;
+    none.relative_throughput = 1.0;
+    Ok(WaitingReport {
+        cores,
+        inference_threads: threads,
+        work_item: format!(
+            "f32 matrix multiply {0}x{0} by {0}x{0} (naive, one thread)",
+            w.work_size
+        ),
+        agents: w.agents,
+        pause_us: w.pause.as_secs_f64() * 1e6,
+        seconds_per_mode: w.per_mode.as_secs_f64(),
+        none,
+        events,
+        busy_poll,
+        hybrid,
+    })
+}
