@@ -4,8 +4,8 @@
 use super::{MotionError, MotionModel, Terminator, Variant};
 use crate::scene::featurizer::FeatureBatch;
 use crate::schema::{INPUTS, OUTPUT, PASSIVE_INPUTS, SCHEMA_ID, T_F, T_H};
-use ort::session::{RunOptions, Session};
-use ort::value::{TensorElementType, TensorRef, ValueType};
+use ort::session::{HasSelectedOutputs, OutputSelector, RunOptions, Session, SessionInputValue};
+use ort::value::{Tensor, TensorElementType, TensorRef, ValueType};
 use std::path::Path;
 use std::sync::{Arc, OnceLock};
 
@@ -67,6 +67,56 @@ pub struct OrtSettings {
     pub spinning: bool,
 }
 
+/// ONNX Runtime's graph optimisation levels (`GraphOptimizationLevel`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum OptLevel {
+    /// No graph optimisation.
+    Disable,
+    /// Level 1: constant folding, redundant node elimination, simple fusions.
+    Basic,
+    /// Level 2: also complex fusions (attention, GELU, layer norm, MatMul + Add …).
+    Extended,
+    /// Level 3: also layout optimisations (NCHWc).
+    Layout,
+    /// Every optimisation (ONNX Runtime's default).
+    All,
+}
+
+impl From<OptLevel> for ort::session::builder::GraphOptimizationLevel {
+    fn from(l: OptLevel) -> Self {
+        use ort::session::builder::GraphOptimizationLevel as G;
+        match l {
+            OptLevel::Disable => G::Disable,
+            OptLevel::Basic => G::Level1,
+            OptLevel::Extended => G::Level2,
+            OptLevel::Layout => G::Level3,
+            OptLevel::All => G::All,
+        }
+    }
+}
+
+/// Session options beyond the thread settings. [`OrtTuning::default`] is what hilod runs with,
+/// chosen by measurement (`docs/ort-tuning.md`, `HILO_ORT_SWEEP=1 cargo bench --bench model`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct OrtTuning {
+    /// Graph optimisation level.
+    pub optimization: OptLevel,
+    /// Memory pattern planning (re-planned, and so mostly lost, whenever the batch size changes).
+    pub memory_pattern: bool,
+    /// Pre-packed weights (`session.disable_prepacking` = 0).
+    pub prepacking: bool,
+}
+
+impl Default for OrtTuning {
+    fn default() -> Self {
+        Self {
+            optimization: OptLevel::All,
+            memory_pattern: false,
+            prepacking: true,
+        }
+    }
+}
+
 static ORT_ENV: OnceLock<Result<ort::environment::Environment, String>> = OnceLock::new();
 
 /// Loads ONNX Runtime from `lib` once per process.
@@ -92,6 +142,7 @@ pub struct OnnxMotion {
     session: Session,
     options: Arc<RunOptions>,
     names: Vec<&'static str>,
+    preallocated: Option<(usize, RunOptions<HasSelectedOutputs>)>,
 }
 
 struct OrtTerminator(Arc<RunOptions>);
@@ -123,11 +174,22 @@ fn short_hash(bytes: &[u8]) -> String {
 }
 
 impl OnnxMotion {
-    /// Loads `path`, checks it against the feature schema and warms it up.
+    /// Loads `path`, checks it against the feature schema and warms it up, with hilod's session
+    /// options ([`OrtTuning::default`]).
     pub fn load(
         env: &ort::environment::Environment,
         path: &Path,
         settings: OrtSettings,
+    ) -> Result<Self, ModelError> {
+        Self::load_tuned(env, path, settings, OrtTuning::default())
+    }
+
+    /// [`OnnxMotion::load`] with the given session options (to measure them).
+    pub fn load_tuned(
+        env: &ort::environment::Environment,
+        path: &Path,
+        settings: OrtSettings,
+        tuning: OrtTuning,
     ) -> Result<Self, ModelError> {
         let p = path.display().to_string();
         let load = |msg: String| ModelError::Load {
@@ -145,7 +207,15 @@ impl OnnxMotion {
                 b.with_intra_op_spinning(settings.spinning)
                     .map_err(Into::into)
             })
-            .and_then(|b| b.with_memory_pattern(false).map_err(Into::into))
+            .and_then(|b| {
+                b.with_memory_pattern(tuning.memory_pattern)
+                    .map_err(Into::into)
+            })
+            .and_then(|b| b.with_prepacking(tuning.prepacking).map_err(Into::into))
+            .and_then(|b| {
+                b.with_optimization_level(tuning.optimization.into())
+                    .map_err(Into::into)
+            })
             .map_err(|e: ort::Error| load(e.to_string()))?
             .commit_from_memory(&bytes)
             .map_err(|e| load(e.to_string()))?;
@@ -166,6 +236,7 @@ impl OnnxMotion {
             session,
             options,
             names: INPUTS[..n_inputs].iter().map(|i| i.name).collect(),
+            preallocated: None,
         };
         model.warm_up().map_err(|e| ModelError::Warmup {
             path: p,
@@ -296,6 +367,90 @@ fn validate(session: &Session, path: &str) -> Result<Variant, ModelError> {
     Ok(variant)
 }
 
+fn run_err(e: ort::Error) -> MotionError {
+    MotionError::Run(e.to_string())
+}
+
+/// The model inputs named `names`, viewing the batch's buffers (no copy).
+fn input_values<'b>(
+    names: &[&'static str],
+    batch: &'b FeatureBatch,
+) -> Result<Vec<(&'static str, SessionInputValue<'b>)>, MotionError> {
+    let b = batch.rows;
+    let mut inputs = Vec::with_capacity(names.len());
+    for spec in INPUTS.iter().filter(|s| names.contains(&s.name)) {
+        let mut shape = Vec::with_capacity(1 + spec.dims.len());
+        shape.push(b as i64);
+        shape.extend(spec.dims.iter().map(|&d| d as i64));
+        let value: SessionInputValue<'b> = if spec.int64 {
+            let data = batch
+                .i64_input(spec.name)
+                .expect("schema input names are the batch's: this is a bug");
+            TensorRef::from_array_view((shape, data))
+                .map_err(run_err)?
+                .into()
+        } else {
+            let data = batch
+                .f32_input(spec.name)
+                .expect("schema input names are the batch's: this is a bug");
+            TensorRef::from_array_view((shape, data))
+                .map_err(run_err)?
+                .into()
+        };
+        inputs.push((spec.name, value));
+    }
+    Ok(inputs)
+}
+
+/// Checks the output's shape against a batch of `b` rows and copies it into `out`.
+fn copy_output(
+    outputs: &ort::session::SessionOutputs<'_>,
+    b: usize,
+    out: &mut Vec<f32>,
+) -> Result<(), MotionError> {
+    let (shape, data) = outputs[OUTPUT]
+        .try_extract_tensor::<f32>()
+        .map_err(run_err)?;
+    if shape.len() != 3 || shape[0] as usize != b || shape[1] as usize != T_F || shape[2] != 2 {
+        return Err(MotionError::OutputShape(shape.iter().copied().collect()));
+    }
+    out.clear();
+    out.extend_from_slice(data);
+    Ok(())
+}
+
+impl OnnxMotion {
+    /// Measurement only (`benches/model.rs`, `docs/ort-tuning.md`): [`MotionModel::run`] with the
+    /// output tensor pre-allocated for this batch size and reused while the size repeats
+    /// (`OutputSelector::preallocate`). hilod does not use it: such run options are not `Sync`,
+    /// so the guard's terminator could not reach them, and it measured no faster.
+    pub fn run_preallocated(
+        &mut self,
+        batch: &FeatureBatch,
+        out: &mut Vec<f32>,
+    ) -> Result<(), MotionError> {
+        let b = batch.rows;
+        if self.preallocated.as_ref().is_none_or(|(n, _)| *n != b) {
+            let tensor =
+                Tensor::<f32>::new(self.session.allocator(), [b, T_F, 2]).map_err(run_err)?;
+            let options = RunOptions::new()
+                .map_err(run_err)?
+                .with_outputs(OutputSelector::default().preallocate(OUTPUT, tensor));
+            self.preallocated = Some((b, options));
+        }
+        let inputs = input_values(&self.names, batch)?;
+        let (_, options) = self
+            .preallocated
+            .as_ref()
+            .expect("set above: this is a bug");
+        let outputs = self
+            .session
+            .run_with_options(inputs, options)
+            .map_err(run_err)?;
+        copy_output(&outputs, b, out)
+    }
+}
+
 impl MotionModel for OnnxMotion {
     fn id(&self) -> &str {
         &self.id
@@ -306,42 +461,12 @@ impl MotionModel for OnnxMotion {
     }
 
     fn run(&mut self, batch: &FeatureBatch, out: &mut Vec<f32>) -> Result<(), MotionError> {
-        let b = batch.rows;
-        let err = |e: ort::Error| MotionError::Run(e.to_string());
-        let mut inputs: Vec<(&str, ort::session::SessionInputValue<'_>)> =
-            Vec::with_capacity(self.names.len());
-        for spec in INPUTS.iter().filter(|s| self.names.contains(&s.name)) {
-            let mut shape = Vec::with_capacity(1 + spec.dims.len());
-            shape.push(b as i64);
-            shape.extend(spec.dims.iter().map(|&d| d as i64));
-            let value: ort::session::SessionInputValue<'_> = if spec.int64 {
-                let data = batch
-                    .i64_input(spec.name)
-                    .expect("schema input names are the batch's: this is a bug");
-                TensorRef::from_array_view((shape, data))
-                    .map_err(err)?
-                    .into()
-            } else {
-                let data = batch
-                    .f32_input(spec.name)
-                    .expect("schema input names are the batch's: this is a bug");
-                TensorRef::from_array_view((shape, data))
-                    .map_err(err)?
-                    .into()
-            };
-            inputs.push((spec.name, value));
-        }
+        let inputs = input_values(&self.names, batch)?;
         let outputs = self
             .session
             .run_with_options(inputs, &*self.options)
-            .map_err(err)?;
-        let (shape, data) = outputs[OUTPUT].try_extract_tensor::<f32>().map_err(err)?;
-        if shape.len() != 3 || shape[0] as usize != b || shape[1] as usize != T_F || shape[2] != 2 {
-            return Err(MotionError::OutputShape(shape.iter().copied().collect()));
-        }
-        out.clear();
-        out.extend_from_slice(data);
-        Ok(())
+            .map_err(run_err)?;
+        copy_output(&outputs, batch.rows, out)
     }
 
     fn terminator(&self) -> Option<Box<dyn Terminator>> {

@@ -1,0 +1,333 @@
+//! One batched run of the shipped command-conditioned Wayformer
+//! (`models/onnx/wayformer-command.onnx`) through the daemon's own ONNX motion model
+//! ([`OnnxMotion`], validated and warmed up as hilod loads it, hilod's session options, one
+//! intra-op thread), per batch size, on real features: the featurizer's rows of a 1000-agent step
+//! on the default-scenario grid (`common`), the first B of them.
+//!
+//! Needs ONNX Runtime: `ORT_DYLIB_PATH` names the library (`source /tmp/env.sh`, or the venv's
+//! `onnxruntime/capi/libonnxruntime.so.*`). Without it the bench says so and runs nothing.
+//!
+//! `HILO_ORT_SWEEP=1 cargo bench --bench model` runs the ONNX Runtime tuning sweep of
+//! `docs/ort-tuning.md` instead: p50 / p99 of a run per session setting at B = 300, B = 1000
+//! and batch sizes varying step to step, printed as a Markdown table (`HILO_ORT_SWEEP_ROUNDS`,
+//! default 2, repeats the whole sweep, configurations interleaved).
+
+mod common;
+
+use common::{BenchScene, GridMap, Rng, prefix};
+use criterion::{BenchmarkId, Criterion, SamplingMode};
+use hilo_daemon::motion::MotionModel;
+use hilo_daemon::motion::onnx::{OnnxMotion, OptLevel, OrtSettings, OrtTuning, init_runtime};
+use hilo_daemon::scene::featurizer::FeatureBatch;
+use std::hint::black_box;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+/// The shipped command-conditioned model.
+const MODEL: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/models/onnx/wayformer-command.onnx"
+);
+
+/// Batch sizes of the criterion bench.
+const SIZES: [usize; 5] = [1, 10, 100, 300, 1000];
+
+/// hilod's defaults (`--threads 1`, no spinning).
+const HILOD: OrtSettings = OrtSettings {
+    intra_threads: 1,
+    spinning: false,
+};
+
+fn ort_lib() -> Option<PathBuf> {
+    match std::env::var_os("ORT_DYLIB_PATH") {
+        Some(p) if !p.is_empty() => Some(PathBuf::from(p)),
+        _ => None,
+    }
+}
+
+/// The featurizer's rows of a 1000-agent step.
+fn features() -> FeatureBatch {
+    let scene = BenchScene::new(&GridMap::new(), 1000, 7);
+    eprintln!("model: features of {}", scene.summary());
+    scene.features()
+}
+
+fn load(lib: &Path, settings: OrtSettings, tuning: OrtTuning) -> OnnxMotion {
+    let env = init_runtime(lib).unwrap_or_else(|e| panic!("{e}"));
+    OnnxMotion::load_tuned(env, Path::new(MODEL), settings, tuning)
+        .unwrap_or_else(|e| panic!("{e}"))
+}
+
+fn model_runs(c: &mut Criterion, lib: &Path) {
+    let full = features();
+    let mut model = load(lib, HILOD, OrtTuning::default());
+    let mut group = c.benchmark_group("model_run");
+    group.sampling_mode(SamplingMode::Flat);
+    let mut out = Vec::new();
+    for b in SIZES {
+        let mut batch = FeatureBatch::default();
+        prefix(&full, b, &mut batch);
+        model.run(&batch, &mut out).expect("model run");
+        group.bench_with_input(BenchmarkId::from_parameter(b), &b, |bench, _| {
+            bench.iter(|| {
+                model.run(black_box(&batch), &mut out).expect("model run");
+                black_box(out.len());
+            })
+        });
+    }
+    group.finish();
+}
+
+/// One configuration of the sweep.
+struct Config {
+    name: &'static str,
+    settings: OrtSettings,
+    tuning: OrtTuning,
+    preallocated: bool,
+}
+
+fn configs() -> Vec<Config> {
+    let base = OrtTuning {
+        optimization: OptLevel::All,
+        memory_pattern: false,
+        prepacking: true,
+    };
+    let one = HILOD;
+    let two = OrtSettings {
+        intra_threads: 2,
+        spinning: false,
+    };
+    let two_spin = OrtSettings {
+        intra_threads: 2,
+        spinning: true,
+    };
+    let c = |name, settings, tuning, preallocated| Config {
+        name,
+        settings,
+        tuning,
+        preallocated,
+    };
+    vec![
+        c(
+            "baseline: 1 thread, no spin, opt all, no mem pattern, prepack",
+            one,
+            base,
+            false,
+        ),
+        c("2 intra-op threads, no spin", two, base, false),
+        c("2 intra-op threads, spinning", two_spin, base, false),
+        c(
+            "memory pattern on",
+            one,
+            OrtTuning {
+                memory_pattern: true,
+                ..base
+            },
+            false,
+        ),
+        c(
+            "prepacking off",
+            one,
+            OrtTuning {
+                prepacking: false,
+                ..base
+            },
+            false,
+        ),
+        c(
+            "opt level: disable",
+            one,
+            OrtTuning {
+                optimization: OptLevel::Disable,
+                ..base
+            },
+            false,
+        ),
+        c(
+            "opt level: basic",
+            one,
+            OrtTuning {
+                optimization: OptLevel::Basic,
+                ..base
+            },
+            false,
+        ),
+        c(
+            "opt level: extended",
+            one,
+            OrtTuning {
+                optimization: OptLevel::Extended,
+                ..base
+            },
+            false,
+        ),
+        c(
+            "opt level: layout",
+            one,
+            OrtTuning {
+                optimization: OptLevel::Layout,
+                ..base
+            },
+            false,
+        ),
+        c("pre-allocated output", one, base, true),
+    ]
+}
+
+/// CPU time of every thread of this process so far (`/proc/self/task/*/schedstat`), ns.
+fn process_cpu_ns() -> u64 {
+    let Ok(tasks) = std::fs::read_dir("/proc/self/task") else {
+        return 0;
+    };
+    tasks
+        .filter_map(|t| std::fs::read_to_string(t.ok()?.path().join("schedstat")).ok())
+        .filter_map(|s| s.split_whitespace().next()?.parse::<u64>().ok())
+        .sum()
+}
+
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    let i = ((sorted.len() as f64 - 1.0) * q).round() as usize;
+    sorted[i.min(sorted.len() - 1)]
+}
+
+/// p50, p99 (ms) of the runs and the process CPU time per run (ms, pool threads included).
+struct Figures {
+    p50: f64,
+    p99: f64,
+    cpu: f64,
+}
+
+/// Times `runs` runs of `batches[seq[k]]`, `gap` apart.
+fn measure(
+    model: &mut OnnxMotion,
+    preallocated: bool,
+    batches: &[FeatureBatch],
+    seq: &[usize],
+    gap: Duration,
+    out: &mut Vec<f32>,
+) -> Figures {
+    let mut times = Vec::with_capacity(seq.len());
+    let cpu0 = process_cpu_ns();
+    for &k in seq {
+        let t = Instant::now();
+        if preallocated {
+            model.run_preallocated(&batches[k], out)
+        } else {
+            model.run(&batches[k], out)
+        }
+        .expect("model run");
+        times.push(t.elapsed().as_secs_f64() * 1e3);
+        if !gap.is_zero() {
+            std::thread::sleep(gap);
+        }
+    }
+    let cpu = (process_cpu_ns() - cpu0) as f64 / 1e6 / seq.len() as f64;
+    times.sort_by(f64::total_cmp);
+    Figures {
+        p50: percentile(&times, 0.5),
+        p99: percentile(&times, 0.99),
+        cpu,
+    }
+}
+
+fn sweep(lib: &Path) {
+    let rounds: usize = std::env::var("HILO_ORT_SWEEP_ROUNDS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(2);
+    let full = features();
+    // Fixed sizes, then a walk of ±3 agents a step over 270..=330 (agents entering and
+    // leaving), run every 5 ms as the model thread is idle between steps in hilod.
+    let (lo, hi) = (270usize, 330usize);
+    let mut batches: Vec<FeatureBatch> = Vec::new();
+    for b in [300usize, 1000].into_iter().chain(lo..=hi) {
+        let mut batch = FeatureBatch::default();
+        prefix(&full, b, &mut batch);
+        batches.push(batch);
+    }
+    let mut rng = Rng::new(11);
+    let mut b = 300usize;
+    let walk: Vec<usize> = (0..400)
+        .map(|_| {
+            b = (b as i64 + rng.below(7) as i64 - 3).clamp(lo as i64, hi as i64) as usize;
+            2 + b - lo
+        })
+        .collect();
+    let (warm, timed) = walk.split_at(100);
+    let distinct = {
+        let mut v = timed.to_vec();
+        v.sort();
+        v.dedup();
+        v.len()
+    };
+    let reference = {
+        let mut m = load(lib, HILOD, OrtTuning::default());
+        let mut out = Vec::new();
+        m.run(&batches[0], &mut out).expect("model run");
+        out
+    };
+    println!(
+        "ONNX Runtime sweep: {} at B = 300 (300 runs back to back), B = 1000 (100 runs), varying \
+         B ({} runs over {distinct} sizes in {lo}..={hi}, after 100 untimed, 5 ms apart); {} \
+         cores; {rounds} round(s)\n",
+        Path::new(MODEL).file_name().unwrap().to_string_lossy(),
+        timed.len(),
+        std::thread::available_parallelism().map_or(0, |n| n.get()),
+    );
+    println!(
+        "| round | configuration | B=300 p50 | B=300 p99 | B=1000 p50 | B=1000 p99 | varying p50 | \
+         varying p99 | CPU ms / run (varying) | max abs diff vs baseline |"
+    );
+    println!("|---|---|---|---|---|---|---|---|---|---|");
+    let mut out = Vec::new();
+    for round in 1..=rounds {
+        for cfg in configs() {
+            let mut model = load(lib, cfg.settings, cfg.tuning);
+            let p = cfg.preallocated;
+            let fixed300 = measure(&mut model, p, &batches, &[0; 300], Duration::ZERO, &mut out);
+            let diff = out
+                .iter()
+                .zip(&reference)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0f32, f32::max);
+            let fixed1000 = measure(&mut model, p, &batches, &[1; 100], Duration::ZERO, &mut out);
+            let gap = Duration::from_millis(5);
+            measure(&mut model, p, &batches, warm, gap, &mut out);
+            let varying = measure(&mut model, p, &batches, timed, gap, &mut out);
+            println!(
+                "| {round} | {} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.1e} |",
+                cfg.name,
+                fixed300.p50,
+                fixed300.p99,
+                fixed1000.p50,
+                fixed1000.p99,
+                varying.p50,
+                varying.p99,
+                varying.cpu,
+                diff,
+            );
+        }
+    }
+}
+
+fn main() {
+    let Some(lib) = ort_lib() else {
+        eprintln!(
+            "benches/model.rs: SKIPPED, nothing measured: ORT_DYLIB_PATH is not set. Point it at \
+             ONNX Runtime's shared library (the venv's onnxruntime/capi/libonnxruntime.so.*, or \
+             `source /tmp/env.sh`) to run the model bench."
+        );
+        return;
+    };
+    assert!(
+        Path::new(MODEL).is_file(),
+        "the shipped model {MODEL} is missing"
+    );
+    if std::env::var_os("HILO_ORT_SWEEP").is_some() {
+        sweep(&lib);
+        return;
+    }
+    let mut c = Criterion::default().configure_from_args();
+    model_runs(&mut c, &lib);
+    c.final_summary();
+}
