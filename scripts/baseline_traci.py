@@ -73,7 +73,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from hilo_np.features import Session, agent_paths, featurize, keep_commands, no_commands  # noqa: E402
+from hilo_np.features import Session, agent_paths, featurize, keep_commands  # noqa: E402
 from hilo_np.schema import INPUTS, T_H  # noqa: E402
 from hilo_np.sim import TraciSim  # noqa: E402
 

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .roadmap import RoadMap
-from .schema import (ACCELERATE, D_ATTR, D_HIST, D_MAP, D_NBR, D_PT, KEEP, K, L, L_SPACING, M, MAP_RADIUS,
+from .schema import (ACCELERATE, D_MAP, D_NBR, D_PT, KEEP, K, L, L_SPACING, M, MAP_RADIUS,
                      NBR_RADIUS, NONE_U32, ROUTE_LANES, SIGNAL_GREEN, SIGNAL_GREEN_MINOR, SIGNAL_RED,
                      SIGNAL_YELLOW, T_H, W, W_DT)
 
@@ -313,11 +313,6 @@ def keep_commands(m: RoadMap, a: Agents, paths: Paths) -> Commands:
     return Commands(maneuver, limit, wp, np.ones(b, dtype=bool))
 
 
-def no_commands(b: int) -> Commands:
-    return Commands(np.zeros(b, np.int64), np.zeros(b, np.float32), np.zeros((b, W, 2), np.float32),
-                    np.zeros(b, dtype=bool))
-
-
 def _one_hot(state: np.ndarray) -> np.ndarray:
     out = np.zeros(state.shape + (3,), dtype=np.float32)
     out[..., 0] = state == SIGNAL_RED
@@ -388,35 +383,26 @@ def featurize(sess: Session, a: Agents, paths: Paths, signals: np.ndarray, cmd: 
         out["nbr_key_ext"], out["nbr_idx_ext"], out["nbr_feat_ext"] = nkey, nbr_idx, nbr_feat
         out["nbr_count"] = np.isfinite(d).sum(1)
 
-    # Lanes: the path first (key -1 + k*1e-3), then the others within 40 m by distance.
-    rows, lanes, keys, s0s, order = [], [], [], [], []
-    for i in range(b):
-        n = int(paths.n[i])
-        pl = paths.lanes[i, :n].tolist()
-        for k, l in enumerate(pl):
-            rows.append(i)
-            lanes.append(l)
-            keys.append(f32(-1.0) + f32(k) * f32(1e-3))
-            s0s.append(paths.s0[i] if k == 0 else f32(0.0))
-            order.append(k)
-        others = [l for l in m.lanes_near(a.x[i], a.y[i], MAP_RADIUS) if l not in pl]
-        rows.extend([i] * len(others))
-        lanes.extend(others)
-        keys.extend([np.nan] * len(others))  # distances filled in below
-        s0s.extend([np.nan] * len(others))
-        order.extend(range(n, n + len(others)))
-    rows = np.array(rows, dtype=np.int64)
-    lanes = np.array(lanes, dtype=np.int64)
-    keys = np.array(keys, dtype=np.float32)
-    s0s = np.array(s0s, dtype=np.float32)
-    order = np.array(order, dtype=np.int64)
-    todo = np.isnan(keys)
-    if todo.any():
-        sp, _, dp = m.project(lanes[todo], np.stack([a.x[rows[todo]], a.y[rows[todo]]], 1))
-        keys[todo] = np.where(dp <= MAP_RADIUS, dp, np.nan)
-        s0s[todo] = sp
-    keep = ~np.isnan(keys)
-    rows, lanes, keys, s0s, order = rows[keep], lanes[keep], keys[keep], s0s[keep], order[keep]
+    # Lanes: the path first (key -1 + k*1e-3), then the others within 40 m by distance, in the
+    # daemon's candidate order (`MapIndex::lanes_near`) where distances are equal.
+    kidx = np.arange(MAX_PATH_LANES)
+    on_path = kidx[None, :] < paths.n[:, None]
+    prow = np.repeat(np.arange(b), paths.n)
+    pk = np.concatenate([kidx[:n] for n in paths.n]) if b else np.zeros(0, np.int64)
+    near = [m.lanes_near_array(a.x[i], a.y[i], MAP_RADIUS) for i in range(b)]
+    counts = np.array([len(x) for x in near], dtype=np.int64)
+    cand = np.concatenate(near) if b else np.zeros(0, np.int64)
+    crow = np.repeat(np.arange(b), counts)
+    corder = np.arange(len(cand)) - np.repeat(np.cumsum(counts) - counts, counts) + MAX_PATH_LANES
+    mine = ((cand[:, None] == paths.lanes[crow]) & on_path[crow]).any(1)
+    cand, crow, corder = cand[~mine], crow[~mine], corder[~mine]
+    sp, _, dp = m.project(cand, np.stack([a.x[crow], a.y[crow]], 1))
+    close = dp <= MAP_RADIUS
+    rows = np.concatenate([prow, crow[close]])
+    lanes = np.concatenate([paths.lanes[prow, pk], cand[close]])
+    keys = np.concatenate([(f32(-1.0) + pk.astype(np.float32) * f32(1e-3)).astype(np.float32), dp[close]])
+    s0s = np.concatenate([np.where(pk == 0, paths.s0[prow], f32(0.0)).astype(np.float32), sp[close]])
+    order = np.concatenate([pk, corder[close]])
     srt = np.lexsort((order, keys, rows))
     rows, lanes, keys, s0s = rows[srt], lanes[srt], keys[srt], s0s[srt]
     first = np.searchsorted(rows, np.arange(b))
@@ -437,15 +423,15 @@ def featurize(sess: Session, a: Agents, paths: Paths, signals: np.ndarray, cmd: 
     map_pts = np.zeros((b, mx, L, D_PT), dtype=np.float32)
     map_pts[cr, cm] = np.stack([qx, qy, ux, uy], -1)
     out["map_pts"] = np.ascontiguousarray(map_pts[:, :M])
-    # Signal at each polyline's end toward the route.
+    # Signal at each polyline's end toward the route: for a path lane the connection to the next
+    # path lane, otherwise (and for the path's last lane) the first signalled connection.
     pos = np.full(len(cr), -1, dtype=np.int64)
     for k in range(MAX_PATH_LANES):
         hit = (pos < 0) & (k < paths.n[cr]) & (paths.lanes[cr, k] == cl)
         pos[hit] = k
-    slot = m.first_slot[cl].copy()
-    for j in np.flatnonzero((pos >= 0) & (pos + 1 < paths.n[cr])):
-        nxt_lane = int(paths.lanes[cr[j], pos[j] + 1])
-        slot[j] = m.link_slot[int(cl[j])].get(nxt_lane, NONE_U32)
+    has_next = (pos >= 0) & (pos + 1 < paths.n[cr])
+    nxt_lane = paths.lanes[cr, np.minimum(pos + 1, MAX_PATH_LANES - 1)]
+    slot = np.where(has_next, m.link_slot_of(cl, nxt_lane), m.first_slot[cl])
     state = np.zeros(len(cr), dtype=np.int64)
     good = (slot != NONE_U32) & (slot < len(signals))
     state[good] = signals[slot[good]]

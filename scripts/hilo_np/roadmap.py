@@ -95,6 +95,10 @@ class RoadMap:
             for j, slot, _ in out:
                 d.setdefault(j, slot)
             self.link_slot.append(d)
+        # The same as sorted keys (lane * n + successor), for vectorised look-ups.
+        lk = sorted((i * n + j, s) for i, d in enumerate(self.link_slot) for j, s in d.items())
+        self._link_keys = np.array([k for k, _ in lk], dtype=np.int64)
+        self._link_slots = np.array([s for _, s in lk], dtype=np.int64)
         #: the first successor with a signal slot (the featurizer's fallback when no next lane).
         self.first_slot = np.array(
             [next((s for _, s, _ in su if s != NONE_U32), NONE_U32) for su in self.succ], dtype=np.int64
@@ -147,6 +151,11 @@ class RoadMap:
             self.cum[i, : len(p)] = c
         #: the daemon's lane length: the centreline's arc length, f32.
         self.length = self.cum[np.arange(n), self.npts - 1].copy()
+        # All arc lengths in one increasing f64 array (lane i's offset by i * 1e6 m, exact for
+        # f32 values), so that `at` finds segments with one searchsorted.
+        self._cum_start = np.concatenate([[0], np.cumsum(self.npts)[:-1]]).astype(np.int64)
+        self._cum_flat = np.concatenate(
+            [i * 1e6 + self.cum[i, : self.npts[i]].astype(np.float64) for i in range(n)])
         self._build_grid()
 
     # ---- geometry over many (lane, s) pairs -------------------------------------------------
@@ -158,14 +167,14 @@ class RoadMap:
         lanes, s = np.broadcast_arrays(np.asarray(lanes, dtype=np.int64), np.asarray(s, dtype=np.float32))
         s = np.clip(s, f32(0.0), self.length[lanes])
         n = self.npts[lanes]
-        cum = self.cum[lanes]  # S + (smax,)
-        i = (cum <= s[..., None]).sum(-1) - 1
-        i = np.minimum(np.maximum(i, 0), n - 2)
+        # i = number of arc lengths <= s, minus one: `binary_search_by` as `Lane::at` uses it.
+        i = np.searchsorted(self._cum_flat, lanes * 1e6 + s.astype(np.float64), side="right") - 1
+        i = np.minimum(np.maximum(i - self._cum_start[lanes], 0), n - 2)
         a = self.pts[lanes, i]
         b = self.pts[lanes, i + 1]
         seg = b - a
-        c0 = np.take_along_axis(cum, i[..., None], -1)[..., 0]
-        c1 = np.take_along_axis(cum, (i + 1)[..., None], -1)[..., 0]
+        c0 = self.cum[lanes, i]
+        c1 = self.cum[lanes, i + 1]
         ln = c1 - c0
         ok = ln > f32(1e-6)
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -203,6 +212,14 @@ class RoadMap:
         s = (self.cum[lanes, j] + t[r, j] * np.sqrt(len2[r, j])).astype(np.float32)
         return s, lat, dj.astype(np.float32)
 
+    def link_slot_of(self, lanes: np.ndarray, nexts: np.ndarray) -> np.ndarray:
+        """The signal slot of the connection `lanes` -> `nexts` (NONE_U32 if none or unsignalled)."""
+        key = np.asarray(lanes, np.int64) * self.n + np.asarray(nexts, np.int64)
+        i = np.minimum(np.searchsorted(self._link_keys, key), max(len(self._link_keys) - 1, 0))
+        if len(self._link_keys) == 0:
+            return np.full(key.shape, NONE_U32, dtype=np.int64)
+        return np.where(self._link_keys[i] == key, self._link_slots[i], NONE_U32)
+
     # ---- the grid ----------------------------------------------------------------------------
 
     @staticmethod
@@ -223,6 +240,7 @@ class RoadMap:
                     cell.append(i)
         self.grid = grid
         self._near_cache: dict[tuple[int, int, int], list[int]] = {}
+        self._near_arrays: dict[tuple[int, int, int], np.ndarray] = {}
 
     def lanes_near(self, x: np.float32, y: np.float32, radius: float) -> list[int]:
         """`MapIndex::lanes_near`: lanes with a grid cell within `radius`, each once, in the daemon's
@@ -243,6 +261,15 @@ class RoadMap:
                         out.append(l)
         self._near_cache[key] = out
         return out
+
+    def lanes_near_array(self, x: np.float32, y: np.float32, radius: float) -> np.ndarray:
+        """`lanes_near` as an int64 array (cached per cell)."""
+        cx, cy = self.cell_of(x, y)
+        key = (cx, cy, int(math.ceil(f32(radius) / CELL)))
+        hit = self._near_arrays.get(key)
+        if hit is None:
+            hit = self._near_arrays[key] = np.array(self.lanes_near(x, y, radius), dtype=np.int64)
+        return hit
 
     def match_lane(self, x: np.float32, y: np.float32, heading: np.float32, max_dist: float) -> int | None:
         """`MapIndex::match_lane`: the nearest lane within `max_dist` going within 60 deg of `heading`."""

@@ -233,6 +233,8 @@ class TraciSim:
 
     def remove_arrived(self, sids: list[str]) -> None:
         for sid in sids:
+            # Unsubscribed first: SUMO would answer the next step's subscription with an error.
+            self.conn.vehicle.unsubscribe(sid)
             self.conn.vehicle.remove(sid, REMOVE_ARRIVED)
             del self.tracks[sid]
         if sids:
