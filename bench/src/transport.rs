@@ -3,7 +3,7 @@
 //! way the server waits costs CPU-bound work running beside it.
 //!
 //! - **Payload**: the real wire types. A request is a [`StepHeader`] and `N` [`AgentState`]s of a
-//!   synthetic scene ([`scene_agent`]), a reply a [`StepReplyHeader`] and `N` [`AgentControl`]s
+//!   synthetic scene ([`scene_agent`], filled from [`scene`] with two adds an agent), a reply a [`StepReplyHeader`] and `N` [`AgentControl`]s
 //!   ([`control_for`]: a function of every field of its agent, so the server really reads each one).
 //!   `payload_bytes` is the request's size, the same on every transport.
 //! - **Server loop**: one function (`serve`) generic over the transport: receive a request, read
@@ -13,8 +13,8 @@
 //! - **iceoryx2** uses the project's real services (`hilo_wire::service::step_service` and
 //!   `wake_service` under a unique prefix) and the real client (`hilo_wire::client::Client`, which
 //!   notifies the wake event after each request). The headline entry waits the way hilod and the
-//!   bridge do ([`ServerWait::Events`], [`ClientWait::Bridge`]); the entry's `variants` hold the
-//!   other ways (busy-poll, hybrid, a spinning client).
+//!   bridge do ([`ServerWait::Events`], [`ClientWait::Bridge`]) unless the options say otherwise;
+//!   the entry's `variants` hold the other ways (busy-poll, hybrid, a spinning client).
 //! - **Cost of waiting** (`waiting`): CPU-bound threads (a stand-in for inference) run beside a
 //!   server that waits by events, by spinning or by a hybrid, while a client sends steps at a
 //!   steady pace; their throughput against the same threads alone is the price of each way.
@@ -159,6 +159,10 @@ pub struct TransportOptions {
     pub pause: Duration,
     /// Spin window of the hybrid waiter.
     pub hybrid_spin: Duration,
+    /// How the server of the headline `iceoryx2` entry waits (default: as hilod, by events).
+    pub server_wait: ServerWait,
+    /// How the client of the headline `iceoryx2` entry waits (default: as the bridge).
+    pub client_wait: ClientWait,
     /// Also measure the other iceoryx2 ways of waiting (the entry's `variants`).
     pub iceoryx2_variants: bool,
     /// Longest wait for one reply before the run fails.
@@ -176,6 +180,8 @@ impl Default for TransportOptions {
             service_prefix: format!("hilo-bench-transport-{}", std::process::id()),
             pause: Duration::from_micros(100),
             hybrid_spin: Duration::from_micros(50),
+            server_wait: ServerWait::Events,
+            client_wait: ClientWait::Bridge,
             iceoryx2_variants: true,
             timeout: Duration::from_secs(2),
             waiting: Some(WaitingOptions::default()),
@@ -228,7 +234,9 @@ pub struct TransportResult {
 /// The three transports at one agent count.
 #[derive(Debug, Clone, Serialize)]
 pub struct AgentsResult {
-    /// iceoryx2, waiting as hilod and the bridge do (other ways in `variants`).
+    /// iceoryx2, waiting as [`TransportOptions::server_wait`] and
+    /// [`TransportOptions::client_wait`] say (default: as hilod and the bridge do; the other
+    /// ways in `variants`).
     pub iceoryx2: TransportResult,
     /// Unix domain stream socket.
     pub uds: TransportResult,
@@ -278,10 +286,9 @@ pub fn response_bytes(agents: usize) -> u64 {
     (size_of::<StepReplyHeader>() + agents * size_of::<AgentControl>()) as u64
 }
 
-/// Agent `i` of the synthetic scene at `step` (every field set, deterministic).
-pub fn scene_agent(i: usize, step: u64) -> AgentState {
-    let t = step as f32 * 0.1;
-    let s = (i as f32).mul_add(7.5, 10.0 * t);
+/// Agent `i` of the synthetic scene at step 0 (every field set, deterministic).
+pub fn base_agent(i: usize) -> AgentState {
+    let s = i as f32 * 7.5;
     let mut route = [0u32; ROUTE_LANES];
     for (k, r) in route.iter_mut().enumerate() {
         *r = ((i + k + 1) % 97) as u32;
@@ -293,7 +300,7 @@ pub fn scene_agent(i: usize, step: u64) -> AgentState {
         x: s,
         y: (i % 13) as f32 * 3.2,
         heading: (i % 628) as f32 * 0.01,
-        speed: 5.0 + (i % 11) as f32 + 0.01 * (step % 100) as f32,
+        speed: 5.0 + (i % 11) as f32,
         accel: 0.1 * (i % 5) as f32 - 0.2,
         yaw_rate: 0.001 * (i % 7) as f32,
         length: 4.0 + 0.1 * (i % 10) as f32,
@@ -302,6 +309,47 @@ pub fn scene_agent(i: usize, step: u64) -> AgentState {
         route_len: (i % (ROUTE_LANES + 1)) as u32,
         route,
     }
+}
+
+/// The synthetic scene of `agents` agents at step 0.
+pub fn scene(agents: usize) -> Vec<AgentState> {
+    (0..agents).map(base_agent).collect()
+}
+
+/// How the scene moves at a step: computed once per step, applied to each agent with two adds
+/// (a client fills its request from state it already has, as the bridge does from libsumo).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepMotion {
+    /// Added to `x` and `lane_pos`, m.
+    pub dx: f32,
+    /// Added to `speed`, m/s.
+    pub dv: f32,
+}
+
+impl StepMotion {
+    /// The motion of step `step`.
+    pub fn at(step: u64) -> Self {
+        Self {
+            dx: step as f32,
+            dv: 0.01 * (step % 100) as f32,
+        }
+    }
+
+    /// `base` moved to this step.
+    #[inline]
+    pub fn apply(self, base: &AgentState) -> AgentState {
+        AgentState {
+            x: base.x + self.dx,
+            lane_pos: base.lane_pos + self.dx,
+            speed: base.speed + self.dv,
+            ..*base
+        }
+    }
+}
+
+/// Agent `i` of the synthetic scene at `step`: what the clients send.
+pub fn scene_agent(i: usize, step: u64) -> AgentState {
+    StepMotion::at(step).apply(&base_agent(i))
 }
 
 /// Writes the header of bench step `step` of `agents` agents.
@@ -353,13 +401,15 @@ pub fn reply_header(h: &StepHeader, agents: usize) -> StepReplyHeader {
     }
 }
 
-/// Checks a reply to bench step `step` of `agents` agents: header fields and every control.
+/// Checks a reply to bench step `step` of the scene `base` (see [`scene`]): header fields and
+/// every control.
 pub fn verify_reply(
     step: u64,
-    agents: usize,
+    base: &[AgentState],
     h: &StepReplyHeader,
     controls: &[AgentControl],
 ) -> Result<()> {
+    let agents = base.len();
     ensure!(
         h.session == BENCH_SESSION && h.step == step,
         "reply to session {} step {}, expected session {BENCH_SESSION} step {step}",
@@ -372,8 +422,9 @@ pub fn verify_reply(
         controls.len(),
         h.from_expert
     );
-    for (i, c) in controls.iter().enumerate() {
-        let want = control_for(&scene_agent(i, step));
+    let m = StepMotion::at(step);
+    for (i, (c, b)) in controls.iter().zip(base).enumerate() {
+        let want = control_for(&m.apply(b));
         ensure!(
             *c == want,
             "step {step}: control {i} is {c:?}, expected {want:?}"
@@ -616,8 +667,9 @@ fn measure(
     opts: &TransportOptions,
 ) -> Result<TransportResult> {
     let total = opts.warmup + opts.round_trips;
+    let base = scene(agents);
     let samples = round_trips(transport, agents, total, opts, |step, h, c| {
-        verify_reply(step, agents, h, c)
+        verify_reply(step, &base, h, c)
     })?;
     ensure!(
         samples.rtt.len() == total && samples.server.len() == total,
@@ -652,29 +704,18 @@ fn measure(
 
 /// The iceoryx2 ways of waiting measured besides the headline one, by name.
 fn variants(opts: &TransportOptions) -> Vec<(&'static str, Transport)> {
-    vec![
-        (
-            "events+client-spin",
-            Transport::Iceoryx2 {
-                server: ServerWait::Events,
-                client: ClientWait::Spin,
-            },
-        ),
-        (
-            "busy-poll",
-            Transport::Iceoryx2 {
-                server: ServerWait::BusyPoll,
-                client: ClientWait::Spin,
-            },
-        ),
-        (
-            "hybrid",
-            Transport::Iceoryx2 {
-                server: ServerWait::Hybrid(opts.hybrid_spin),
-                client: ClientWait::Bridge,
-            },
-        ),
+    let hybrid = ServerWait::Hybrid(opts.hybrid_spin);
+    [
+        ("events", ServerWait::Events, ClientWait::Bridge),
+        ("events+client-spin", ServerWait::Events, ClientWait::Spin),
+        ("busy-poll", ServerWait::BusyPoll, ClientWait::Spin),
+        ("hybrid", hybrid, ClientWait::Bridge),
+        ("hybrid+client-spin", hybrid, ClientWait::Spin),
     ]
+    .into_iter()
+    .filter(|&(_, server, client)| (server, client) != (opts.server_wait, opts.client_wait))
+    .map(|(name, server, client)| (name, Transport::Iceoryx2 { server, client }))
+    .collect()
 }
 
 /// Runs the whole comparison: for each agent count iceoryx2 (and its variants), UDS and TCP,
@@ -687,8 +728,12 @@ pub fn compare(opts: &TransportOptions) -> Result<TransportReport> {
         ensure!(n > 0, "agent counts must be at least 1");
         let uds = measure(Transport::Uds, n, opts).with_context(|| format!("UDS, {n} agents"))?;
         let tcp = measure(Transport::Tcp, n, opts).with_context(|| format!("TCP, {n} agents"))?;
-        let mut iox = measure(Transport::ICEORYX2, n, opts)
-            .with_context(|| format!("iceoryx2, {n} agents"))?;
+        let headline = Transport::Iceoryx2 {
+            server: opts.server_wait,
+            client: opts.client_wait,
+        };
+        let mut iox =
+            measure(headline, n, opts).with_context(|| format!("iceoryx2, {n} agents"))?;
         iox.p50_speedup_vs_uds = Some(uds.rtt_us.p50 / iox.rtt_us.p50);
         if opts.iceoryx2_variants {
             for (name, t) in variants(opts) {

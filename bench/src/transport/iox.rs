@@ -3,7 +3,7 @@
 
 use super::{
     ClientEnd, ClientWait, EVENT_TIMEOUT, Incoming, ReplyCheck, RunSamples, RunSpec, ServerEnd,
-    ServerWait, StepCheck, fill_header, run_pair, scene_agent, touch,
+    ServerWait, StepCheck, StepMotion, fill_header, run_pair, scene, touch,
 };
 use anyhow::{Context, Result, anyhow, bail};
 use hilo_wire::client::{Client, ClientConfig, StepResponse};
@@ -122,6 +122,7 @@ impl ServerEnd for IoxServer {
 /// The client end: `hilo_wire::client::Client` (writes in place, notifies the wake event).
 struct IoxClient {
     client: Client,
+    base: Vec<AgentState>,
     wait: ClientWait,
     timeout: Duration,
 }
@@ -156,12 +157,14 @@ impl ClientEnd for IoxClient {
         check: &mut ReplyCheck<'_>,
     ) -> Result<Duration> {
         let t0 = Instant::now();
+        let m = StepMotion::at(step);
+        let base = &self.base[..agents];
         let pending = self
             .client
             .send_step(agents, |h, out| {
                 fill_header(h, step, agents);
-                for (i, a) in out.iter_mut().enumerate() {
-                    *a = scene_agent(i, step);
+                for (a, b) in out.iter_mut().zip(base) {
+                    *a = m.apply(b);
                 }
             })
             .context("send step")?;
@@ -193,6 +196,7 @@ pub(super) fn run(
         || {
             Ok(IoxClient {
                 client: Client::connect(&cfg).context("iceoryx2 client ports")?,
+                base: scene(agents),
                 wait: client,
                 timeout,
             })

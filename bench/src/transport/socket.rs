@@ -4,8 +4,8 @@
 //! Frame: a little-endian `u32` byte count, then the header's bytes, then the slice's bytes.
 
 use super::{
-    ClientEnd, Incoming, ReplyCheck, RunSamples, RunSpec, ServerEnd, StepCheck, fill_header,
-    run_pair, scene_agent, touch,
+    ClientEnd, Incoming, ReplyCheck, RunSamples, RunSpec, ServerEnd, StepCheck, StepMotion,
+    fill_header, run_pair, scene, touch,
 };
 use anyhow::{Context, Result, anyhow, ensure};
 use hilo_wire::types::{AgentControl, AgentState, MAX_SIGNAL_SLOTS, StepHeader, StepReplyHeader};
@@ -180,6 +180,7 @@ impl<S: Read + Write> ServerEnd for StreamServer<S> {
 /// The client end of a stream.
 struct StreamClient<S> {
     stream: S,
+    base: Vec<AgentState>,
     header: Box<StepHeader>,
     agents: Vec<AgentState>,
     reply: Box<StepReplyHeader>,
@@ -190,6 +191,7 @@ impl<S> StreamClient<S> {
     fn new(stream: S, max_agents: usize) -> Self {
         Self {
             stream,
+            base: scene(max_agents),
             header: Box::default(),
             agents: Vec::with_capacity(max_agents),
             reply: Box::default(),
@@ -208,8 +210,9 @@ impl<S: Read + Write> ClientEnd for StreamClient<S> {
         let t0 = Instant::now();
         fill_header(&mut self.header, step, agents);
         self.agents.clear();
+        let m = StepMotion::at(step);
         self.agents
-            .extend((0..agents).map(|i| scene_agent(i, step)));
+            .extend(self.base[..agents].iter().map(|b| m.apply(b)));
         let len = frame_len(size_of::<StepHeader>() + size_of_val(&self.agents[..]))?;
         let mut bufs = [
             IoSlice::new(&len),

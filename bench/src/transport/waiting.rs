@@ -5,7 +5,7 @@
 //! that load are what it buys.
 
 use super::{
-    ClientWait, Length, Quantiles, RunSpec, ServerWait, TransportOptions, iox, quantiles,
+    ClientWait, Length, Quantiles, RunSpec, ServerWait, TransportOptions, iox, quantiles, scene,
     verify_reply,
 };
 use anyhow::{Context, Result, anyhow};
@@ -142,9 +142,9 @@ fn measure_mode(
                 pause: w.pause,
                 ..RunSpec::new(opts, w.agents, Length::Until(Instant::now() + w.per_mode))
             };
-            let agents = w.agents;
+            let base = scene(w.agents);
             iox::run(server, ClientWait::Bridge, &spec, &mut |step, h, c| {
-                verify_reply(step, agents, h, c)
+                verify_reply(step, &base, h, c)
             })
             .map(Some)
         }
