@@ -73,8 +73,7 @@ def recording(tmp_path_factory) -> tuple[dict, dict[str, np.ndarray]]:
         root = tmp_path_factory.mktemp("record") / "rec"
         run = subprocess.run(
             [str(BIN / "hilo-sumo"), "record", "--scenario", str(SCENARIO), "--steps", "300", "--seed", "1",
-             "--every", "10", "--out", str(root), "--hilod", str(BIN / "hilod"), "--no-progress",
-             "--service-prefix", f"hilo-baseline-test-{os.getpid()}"],
+             "--every", "10", "--out", str(root), "--hilod", str(BIN / "hilod"), "--no-progress"],
             capture_output=True, text=True, timeout=300)
         assert run.returncode == 0, run.stderr[-2000:]
     manifest, data = _load_dataset(root)
@@ -215,6 +214,59 @@ def test_numpy_features_reproduce_hilods_recorded_inputs(recording, observed):
     assert not failures, f"{len(failures)} mismatches, first: " + "\n".join(failures[:5])
     # Not vacuous: a real number of scenes, agents and free-road commands were compared.
     assert stats["scenes"] >= 10 and stats["rows"] >= 500 and stats["cmd_rows"] >= 100, stats
+
+
+def test_the_model_gives_the_same_controls_on_the_baselines_features(recording, observed):
+    """End to end: the ONNX model run on the baseline's tensors (with hilod's commands, which the
+    baseline ports only in part) gives the controls it gives on hilod's recorded tensors.
+
+    Left out: agents that see other polylines or neighbours than hilod's (the parity test checks
+    that those differ only inside a group of exactly equal distances cut at M or K: the daemon's
+    unstable selection picks which members make the cut) and the agents that have them as
+    neighbours. Agents that see the same items in another order must get the same controls: the
+    model is permutation invariant over polylines and neighbours."""
+    def same_sets(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Per row: whether the items (axis 1) of `x` and `y` are the same up to order."""
+        def canon(v):
+            o = np.lexsort(np.round(v, 2).transpose(2, 0, 1)[::-1], axis=-1)
+            return np.take_along_axis(v, o[..., None], 1)
+        return (np.abs(canon(x) - canon(y)) <= TOL).all((1, 2))
+
+    _, data = recording
+    _, dump = observed
+    model, names = baseline_traci.load_model(MODEL)
+    compared = left_out = 0
+    worst = 0.0
+    for f in sorted(dump.glob("step_*.npz")):
+        step = int(f.stem.split("_")[1])
+        rows = np.flatnonzero(data["step"] == step)
+        if len(rows) == 0 or np.any(data["perturb"][rows] != 0):
+            continue
+        z = dict(np.load(f))
+        pos = {int(a): i for i, a in enumerate(z["agent_id"])}
+        r = np.array([pos[int(a)] for a in data["agent_id"][rows]])
+        inv = np.empty_like(r)
+        inv[r] = np.arange(len(r))
+        theirs = {n: data[n][rows] for n in names}
+        theirs["nbr_idx"] = data["nbr_idx"][rows] - rows[0]  # a scene's rows are contiguous
+        mine = {n: z[n][r] for n in names}
+        mine["nbr_idx"] = inv[z["nbr_idx"][r]]
+        for n in ("cmd_maneuver", "cmd_waypoints", "cmd_attr"):
+            mine[n] = theirs[n]
+        items = lambda d: np.concatenate([d["map_pts"].reshape(len(r), 16, -1), d["map_attr"]], 2)  # noqa: E731
+        nbrs = lambda d: np.concatenate([d["nbr_idx"][..., None], d["nbr_feat"]], 2)  # noqa: E731
+        other = ~(same_sets(items(theirs), items(mine)) & same_sets(nbrs(theirs), nbrs(mine)))
+        affected = other | other[mine["nbr_idx"]].any(1)
+        a = model.run(None, theirs)[0]
+        b = model.run(None, mine)[0]
+        err = np.abs(a - b).reshape(len(r), -1).max(1)[~affected]
+        compared += len(err)
+        left_out += int(affected.sum())
+        if len(err):
+            worst = max(worst, float(err.max()))
+    print(f"\ncontrols: {compared} agents compared, worst |diff| {worst:.3g}; {left_out} left out (ties at the cut)")
+    assert compared >= 500 and compared >= 2 * left_out, (compared, left_out)
+    assert worst < 1e-4
 
 
 # ---- (b) a closed-loop run -----------------------------------------------------------------------
