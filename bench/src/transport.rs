@@ -509,8 +509,8 @@ fn serve<E: ServerEnd>(end: &mut E, stop: &AtomicBool) -> Result<Vec<Duration>> 
 enum Length {
     /// This many round trips.
     Count(usize),
-    /// Round trips until this instant.
-    Until(Instant),
+    /// Round trips for this long from the first one (at least one).
+    For(Duration),
 }
 
 /// One run: agent count, length and pacing.
@@ -592,12 +592,13 @@ fn drive<C: ClientEnd>(
 ) -> Result<Vec<Duration>> {
     let mut rtt = Vec::with_capacity(match spec.length {
         Length::Count(n) => n,
-        Length::Until(_) => 4096,
+        Length::For(_) => 4096,
     });
+    let start = Instant::now();
     for step in 1u64.. {
         match spec.length {
             Length::Count(n) if rtt.len() >= n => break,
-            Length::Until(t) if Instant::now() >= t => break,
+            Length::For(d) if step > 1 && start.elapsed() >= d => break,
             _ => {}
         }
         let d = client

@@ -89,7 +89,8 @@ fn finite(v: &serde_json::Value, what: &str) -> f64 {
 fn the_report_has_the_required_keys_and_finite_numbers() {
     let mut opts = options("report");
     opts.waiting = Some(WaitingOptions {
-        per_mode: Duration::from_millis(100),
+        per_mode: Duration::from_millis(50),
+        rounds: 2,
         inference_threads: 1,
         work_size: 32,
         agents: 5,

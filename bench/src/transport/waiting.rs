@@ -17,8 +17,10 @@ use std::time::{Duration, Instant};
 /// Settings of the cost-of-waiting measurement.
 #[derive(Debug, Clone)]
 pub struct WaitingOptions {
-    /// How long each way of waiting is measured.
+    /// How long each way of waiting is measured in each round.
     pub per_mode: Duration,
+    /// Rounds: the ways of waiting take turns, `per_mode` each, this many times.
+    pub rounds: usize,
     /// CPU-bound threads; 0 means one per core (what inference would use).
     pub inference_threads: usize,
     /// Side of the square `f32` matrices of one work item (one multiply).
@@ -32,7 +34,8 @@ pub struct WaitingOptions {
 impl Default for WaitingOptions {
     fn default() -> Self {
         Self {
-            per_mode: Duration::from_secs(1),
+            per_mode: Duration::from_millis(500),
+            rounds: 3,
             inference_threads: 0,
             work_size: 128,
             agents: 300,
@@ -72,7 +75,7 @@ pub struct WaitingReport {
     pub agents: usize,
     /// The client's pause between steps, µs.
     pub pause_us: f64,
-    /// Seconds per way of waiting.
+    /// Seconds per way of waiting, all rounds together.
     pub seconds_per_mode: f64,
     /// The threads with no server and no client.
     pub none: WaitingMode,
@@ -115,12 +118,36 @@ fn work(stop: &AtomicBool, n: usize) -> (Vec<Duration>, Duration) {
     (items, start.elapsed())
 }
 
-fn measure_mode(
+/// What one window of one way of waiting gave.
+#[derive(Default)]
+struct Window {
+    /// Every work item's time.
+    items: Vec<Duration>,
+    /// Seconds the work threads ran, summed over the threads.
+    thread_seconds: f64,
+    /// The client's round trips.
+    rtt: Vec<Duration>,
+}
+
+impl Window {
+    fn add(&mut self, other: Window) {
+        self.items.extend(other.items);
+        self.thread_seconds += other.thread_seconds;
+        self.rtt.extend(other.rtt);
+    }
+
+    fn items_per_s(&self, threads: usize) -> f64 {
+        self.items.len() as f64 / (self.thread_seconds / threads.max(1) as f64)
+    }
+}
+
+/// One window: the work threads beside a server waiting `wait` (or alone, for `None`).
+fn window(
     wait: Option<ServerWait>,
     opts: &TransportOptions,
     w: &WaitingOptions,
     threads: usize,
-) -> Result<(WaitingMode, f64)> {
+) -> Result<Window> {
     let stop = Arc::new(AtomicBool::new(false));
     let workers: Vec<_> = (0..threads)
         .map(|k| {
@@ -135,44 +162,34 @@ fn measure_mode(
     let run = match wait {
         None => {
             std::thread::sleep(w.per_mode);
-            Ok(None)
+            Ok(Vec::new())
         }
         Some(server) => {
             let spec = RunSpec {
                 pause: w.pause,
-                ..RunSpec::new(opts, w.agents, Length::Until(Instant::now() + w.per_mode))
+                ..RunSpec::new(opts, w.agents, Length::For(w.per_mode))
             };
             let base = scene(w.agents);
             iox::run(server, ClientWait::Bridge, &spec, &mut |step, h, c| {
                 verify_reply(step, &base, h, c)
             })
-            .map(Some)
+            .map(|s| s.rtt)
         }
     };
     stop.store(true, Ordering::Relaxed);
-    let mut items = Vec::new();
-    let mut elapsed = 0.0;
+    let mut out = Window::default();
     for t in workers {
         let (i, e) = t.join().map_err(|_| anyhow!("a work thread panicked"))?;
-        items.extend(i);
-        elapsed += e.as_secs_f64();
+        out.items.extend(i);
+        out.thread_seconds += e.as_secs_f64();
     }
-    let samples = run?;
-    let items_per_s = items.len() as f64 / (elapsed / threads.max(1) as f64);
-    Ok((
-        WaitingMode {
-            items_per_s,
-            relative_throughput: f64::NAN,
-            item_us: quantiles(&items),
-            rtt_us: samples.as_ref().map(|s| quantiles(&s.rtt)),
-            round_trips: samples.as_ref().map_or(0, |s| s.rtt.len()),
-            wait: wait.map_or_else(|| "no server".into(), ServerWait::describe),
-        },
-        items_per_s,
-    ))
+    out.rtt = run?;
+    Ok(out)
 }
 
-/// Measures the threads alone, then beside each way of waiting.
+/// Measures the threads alone and beside each way of waiting, the ways taking turns for
+/// [`WaitingOptions::rounds`] rounds, so that a change of the machine's other load falls on
+/// all of them alike.
 pub(super) fn measure(opts: &TransportOptions, w: &WaitingOptions) -> Result<WaitingReport> {
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let threads = if w.inference_threads == 0 {
@@ -180,17 +197,39 @@ pub(super) fn measure(opts: &TransportOptions, w: &WaitingOptions) -> Result<Wai
     } else {
         w.inference_threads
     };
-    let (mut none, base) = measure_mode(None, opts, w, threads).context("threads alone")?;
-    let with = |wait: ServerWait| -> Result<WaitingMode> {
-        let (mut m, ips) =
-            measure_mode(Some(wait), opts, w, threads).with_context(|| wait.describe())?;
-        m.relative_throughput = ips / base;
-        Ok(m)
+    let modes = [
+        None,
+        Some(ServerWait::Events),
+        Some(ServerWait::BusyPoll),
+        Some(ServerWait::Hybrid(opts.hybrid_spin)),
+    ];
+    let mut sums: Vec<Window> = modes.iter().map(|_| Window::default()).collect();
+    for _ in 0..w.rounds.max(1) {
+        for (mode, sum) in modes.iter().zip(&mut sums) {
+            let got = window(*mode, opts, w, threads).with_context(|| {
+                mode.map_or_else(|| "work threads alone".into(), ServerWait::describe)
+            })?;
+            sum.add(got);
+        }
+    }
+    let alone = sums[0].items_per_s(threads);
+    let mut results = modes.iter().zip(&sums).map(|(mode, sum)| {
+        let items_per_s = sum.items_per_s(threads);
+        WaitingMode {
+            items_per_s,
+            relative_throughput: items_per_s / alone,
+            item_us: quantiles(&sum.items),
+            rtt_us: mode.map(|_| quantiles(&sum.rtt)),
+            round_trips: sum.rtt.len(),
+            wait: mode.map_or_else(|| "no server".into(), ServerWait::describe),
+        }
+    });
+    let mut next = || {
+        results
+            .next()
+            .ok_or_else(|| anyhow!("a way of waiting was not measured"))
     };
-    let events = with(ServerWait::Events)?;
-    let busy_poll = with(ServerWait::BusyPoll)?;
-    let hybrid = with(ServerWait::Hybrid(opts.hybrid_spin))?;
-    none.relative_throughput = 1.0;
+    let (none, events, busy_poll, hybrid) = (next()?, next()?, next()?, next()?);
     Ok(WaitingReport {
         cores,
         inference_threads: threads,
@@ -200,7 +239,7 @@ pub(super) fn measure(opts: &TransportOptions, w: &WaitingOptions) -> Result<Wai
         ),
         agents: w.agents,
         pause_us: w.pause.as_secs_f64() * 1e6,
-        seconds_per_mode: w.per_mode.as_secs_f64(),
+        seconds_per_mode: w.per_mode.as_secs_f64() * w.rounds.max(1) as f64,
         none,
         events,
         busy_poll,
