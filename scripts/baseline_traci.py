@@ -57,7 +57,8 @@ percentiles, as hilo's summary.json computes them.
 
 `--observe` lets SUMO's drivers drive (nothing is placed, no model is run) and marks every vehicle
 controlled, as `hilo-sumo record` does; with `--dump DIR --dump-every N` it writes the features of
-every N-th step to `DIR/step_XXXXX.npz` (plus `agent_id`), for comparison with hilod's recording.
+every N-th step to `DIR/step_XXXXX.npz` (plus `agent_id` and the pose `x`, `y`, `heading`, and
+the rankings with their ties: see `features.featurize`), for comparison with hilod's recording.
 """
 
 from __future__ import annotations
@@ -151,18 +152,18 @@ def run(args: argparse.Namespace) -> dict:
             seen, ok = sess.ingest(k, req)
             rows = seen.take(ok)
             feats = None
-            if len(rows):
+            want_dump = dump is not None and k % args.dump_every == 0
+            if len(rows) and (want_dump or not args.observe):
                 paths = agent_paths(roadmap, rows)
                 cmd = keep_commands(roadmap, rows, paths)
                 if not args.observe:
                     # Commands only for the vehicles driven (all of them with --control all).
                     c = rows.controlled
                     cmd.valid &= c
-                want_dump = dump is not None and k % args.dump_every == 0
-                if not args.observe or want_dump:
-                    feats = featurize(sess, rows, paths, signals, cmd, debug=want_dump)
-                if want_dump and feats is not None:
-                    np.savez(dump / f"step_{k:05d}.npz", agent_id=rows.id, **feats)
+                feats = featurize(sess, rows, paths, signals, cmd, debug=want_dump)
+                if want_dump:
+                    np.savez(dump / f"step_{k:05d}.npz", agent_id=rows.id, x=rows.x, y=rows.y,
+                             heading=rows.heading, **feats)
             t2 = time.perf_counter()
 
             controls = None

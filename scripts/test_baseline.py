@@ -8,6 +8,11 @@ real onnxruntime.
     recording is the integration tests' (`HILO_DATASET`, default `build/dataset-ci`, made by
     `tests/record.rs`: default scenario, seed 1, 400 steps, every other scene perturbed; only the
     unperturbed scenes are compared); without it one is recorded here with `target/release`.
+    SUMO over TraCI and over libsumo run the same simulation bit for bit (every pose is checked
+    for exact equality), so the comparison is exact up to f32 rounding (1e-3 abs tolerance;
+    measured: 1e-6 on histories, 6e-5 m on waypoints at world coordinates of ~1 km). The one
+    freedom allowed is the daemon's: neighbours and polylines at exactly equal distances, when
+    there are more than 16 candidates, come in the order of Rust's unstable selection.
 (b) A short closed-loop run on the default scenario: the model drives every vehicle, every control
     is finite and applied, and the timing JSON has its keys.
 
@@ -49,7 +54,7 @@ def _load_dataset(root: Path) -> tuple[dict, dict[str, np.ndarray]]:
     """Every shard of a `hilo.dataset.v1` recording concatenated; `nbr_id` = neighbours' agent ids."""
     manifest = json.loads((root / "manifest.json").read_text())
     names = ["agent_hist", "agent_attr", "nbr_idx", "nbr_feat", "map_pts", "map_attr", "cmd_maneuver",
-             "cmd_waypoints", "cmd_attr", "agent_id", "step", "perturb"]
+             "cmd_waypoints", "cmd_attr", "agent_id", "step", "perturb", "origin"]
     parts: dict[str, list[np.ndarray]] = {n: [] for n in names}
     base = 0
     for shard in manifest["shards"]:
@@ -174,6 +179,12 @@ def test_numpy_features_reproduce_hilods_recorded_inputs(recording, observed):
         assert set(mine) == set(ids.tolist()), f"step {step}: agents differ: {set(mine) ^ set(ids.tolist())}"
         r = np.array([mine[int(a)] for a in ids])
         stats["rows"] += len(rows)
+        # TraCI and libsumo run the same simulation bit for bit: every pose hilod saw (the origin of
+        # each row's frame, f32 widened to f64) is exactly the one the baseline read.
+        for n, col in (("x", 0), ("y", 1), ("heading", 2)):
+            same = z[n][r].astype(np.float64) == data["origin"][rows, col]
+            if not same.all():
+                failures.append(f"step {step}: {n} of {int((~same).sum())} agents not bit-identical")
         # Tensors without ranking: elementwise.
         for name in ("agent_hist", "agent_attr"):
             err = np.abs(data[name][rows].astype(np.float64) - z[name][r]).reshape(len(rows), -1).max(1)
