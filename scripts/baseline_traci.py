@@ -222,6 +222,15 @@ def run(args: argparse.Namespace) -> dict:
         "python_step_ms": percentiles(step_ms),
         "stages_ms": {s: percentiles(v)["p50"] for s, v in stage_ms.items()},
         "stages_ms_p99": {s: percentiles(v)["p99"] for s, v in stage_ms.items()},
+        "stage_notes": {
+            "sumo_step": "simulationStep over TraCI, including the transfer of every vehicle's "
+                         "subscribed variables (returned with the step), and the reroutes after remaps",
+            "read": "parsing the subscription results, new vehicles' size and subscription, routes "
+                    "(getNextLinks) of vehicles that changed lane, arrivals, traffic-light states",
+            "features": "numpy: ingest, paths, keep-at-the-limit commands, the nine input tensors",
+            "model": "one onnxruntime run over every vehicle (1 intra-op thread)",
+            "apply": "bicycle model, moveToXY + setSpeed per vehicle over TraCI",
+        },
         "controlled_vehicle_steps": controlled_total,
         "placed_fraction": placed_total / controlled_total if controlled_total else 0.0,
         "controls": {"rows": model_rows, "finite_fraction": finite_rows / model_rows if model_rows else 0.0,
