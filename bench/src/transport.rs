@@ -3,8 +3,9 @@
 //! way the server waits costs CPU-bound work running beside it.
 //!
 //! - **Payload**: the real wire types. A request is a [`StepHeader`] and `N` [`AgentState`]s of a
-//!   synthetic scene ([`scene_agent`], filled from [`scene`] with two adds an agent), a reply a [`StepReplyHeader`] and `N` [`AgentControl`]s
-//!   ([`control_for`]: a function of every field of its agent, so the server really reads each one).
+//!   synthetic scene ([`scene_agent`], filled from [`scene`] with two adds an agent), a reply a
+//!   [`StepReplyHeader`] and `N` [`AgentControl`]s ([`control_for`]: a function of every field
+//!   of its agent, so the server really reads each one).
 //!   `payload_bytes` is the request's size, the same on every transport.
 //! - **Server loop**: one function (`serve`) generic over the transport: receive a request, read
 //!   every agent, write the `N` controls, reply. iceoryx2 reads the request and writes the reply in
@@ -103,6 +104,10 @@ pub enum ClientWait {
     Bridge,
     /// Spin on the pending response until it is there.
     Spin,
+    /// Spin, and send through the step service's client port directly instead of
+    /// `hilo_wire::client::Client` (each agent written once: `send_step` initialises every
+    /// agent before the fill writes it): the floor of the iceoryx2 round trip.
+    SpinRaw,
 }
 
 impl ClientWait {
@@ -115,6 +120,9 @@ impl ClientWait {
                 hilo_wire::client::POLL_SLEEP.as_micros()
             ),
             ClientWait::Spin => "spin on the pending response".into(),
+            ClientWait::SpinRaw => {
+                "spin; requests written once through the raw step client port".into()
+            }
         }
     }
 }
@@ -710,6 +718,11 @@ fn variants(opts: &TransportOptions) -> Vec<(&'static str, Transport)> {
         ("events", ServerWait::Events, ClientWait::Bridge),
         ("events+client-spin", ServerWait::Events, ClientWait::Spin),
         ("busy-poll", ServerWait::BusyPoll, ClientWait::Spin),
+        (
+            "busy-poll+raw-client",
+            ServerWait::BusyPoll,
+            ClientWait::SpinRaw,
+        ),
         ("hybrid", hybrid, ClientWait::Bridge),
         ("hybrid+client-spin", hybrid, ClientWait::Spin),
     ]

@@ -26,7 +26,7 @@ fn every_transport() -> Vec<Transport> {
         ServerWait::BusyPoll,
         ServerWait::Hybrid(Duration::from_micros(20)),
     ] {
-        for client in [ClientWait::Bridge, ClientWait::Spin] {
+        for client in [ClientWait::Bridge, ClientWait::Spin, ClientWait::SpinRaw] {
             all.push(Transport::Iceoryx2 { server, client });
         }
     }

@@ -11,6 +11,7 @@ use hilo_wire::service::{self, Ipc, ServiceNames};
 use hilo_wire::types::{AgentControl, AgentState, StepHeader, StepReplyHeader};
 use iceoryx2::active_request::ActiveRequest;
 use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::server::Server;
 use iceoryx2::prelude::*;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -119,33 +120,128 @@ impl ServerEnd for IoxServer {
     }
 }
 
-/// The client end: `hilo_wire::client::Client` (writes in place, notifies the wake event).
+/// The step service's client port, used directly by [`ClientWait::SpinRaw`].
+type StepClientPort =
+    iceoryx2::port::client::Client<Ipc, [AgentState], StepHeader, [AgentControl], StepReplyHeader>;
+
+/// What sends the requests.
+enum Sender {
+    /// `hilo_wire::client::Client::send_step`: the project's client (it initialises every agent
+    /// to the default, then the fill writes it).
+    Wire(Client),
+    /// The step service's client port and a wake notifier, each agent written once in place.
+    Raw {
+        port: StepClientPort,
+        wake: Notifier<Ipc>,
+        // Dropped last, after its ports.
+        _node: Node<Ipc>,
+    },
+}
+
+impl Sender {
+    fn connect(cfg: &ClientConfig, wait: ClientWait) -> Result<Self> {
+        if wait != ClientWait::SpinRaw {
+            return Ok(Self::Wire(
+                Client::connect(cfg).context("iceoryx2 client ports")?,
+            ));
+        }
+        let node = service::node(&cfg.name, false).context("client node")?;
+        let names = ServiceNames::new(&cfg.prefix);
+        let port = service::step_service(&node, &names)
+            .context("step service")?
+            .client_builder()
+            .initial_max_slice_len(cfg.max_agents.max(1))
+            .allocation_strategy(AllocationStrategy::Static)
+            .create()
+            .map_err(|e| anyhow!("step client: {e:?}"))?;
+        let wake = service::wake_service(&node, &names)
+            .context("wake service")?
+            .notifier_builder()
+            .create()
+            .map_err(|e| anyhow!("wake notifier: {e:?}"))?;
+        Ok(Self::Raw {
+            port,
+            wake,
+            _node: node,
+        })
+    }
+}
+
+/// The client end.
 struct IoxClient {
-    client: Client,
+    sender: Sender,
     base: Vec<AgentState>,
     wait: ClientWait,
     timeout: Duration,
 }
 
-impl IoxClient {
-    fn wait_reply(&self, pending: &hilo_wire::client::PendingStep) -> Result<StepResponse> {
-        let deadline = pending.sent() + self.timeout;
-        let reply = match self.wait {
-            ClientWait::Bridge => pending.wait_response(deadline).map_err(anyhow::Error::from),
-            ClientWait::Spin => loop {
-                if let Some(r) = pending.try_receive()? {
-                    break Ok(r);
-                }
-                if Instant::now() >= deadline {
-                    break Err(anyhow!("no reply within {:?}", self.timeout));
-                }
-                core::hint::spin_loop();
-            },
-        };
-        if reply.is_err() && !pending.reached_a_server() {
-            bail!("the request reached no iceoryx2 server");
+/// Spins on `receive` until it gives a reply or `deadline` passes.
+fn spin_for<T>(
+    deadline: Instant,
+    mut receive: impl FnMut() -> Result<Option<T>>,
+) -> Result<Option<T>> {
+    loop {
+        if let Some(r) = receive()? {
+            return Ok(Some(r));
         }
-        reply
+        if Instant::now() >= deadline {
+            return Ok(None);
+        }
+        core::hint::spin_loop();
+    }
+}
+
+impl IoxClient {
+    /// Sends step `step` and waits for its reply.
+    fn exchange(&self, step: u64, agents: usize) -> Result<StepResponse> {
+        let m = StepMotion::at(step);
+        let base = &self.base[..agents];
+        let no_reply = || anyhow!("no reply within {:?}", self.timeout);
+        match &self.sender {
+            Sender::Wire(client) => {
+                let pending = client
+                    .send_step(agents, |h, out| {
+                        fill_header(h, step, agents);
+                        for (a, b) in out.iter_mut().zip(base) {
+                            *a = m.apply(b);
+                        }
+                    })
+                    .context("send step")?;
+                let deadline = pending.sent() + self.timeout;
+                let reply = match self.wait {
+                    ClientWait::Bridge => {
+                        pending.wait_response(deadline).map_err(anyhow::Error::from)
+                    }
+                    ClientWait::Spin | ClientWait::SpinRaw => {
+                        spin_for(deadline, || Ok(pending.try_receive()?))?.ok_or_else(no_reply)
+                    }
+                };
+                if reply.is_err() && !pending.reached_a_server() {
+                    bail!("the request reached no iceoryx2 server");
+                }
+                reply
+            }
+            Sender::Raw { port, wake, .. } => {
+                let mut req = port
+                    .loan_slice_uninit(agents)
+                    .map_err(|e| anyhow!("step loan: {e:?}"))?;
+                // As `hilo_wire::client::Client::send_step`: the header is written in place.
+                fill_header(req.user_header_mut(), step, agents);
+                let req = req.write_from_fn(|i| m.apply(&base[i]));
+                let pending = req.send().map_err(|e| anyhow!("step send: {e:?}"))?;
+                let _ = wake.notify();
+                let deadline = Instant::now() + self.timeout;
+                let reply = spin_for(deadline, || {
+                    pending
+                        .receive()
+                        .map_err(|e| anyhow!("step receive: {e:?}"))
+                })?;
+                if reply.is_none() && pending.number_of_server_connections() == 0 {
+                    bail!("the request reached no iceoryx2 server");
+                }
+                reply.ok_or_else(no_reply)
+            }
+        }
     }
 }
 
@@ -157,18 +253,7 @@ impl ClientEnd for IoxClient {
         check: &mut ReplyCheck<'_>,
     ) -> Result<Duration> {
         let t0 = Instant::now();
-        let m = StepMotion::at(step);
-        let base = &self.base[..agents];
-        let pending = self
-            .client
-            .send_step(agents, |h, out| {
-                fill_header(h, step, agents);
-                for (a, b) in out.iter_mut().zip(base) {
-                    *a = m.apply(b);
-                }
-            })
-            .context("send step")?;
-        let reply = self.wait_reply(&pending)?;
+        let reply = self.exchange(step, agents)?;
         let touched = touch(reply.payload());
         let rtt = t0.elapsed();
         std::hint::black_box(touched);
@@ -195,7 +280,7 @@ pub(super) fn run(
         move |_stop: &AtomicBool| IoxServer::create(&prefix, agents, server),
         || {
             Ok(IoxClient {
-                client: Client::connect(&cfg).context("iceoryx2 client ports")?,
+                sender: Sender::connect(&cfg, client)?,
                 base: scene(agents),
                 wait: client,
                 timeout,
