@@ -221,6 +221,9 @@ pub struct TransportResult {
     pub mean: f64,
     /// Bytes of one reply (`StepReplyHeader` + `N` × `AgentControl`).
     pub response_bytes: u64,
+    /// Client side: from the start of the fill to the request sent and the server notified
+    /// (fill in place and send for iceoryx2; fill, then the copy into the kernel for sockets), µs.
+    pub send_us: Quantiles,
     /// Server side: from holding the request to the reply sent (reading every agent, writing
     /// every control, sending; the sockets' receive copy is not in it), µs.
     pub server_us: Quantiles,
@@ -280,6 +283,8 @@ impl Serialize for TransportReport {
 pub struct RunSamples {
     /// Client-side round trips, in order.
     pub rtt: Vec<Duration>,
+    /// Client-side sending part of each round trip (fill and send), in order.
+    pub send: Vec<Duration>,
     /// Server-side handling times, in order.
     pub server: Vec<Duration>,
 }
@@ -488,7 +493,16 @@ trait ClientEnd {
         step: u64,
         agents: usize,
         check: &mut ReplyCheck<'_>,
-    ) -> Result<Duration>;
+    ) -> Result<Timing>;
+}
+
+/// Times of one round trip, client side.
+#[derive(Debug, Clone, Copy)]
+struct Timing {
+    /// From the start of the fill to having read every control of the reply.
+    rtt: Duration,
+    /// From the start of the fill to the request sent (and the server notified).
+    send: Duration,
 }
 
 /// The server loop, the same for every transport: receive, read every agent, write the controls,
@@ -575,7 +589,7 @@ where
             serve(&mut end, &server_stop)
         })
         .with_context(|| format!("cannot start the {name} server thread"))?;
-    let client_side = (|| -> Result<Vec<Duration>> {
+    let client_side = (|| -> Result<Vec<Timing>> {
         let mut client = make_client().with_context(|| format!("{name} client"))?;
         ready_rx
             .recv_timeout(Duration::from_secs(10))
@@ -587,9 +601,13 @@ where
     let server_side = server
         .join()
         .map_err(|_| anyhow!("the {name} server thread panicked"))?;
-    let rtt = client_side?;
+    let timings = client_side?;
     let server = server_side.with_context(|| format!("{name} server"))?;
-    Ok(RunSamples { rtt, server })
+    Ok(RunSamples {
+        rtt: timings.iter().map(|t| t.rtt).collect(),
+        send: timings.iter().map(|t| t.send).collect(),
+        server,
+    })
 }
 
 /// Drives `client` for `spec`, checking every reply.
@@ -597,7 +615,7 @@ fn drive<C: ClientEnd>(
     client: &mut C,
     spec: &RunSpec,
     check: &mut StepCheck<'_>,
-) -> Result<Vec<Duration>> {
+) -> Result<Vec<Timing>> {
     let mut rtt = Vec::with_capacity(match spec.length {
         Length::Count(n) => n,
         Length::For(_) => 4096,
@@ -681,7 +699,7 @@ fn measure(
         verify_reply(step, &base, h, c)
     })?;
     ensure!(
-        samples.rtt.len() == total && samples.server.len() == total,
+        samples.rtt.len() == total && samples.send.len() == total && samples.server.len() == total,
         "{} round trips and {} served, expected {total}",
         samples.rtt.len(),
         samples.server.len()
@@ -702,6 +720,7 @@ fn measure(
         max: us.last().copied().unwrap_or(f64::NAN),
         mean: us.iter().sum::<f64>() / us.len().max(1) as f64,
         response_bytes: response_bytes(agents),
+        send_us: quantiles(&samples.send[opts.warmup..]),
         server_us: quantiles(&samples.server[opts.warmup..]),
         wait,
         client_wait,

@@ -55,6 +55,11 @@ fn every_transport_answers_each_agent_with_the_control_computed_from_it() {
         assert_eq!(seen, vec![1, 2, 3, 4, 5], "{t:?}");
         assert_eq!(samples.rtt.len(), 5, "{t:?}");
         assert_eq!(samples.server.len(), 5, "{t:?}");
+        assert_eq!(samples.send.len(), 5, "{t:?}");
+        assert!(
+            samples.send.iter().zip(&samples.rtt).all(|(s, r)| s <= r),
+            "{t:?}"
+        );
     }
 }
 

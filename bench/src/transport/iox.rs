@@ -3,7 +3,7 @@
 
 use super::{
     ClientEnd, ClientWait, EVENT_TIMEOUT, Incoming, ReplyCheck, RunSamples, RunSpec, ServerEnd,
-    ServerWait, StepCheck, StepMotion, fill_header, run_pair, scene, touch,
+    ServerWait, StepCheck, StepMotion, Timing, fill_header, run_pair, scene, touch,
 };
 use anyhow::{Context, Result, anyhow, bail};
 use hilo_wire::client::{Client, ClientConfig, StepResponse};
@@ -192,8 +192,8 @@ fn spin_for<T>(
 }
 
 impl IoxClient {
-    /// Sends step `step` and waits for its reply.
-    fn exchange(&self, step: u64, agents: usize) -> Result<StepResponse> {
+    /// Sends step `step` and waits for its reply; also returns when the request was sent.
+    fn exchange(&self, step: u64, agents: usize) -> Result<(StepResponse, Instant)> {
         let m = StepMotion::at(step);
         let base = &self.base[..agents];
         let no_reply = || anyhow!("no reply within {:?}", self.timeout);
@@ -207,7 +207,8 @@ impl IoxClient {
                         }
                     })
                     .context("send step")?;
-                let deadline = pending.sent() + self.timeout;
+                let sent = Instant::now();
+                let deadline = sent + self.timeout;
                 let reply = match self.wait {
                     ClientWait::Bridge => {
                         pending.wait_response(deadline).map_err(anyhow::Error::from)
@@ -219,7 +220,7 @@ impl IoxClient {
                 if reply.is_err() && !pending.reached_a_server() {
                     bail!("the request reached no iceoryx2 server");
                 }
-                reply
+                Ok((reply?, sent))
             }
             Sender::Raw { port, wake, .. } => {
                 let mut req = port
@@ -230,7 +231,8 @@ impl IoxClient {
                 let req = req.write_from_fn(|i| m.apply(&base[i]));
                 let pending = req.send().map_err(|e| anyhow!("step send: {e:?}"))?;
                 let _ = wake.notify();
-                let deadline = Instant::now() + self.timeout;
+                let sent = Instant::now();
+                let deadline = sent + self.timeout;
                 let reply = spin_for(deadline, || {
                     pending
                         .receive()
@@ -239,7 +241,7 @@ impl IoxClient {
                 if reply.is_none() && pending.number_of_server_connections() == 0 {
                     bail!("the request reached no iceoryx2 server");
                 }
-                reply.ok_or_else(no_reply)
+                Ok((reply.ok_or_else(no_reply)?, sent))
             }
         }
     }
@@ -251,14 +253,17 @@ impl ClientEnd for IoxClient {
         step: u64,
         agents: usize,
         check: &mut ReplyCheck<'_>,
-    ) -> Result<Duration> {
+    ) -> Result<Timing> {
         let t0 = Instant::now();
-        let reply = self.exchange(step, agents)?;
+        let (reply, sent) = self.exchange(step, agents)?;
         let touched = touch(reply.payload());
         let rtt = t0.elapsed();
         std::hint::black_box(touched);
         check(reply.user_header(), reply.payload())?;
-        Ok(rtt)
+        Ok(Timing {
+            rtt,
+            send: sent - t0,
+        })
     }
 }
 

@@ -4,7 +4,7 @@
 //! Frame: a little-endian `u32` byte count, then the header's bytes, then the slice's bytes.
 
 use super::{
-    ClientEnd, Incoming, ReplyCheck, RunSamples, RunSpec, ServerEnd, StepCheck, StepMotion,
+    ClientEnd, Incoming, ReplyCheck, RunSamples, RunSpec, ServerEnd, StepCheck, StepMotion, Timing,
     fill_header, run_pair, scene, touch,
 };
 use anyhow::{Context, Result, anyhow, ensure};
@@ -206,7 +206,7 @@ impl<S: Read + Write> ClientEnd for StreamClient<S> {
         step: u64,
         agents: usize,
         check: &mut ReplyCheck<'_>,
-    ) -> Result<Duration> {
+    ) -> Result<Timing> {
         let t0 = Instant::now();
         fill_header(&mut self.header, step, agents);
         self.agents.clear();
@@ -220,6 +220,7 @@ impl<S: Read + Write> ClientEnd for StreamClient<S> {
             IoSlice::new(bytes_of(&self.agents)),
         ];
         write_all_vectored(&mut self.stream, &mut bufs).context("write request")?;
+        let sent = t0.elapsed();
         let len = read_len(&mut self.stream)
             .context("read reply length")?
             .ok_or_else(|| anyhow!("the server closed the connection"))?;
@@ -237,7 +238,7 @@ impl<S: Read + Write> ClientEnd for StreamClient<S> {
         let rtt = t0.elapsed();
         std::hint::black_box(touched);
         check(&self.reply, &self.controls[..m])?;
-        Ok(rtt)
+        Ok(Timing { rtt, send: sent })
     }
 }
 
