@@ -27,7 +27,7 @@ INGOLSTADT := ../shared/scenarios/ingolstadt7/ingolstadt7.sumocfg
 ACOSTA := ../shared/scenarios/bologna_acosta/run.sumocfg
 RECORD := $(BIN)/hilo-sumo record --no-progress
 
-.PHONY: demo test build scenario models lint unit integration pytest clean help data train export-models eval
+.PHONY: demo test build scenario models lint unit integration pytest clean help data train export-models eval bench
 
 help:
 	@echo "make demo   set up everything, then run the default scenario ($(STEPS) steps) with the trained model"
@@ -35,6 +35,7 @@ help:
 	@echo "make data   record the training and held-out data (SUMO's drivers, through hilod)"
 	@echo "make train  record the data if needed, train both shipped models, export them with cards"
 	@echo "make eval   closed- and open-loop evaluation table (out/eval/table.{md,json,png})"
+	@echo "make bench  latency benchmark (out/bench/bench.{json,png}); BENCH_ARGS=... passes flags"
 
 $(VENV)/.runtime: requirements/runtime.txt
 	test -x $(PY) || $(PY_BOOT) -m venv $(VENV)
@@ -119,7 +120,22 @@ $(MODELS)/wayformer-untrained-seed1.onnx: $(VENV)/.train $(wildcard models/hilo_
 	mkdir -p $(MODELS)
 	cd models && ../$(PY) -m hilo_models.export --variant command --seed 1 --out ../$@
 
-models: $(MODELS)/wayformer-untrained.onnx $(MODELS)/wayformer-untrained-seed1.onnx $(MODELS)/bad-schema.onnx
+# A deliberately slow model for the budget benchmarks and tests: the command Wayformer at d_model
+# 160 with 3 latent self-attention and 3 decoder layers, untrained (measured ~10.7x slower than the
+# shipped one at 300 agents: 47.8 vs 4.46 ms, one ORT thread).
+$(MODELS)/wayformer-slow.onnx: $(VENV)/.train $(wildcard models/hilo_models/*.py)
+	mkdir -p $(MODELS)
+	cd models && ../$(PY) -m hilo_models.export --variant command --seed 0 --size d_model=160 \
+	  --size n_latent_self_layers=3 --size n_decoder_layers=3 --out ../$@
+
+models: $(MODELS)/wayformer-untrained.onnx $(MODELS)/wayformer-untrained-seed1.onnx $(MODELS)/bad-schema.onnx \
+  $(MODELS)/wayformer-slow.onnx
+
+# The latency benchmark (README "Benchmarks"): scale, sessions, budget under load, real SUMO,
+# transports, the Python TraCI baseline -> out/bench/bench.{json,png}.
+BENCH_ARGS ?=
+bench: build $(SCENARIO) models
+	$(BIN)/hilo-bench --scenario $(SCENARIO) --slow-model $(MODELS)/wayformer-slow.onnx $(BENCH_ARGS)
 
 lint: $(VENV)/.runtime
 	$(CARGO) fmt --all --check

@@ -32,6 +32,15 @@ pub struct Args {
     /// 300 agents) and leaves a core to the simulator.
     #[arg(long, default_value_t = 1)]
     pub threads: usize,
+    /// Cross-session batching: how long, after the first request of a step, to wait for the
+    /// other sessions stepping together (sessions seen in the last 200 ms), in milliseconds.
+    #[arg(long, default_value_t = 0.5)]
+    pub batch_window_ms: f64,
+    /// SCHED_FIFO priority of the serving thread (1-99; 0 = normal scheduling). It sleeps between
+    /// steps, so it only takes a core to answer on time. Without the privilege (CAP_SYS_NICE or
+    /// an rtprio limit) hilod says so and makes the model's thread nicer instead.
+    #[arg(long, default_value_t = 10)]
+    pub rt_priority: i32,
     /// Largest `max_agents` a session may ask for.
     #[arg(long, default_value_t = 4096)]
     pub max_agents: u32,
@@ -88,6 +97,10 @@ pub struct Config {
     pub ort_lib: Option<PathBuf>,
     /// Intra-op threads.
     pub threads: usize,
+    /// SCHED_FIFO priority of the serving thread (0 = normal).
+    pub rt_priority: i32,
+    /// How long to wait for the other sessions of a step.
+    pub batch_window: Duration,
     /// Largest session capacity.
     pub max_agents: u32,
     /// Most sessions.
@@ -123,6 +136,12 @@ impl Args {
                 self.guard_margin_ms, self.budget_ms
             ));
         }
+        if !(self.batch_window_ms >= 0.0 && self.batch_window_ms < self.budget_ms / 2.0) {
+            return Err(format!(
+                "--batch-window-ms {} must be in [0, half the budget {})",
+                self.batch_window_ms, self.budget_ms
+            ));
+        }
         if self.threads == 0 {
             return Err("--threads must be at least 1".into());
         }
@@ -140,6 +159,8 @@ impl Args {
             model: self.model.clone(),
             ort_lib: self.ort_lib.clone(),
             threads: self.threads,
+            rt_priority: self.rt_priority,
+            batch_window: Duration::from_secs_f64(self.batch_window_ms / 1000.0),
             max_agents: self.max_agents,
             max_sessions: self.max_sessions,
             session_timeout: Duration::from_secs_f64(self.session_timeout_s),

@@ -6,7 +6,8 @@
 //! - [`motion`]: the ONNX motion model behind the [`motion::MotionModel`] seam, on its own thread;
 //! - [`expert`]: the rule-based expert (IDM + pure pursuit), last rung of the fallback ladder;
 //! - [`server`]: the serving loop, batching and the budget guard;
-//! - [`dataset`]: record mode, the training data written by the daemon itself.
+//! - [`dataset`]: record mode, the training data written by the daemon itself;
+//! - [`priority`]: the serving thread's real-time policy, so that the guard gets a core on time.
 #![warn(missing_docs)]
 
 pub mod config;
@@ -14,6 +15,7 @@ pub mod dataset;
 pub mod expert;
 pub mod motion;
 pub mod planner;
+pub mod priority;
 pub mod record;
 pub mod scene;
 pub mod schema;

@@ -14,6 +14,7 @@ use crate::motion::worker::{Job, MotionWorker, Wait};
 use crate::planner::rules::RulePolicy;
 use crate::planner::situation::{self, Situation};
 use crate::planner::{Command, CommandPolicy, Planner};
+use crate::priority::{self, Serving};
 use crate::record;
 use crate::scene::featurizer::{FeatureBatch, Featurizer, SessionView};
 use crate::scene::map::MapIndex;
@@ -105,7 +106,14 @@ pub struct Server {
     shield: Option<Idm>,
     swap: Option<PendingSwap>,
     active: Option<(PathBuf, Option<SystemTime>)>,
+    /// Niceness of model threads (see [`crate::priority`]).
+    model_nice: i32,
+    /// Step requests that arrived while a batch was served, with their arrival.
+    incoming: Vec<(StepRequest, Instant)>,
 }
+
+/// How often the serving thread takes in new requests while it waits for the model.
+const STASH_EVERY: Duration = Duration::from_micros(500);
 
 /// A model being loaded off the serving path, and the request waiting for the outcome (none when
 /// the watcher reloads the active file).
@@ -122,6 +130,19 @@ fn modified(path: &Path) -> Option<SystemTime> {
 impl Server {
     /// Loads the model (if any), cleans up after dead peers and opens the services.
     pub fn start(cfg: Config) -> Result<Self, ServeError> {
+        // Before any thread is started: those started later are normal ones (reset on fork).
+        let serving = priority::make_current_thread_realtime(cfg.rt_priority);
+        match &serving {
+            Serving::Realtime(p) => info!("serving thread: SCHED_FIFO priority {p}"),
+            Serving::Normal => info!("serving thread: normal scheduling (--rt-priority 0)"),
+            Serving::Refused(why) => warn!(
+                "serving thread: SCHED_FIFO refused ({why}); normal scheduling, the model thread \
+                 runs at nice {}: grant CAP_SYS_NICE or an rtprio limit for a hard budget on a \
+                 busy machine",
+                priority::MODEL_NICE_WITHOUT_RT
+            ),
+        }
+        let model_nice = serving.model_nice();
         let worker = match &cfg.model {
             Some(path) => {
                 let lib = cfg
@@ -139,7 +160,10 @@ impl Server {
                     },
                 )?;
                 info!(model = model.id(), variant = ?model.variant(), "motion model loaded and warmed up");
-                Some(MotionWorker::spawn(Box::new(model) as Box<dyn MotionModel>))
+                Some(MotionWorker::spawn(
+                    Box::new(model) as Box<dyn MotionModel>,
+                    model_nice,
+                ))
             }
             None => {
                 info!("no --model: the rule-based expert drives every controlled vehicle");
@@ -216,6 +240,8 @@ impl Server {
             dataset_batch: FeatureBatch::default(),
             swap: None,
             active,
+            model_nice,
+            incoming: Vec::new(),
         })
     }
 
@@ -232,6 +258,7 @@ impl Server {
             self.serve_control();
             self.receive_steps();
             if self.slots.iter().any(|s| s.pending.is_some()) {
+                self.wait_for_the_rest_of_the_batch();
                 self.serve_batch();
             }
             if let Some(w) = self.worker.as_mut()
@@ -245,6 +272,36 @@ impl Server {
                 self.housekeeping();
                 last_housekeeping = Instant::now();
             }
+        }
+    }
+
+    /// Cross-session batching: sessions that step together (their last step came within the
+    /// last 200 ms) are given `--batch-window-ms` after the first request of a step to send
+    /// theirs, so that one model run serves them all. The wait counts against the budget of the
+    /// request that came first.
+    fn wait_for_the_rest_of_the_batch(&mut self) {
+        if self.cfg.batch_window.is_zero() || self.slots.len() < 2 {
+            return;
+        }
+        let Some(first) = self
+            .slots
+            .iter()
+            .filter_map(|s| s.pending.as_ref().map(|p| p.1))
+            .min()
+        else {
+            return;
+        };
+        let until = first + self.cfg.batch_window;
+        loop {
+            let expected = self.slots.iter().any(|s| {
+                s.pending.is_none() && s.session.last_seen.elapsed() < Duration::from_millis(200)
+            });
+            let now = Instant::now();
+            if !expected || now >= until {
+                return;
+            }
+            let _ = self.listener.timed_wait(|_| {}, until - now);
+            self.receive_steps();
         }
     }
 
@@ -341,7 +398,8 @@ impl Server {
         let old = read_str(&self.motion_id);
         match outcome {
             Ok(model) => {
-                let worker = MotionWorker::spawn(Box::new(model) as Box<dyn MotionModel>);
+                let worker =
+                    MotionWorker::spawn(Box::new(model) as Box<dyn MotionModel>, self.model_nice);
                 write_str(&mut self.motion_id, worker.id());
                 if let Some(previous) = self.worker.replace(worker) {
                     // Its thread may still be finishing a late run: let it end off this thread.
@@ -587,51 +645,60 @@ impl Server {
     }
 
     fn receive_steps(&mut self) {
+        // Requests that came while a batch was being served, stamped when they came.
+        let mut stashed = std::mem::take(&mut self.incoming);
+        for (req, arrival) in stashed.drain(..) {
+            self.accept_step(req, arrival);
+        }
+        self.incoming = stashed;
         loop {
-            let req = match self.step.receive() {
-                Ok(Some(r)) => r,
+            match self.step.receive() {
+                Ok(Some(req)) => self.accept_step(req, Instant::now()),
                 Ok(None) => return,
                 Err(e) => {
                     warn!("step receive failed: {e:?}");
                     return;
                 }
-            };
-            let arrival = Instant::now();
-            let h = *req.user_header();
-            if h.layout_version != LAYOUT_VERSION {
-                let msg = format!(
-                    "header field `layout_version` = {} does not match the daemon's {LAYOUT_VERSION}",
-                    h.layout_version
-                );
-                self.refuse_step(req, ErrorCode::WrongVersion, &msg, arrival);
-                self.stats.refused += 1;
-                continue;
             }
-            let Some(k) = self.slots.iter().position(|s| s.session.id == h.session) else {
-                let msg = format!(
-                    "header field `session` = {} is not an open session",
-                    h.session
-                );
-                self.refuse_step(req, ErrorCode::UnknownSession, &msg, arrival);
-                self.stats.refused += 1;
-                continue;
-            };
-            if let Err(r) = self.slots[k].session.check_header(&h, req.payload().len()) {
-                self.refuse_step(req, r.code, &r.message, arrival);
-                self.stats.refused += 1;
-                continue;
-            }
-            if let Some((old, old_arrival)) = self.slots[k].pending.take() {
-                // A client sent a new step before this one was served: the newer one wins.
-                self.refuse_step(
-                    old,
-                    ErrorCode::OutOfOrderStep,
-                    "superseded by a newer step of the session",
-                    old_arrival,
-                );
-            }
-            self.slots[k].pending = Some((req, arrival));
         }
+    }
+
+    /// Checks a step request's header and makes it its session's pending step.
+    fn accept_step(&mut self, req: StepRequest, arrival: Instant) {
+        let h = *req.user_header();
+        if h.layout_version != LAYOUT_VERSION {
+            let msg = format!(
+                "header field `layout_version` = {} does not match the daemon's {LAYOUT_VERSION}",
+                h.layout_version
+            );
+            self.refuse_step(req, ErrorCode::WrongVersion, &msg, arrival);
+            self.stats.refused += 1;
+            return;
+        }
+        let Some(k) = self.slots.iter().position(|s| s.session.id == h.session) else {
+            let msg = format!(
+                "header field `session` = {} is not an open session",
+                h.session
+            );
+            self.refuse_step(req, ErrorCode::UnknownSession, &msg, arrival);
+            self.stats.refused += 1;
+            return;
+        };
+        if let Err(r) = self.slots[k].session.check_header(&h, req.payload().len()) {
+            self.refuse_step(req, r.code, &r.message, arrival);
+            self.stats.refused += 1;
+            return;
+        }
+        if let Some((old, old_arrival)) = self.slots[k].pending.take() {
+            // A client sent a new step before this one was served: the newer one wins.
+            self.refuse_step(
+                old,
+                ErrorCode::OutOfOrderStep,
+                "superseded by a newer step of the session",
+                old_arrival,
+            );
+        }
+        self.slots[k].pending = Some((req, arrival));
     }
 
     /// Serves every session with a pending step in one batch.
@@ -831,7 +898,12 @@ impl Server {
             self.fallback_shifted();
             return;
         }
-        let outcome = worker.wait_until(deadline);
+        let (step, incoming) = (&self.step, &mut self.incoming);
+        let outcome = worker.wait_until_with(deadline, STASH_EVERY, || {
+            while let Ok(Some(req)) = step.receive() {
+                incoming.push((req, Instant::now()));
+            }
+        });
         let motion_us = t1.elapsed().as_micros() as u32;
         for &k in order {
             self.slots[k].times.motion_us = motion_us;

@@ -29,6 +29,7 @@ from .checkpoint import CheckpointError, load_checkpoint, provenance, save_check
 from .metadata import UNTRAINED, model_metadata
 from .mismatched import MISMATCH_KINDS, export_mismatched
 from .onnx_io import ExportError, annotate_and_save, pin_signature, trace_to_onnx
+from .config import WayformerConfig
 from .wayformer import Wayformer, build_model
 
 
@@ -91,7 +92,26 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--metrics-json", type=Path,
                    help="held-out results (evaluate --json) to add to hilo.metrics")
     p.add_argument("--save-state", type=Path, help="also write the torch weights as a checkpoint")
+    p.add_argument("--size", action="append", default=[], metavar="FIELD=INT",
+                   help="untrained export only: override a WayformerConfig size field, e.g. "
+                        "d_model=160 (repeatable; the budget benchmarks' deliberately slow model)")
     return p
+
+
+def _sized_config(overrides: list[str]) -> WayformerConfig | None:
+    """The default config with integer fields overridden (`FIELD=INT`), or None without any."""
+    if not overrides:
+        return None
+    data = WayformerConfig().to_dict()
+    for item in overrides:
+        name, _, value = item.partition("=")
+        if name not in data or not isinstance(data[name], int):
+            raise ExportError(f"--size {item!r}: not an integer field of WayformerConfig")
+        try:
+            data[name] = int(value)
+        except ValueError as err:
+            raise ExportError(f"--size {item!r}: {value!r} is not an integer") from err
+    return WayformerConfig.from_dict(data)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -101,6 +121,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"wrote deliberately mismatched model ({args.variant}) to {args.out}")
         return 0
     try:
+        if args.checkpoint is not None and args.size:
+            raise ExportError("--size applies to untrained exports only (a checkpoint has its own)")
         if args.checkpoint is not None:
             ckpt = load_checkpoint(args.checkpoint)
             if ckpt.variant != args.variant:
@@ -108,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
                 return 2
             model, trained_on, metrics, seed = ckpt.build(), ckpt.trained_on, dict(ckpt.metrics), None
         else:
-            model = build_model(args.variant, seed=args.seed)
+            model = build_model(args.variant, _sized_config(args.size), seed=args.seed)
             trained_on, metrics, seed = UNTRAINED, {}, args.seed
         if args.metrics_json is not None:
             metrics["heldout"] = heldout_metrics(_read_metrics_json(args.metrics_json), args.variant)

@@ -133,3 +133,14 @@ def test_cli_writes_the_bad_schema_model(tmp_path):
 def test_no_temporary_files_are_left_behind(onnx_paths):
     folder = onnx_paths["command"].parent
     assert not [p for p in folder.iterdir() if p.name.endswith(".tmp")]
+
+
+def test_cli_sizes_an_untrained_export_and_refuses_bad_sizes(tmp_path, capsys):
+    out = tmp_path / "wide.onnx"
+    assert export_main(["--variant", "command", "--size", "d_model=64", "--size", "n_decoder_layers=2",
+                        "--out", str(out)]) == 0
+    config = json.loads(onnx.load(str(out)).doc_string)["config"]
+    assert (config["d_model"], config["n_decoder_layers"]) == (64, 2)
+    for bad in ("widthh=3", "d_model=wide", "accel_min=1"):
+        assert export_main(["--variant", "command", "--size", bad, "--out", str(tmp_path / "x.onnx")]) == 1
+        assert bad in capsys.readouterr().err

@@ -60,8 +60,9 @@ pub struct MotionWorker {
 }
 
 impl MotionWorker {
-    /// Moves `model` onto a new thread.
-    pub fn spawn(mut model: Box<dyn MotionModel>) -> Self {
+    /// Moves `model` onto a new thread, at niceness `nice` (0 leaves it as started; see
+    /// [`crate::priority`]).
+    pub fn spawn(mut model: Box<dyn MotionModel>, nice: i32) -> Self {
         let (tx, job_rx) = channel::<Job>();
         let (done_tx, rx) = channel::<Job>();
         let id = model.id().to_string();
@@ -70,6 +71,11 @@ impl MotionWorker {
         let thread = std::thread::Builder::new()
             .name("hilod-motion".into())
             .spawn(move || {
+                if nice != 0
+                    && let Err(e) = crate::priority::set_current_thread_nice(nice)
+                {
+                    tracing::warn!("cannot make the model thread nicer ({nice}): {e}");
+                }
                 while let Ok(mut job) = job_rx.recv() {
                     let t = Instant::now();
                     job.result = model.run(&job.batch, &mut job.out);
@@ -126,24 +132,38 @@ impl MotionWorker {
 
     /// Waits for the run in flight until `deadline`; past it, terminates the run.
     pub fn wait_until(&mut self, deadline: Instant) -> Wait {
+        self.wait_until_with(deadline, Duration::MAX, || {})
+    }
+
+    /// [`MotionWorker::wait_until`], calling `between` every `every` while it waits (the serving
+    /// thread takes in requests that arrive meanwhile, so that their budget starts on time).
+    pub fn wait_until_with(
+        &mut self,
+        deadline: Instant,
+        every: Duration,
+        mut between: impl FnMut(),
+    ) -> Wait {
         if !self.busy {
             return Wait::Idle;
         }
-        let timeout = deadline.saturating_duration_since(Instant::now());
-        match self.rx.recv_timeout(timeout) {
-            Ok(job) => {
-                self.busy = false;
-                Wait::Done(job)
-            }
-            Err(RecvTimeoutError::Timeout) => {
+        loop {
+            let now = Instant::now();
+            if now >= deadline {
                 if let Some(t) = &self.terminator {
                     t.terminate();
                 }
-                Wait::Late
+                return Wait::Late;
             }
-            Err(RecvTimeoutError::Disconnected) => {
-                self.busy = false;
-                Wait::Idle
+            match self.rx.recv_timeout((deadline - now).min(every)) {
+                Ok(job) => {
+                    self.busy = false;
+                    return Wait::Done(job);
+                }
+                Err(RecvTimeoutError::Timeout) => between(),
+                Err(RecvTimeoutError::Disconnected) => {
+                    self.busy = false;
+                    return Wait::Idle;
+                }
             }
         }
     }
@@ -223,10 +243,13 @@ mod tests {
     }
 
     fn worker(delay_ms: u64) -> MotionWorker {
-        MotionWorker::spawn(Box::new(Slow {
-            delay: Duration::from_millis(delay_ms),
-            stop: Arc::new(AtomicBool::new(false)),
-        }))
+        MotionWorker::spawn(
+            Box::new(Slow {
+                delay: Duration::from_millis(delay_ms),
+                stop: Arc::new(AtomicBool::new(false)),
+            }),
+            0,
+        )
     }
 
     fn job(rows: usize) -> Job {
