@@ -156,10 +156,14 @@ impl Transport {
 pub struct TransportOptions {
     /// Agents per step; one `agents_<N>` entry each (default 300 and 3000).
     pub agents: Vec<usize>,
-    /// Timed round trips per transport and agent count.
+    /// Timed round trips per transport and agent count, all rounds together.
     pub round_trips: usize,
-    /// Round trips before the timed ones (not counted).
+    /// Round trips before the timed ones of each segment (not counted).
     pub warmup: usize,
+    /// Rounds: the transports take turns, each with `round_trips / rounds` timed round trips per
+    /// round (a fresh server and client each time), so that a change of the machine's other load
+    /// falls on all of them alike.
+    pub rounds: usize,
     /// iceoryx2 service prefix; each run adds a suffix of its own, so runs never share services.
     pub service_prefix: String,
     /// Pause of the client between two round trips (the simulation's own work), so that a server
@@ -184,7 +188,8 @@ impl Default for TransportOptions {
         Self {
             agents: vec![300, 3000],
             round_trips: 2000,
-            warmup: 200,
+            warmup: 100,
+            rounds: 4,
             service_prefix: format!("hilo-bench-transport-{}", std::process::id()),
             pause: Duration::from_micros(100),
             hybrid_spin: Duration::from_micros(50),
@@ -686,31 +691,39 @@ fn quantiles(d: &[Duration]) -> Quantiles {
     }
 }
 
-/// One timed measurement of `transport` at `agents`: warm-up, then the timed round trips, every
-/// reply verified.
-fn measure(
+/// One timed segment of `transport` at `agents`: a fresh server and client, `warmup` round trips,
+/// then `count` timed ones, every reply verified. Returns the timed samples.
+fn segment(
     transport: Transport,
     agents: usize,
+    count: usize,
     opts: &TransportOptions,
-) -> Result<TransportResult> {
-    let total = opts.warmup + opts.round_trips;
+) -> Result<RunSamples> {
+    let total = opts.warmup + count;
     let base = scene(agents);
-    let samples = round_trips(transport, agents, total, opts, |step, h, c| {
+    let mut s = round_trips(transport, agents, total, opts, |step, h, c| {
         verify_reply(step, &base, h, c)
     })?;
     ensure!(
-        samples.rtt.len() == total && samples.send.len() == total && samples.server.len() == total,
+        s.rtt.len() == total && s.send.len() == total && s.server.len() == total,
         "{} round trips and {} served, expected {total}",
-        samples.rtt.len(),
-        samples.server.len()
+        s.rtt.len(),
+        s.server.len()
     );
-    let rtt = &samples.rtt[opts.warmup..];
-    let us = sorted_us(rtt);
+    s.rtt.drain(..opts.warmup);
+    s.send.drain(..opts.warmup);
+    s.server.drain(..opts.warmup);
+    Ok(s)
+}
+
+/// The figures of `transport` at `agents` from its pooled timed samples.
+fn result(transport: Transport, agents: usize, samples: &RunSamples) -> TransportResult {
+    let us = sorted_us(&samples.rtt);
     let (wait, client_wait) = match transport {
         Transport::Iceoryx2 { server, client } => (server.describe(), client.describe()),
         Transport::Uds | Transport::Tcp => ("blocking read".into(), "blocking read".into()),
     };
-    Ok(TransportResult {
+    TransportResult {
         payload_bytes: request_bytes(agents),
         rtt_us: Quantiles {
             p50: quantile(&us, 0.5),
@@ -720,14 +733,14 @@ fn measure(
         max: us.last().copied().unwrap_or(f64::NAN),
         mean: us.iter().sum::<f64>() / us.len().max(1) as f64,
         response_bytes: response_bytes(agents),
-        send_us: quantiles(&samples.send[opts.warmup..]),
-        server_us: quantiles(&samples.server[opts.warmup..]),
+        send_us: quantiles(&samples.send),
+        server_us: quantiles(&samples.server),
         wait,
         client_wait,
-        round_trips: rtt.len(),
+        round_trips: us.len(),
         p50_speedup_vs_uds: None,
         variants: BTreeMap::new(),
-    })
+    }
 }
 
 /// The iceoryx2 ways of waiting measured besides the headline one, by name.
@@ -751,30 +764,55 @@ fn variants(opts: &TransportOptions) -> Vec<(&'static str, Transport)> {
     .collect()
 }
 
-/// Runs the whole comparison: for each agent count iceoryx2 (and its variants), UDS and TCP,
-/// then the cost of waiting.
+/// Runs the whole comparison: for each agent count UDS, TCP and iceoryx2 (and its variants),
+/// taking turns for [`TransportOptions::rounds`] rounds, then the cost of waiting.
 pub fn compare(opts: &TransportOptions) -> Result<TransportReport> {
     ensure!(opts.round_trips > 0, "round_trips must be at least 1");
     ensure!(!opts.agents.is_empty(), "no agent counts to measure");
+    let headline = Transport::Iceoryx2 {
+        server: opts.server_wait,
+        client: opts.client_wait,
+    };
+    // Index 0: UDS, 1: TCP, 2: the headline iceoryx2, then the variants.
+    let mut ways: Vec<(&str, Transport)> = vec![
+        ("uds", Transport::Uds),
+        ("tcp", Transport::Tcp),
+        ("iceoryx2", headline),
+    ];
+    if opts.iceoryx2_variants {
+        ways.extend(variants(opts));
+    }
+    let rounds = opts.rounds.clamp(1, opts.round_trips);
     let mut agents = Vec::with_capacity(opts.agents.len());
     for &n in &opts.agents {
         ensure!(n > 0, "agent counts must be at least 1");
-        let uds = measure(Transport::Uds, n, opts).with_context(|| format!("UDS, {n} agents"))?;
-        let tcp = measure(Transport::Tcp, n, opts).with_context(|| format!("TCP, {n} agents"))?;
-        let headline = Transport::Iceoryx2 {
-            server: opts.server_wait,
-            client: opts.client_wait,
-        };
-        let mut iox =
-            measure(headline, n, opts).with_context(|| format!("iceoryx2, {n} agents"))?;
-        iox.p50_speedup_vs_uds = Some(uds.rtt_us.p50 / iox.rtt_us.p50);
-        if opts.iceoryx2_variants {
-            for (name, t) in variants(opts) {
-                let mut r =
-                    measure(t, n, opts).with_context(|| format!("iceoryx2 {name}, {n} agents"))?;
-                r.p50_speedup_vs_uds = Some(uds.rtt_us.p50 / r.rtt_us.p50);
-                iox.variants.insert(name.to_string(), r);
+        let mut pooled: Vec<RunSamples> = ways.iter().map(|_| RunSamples::default()).collect();
+        for round in 0..rounds {
+            // Split the round trips over the rounds; the first rounds take the remainder.
+            let count = opts.round_trips / rounds + usize::from(round < opts.round_trips % rounds);
+            for ((name, t), pool) in ways.iter().zip(&mut pooled) {
+                let s = segment(*t, n, count, opts)
+                    .with_context(|| format!("{name}, {n} agents, round {}", round + 1))?;
+                pool.rtt.extend(s.rtt);
+                pool.send.extend(s.send);
+                pool.server.extend(s.server);
             }
+        }
+        let mut results: Vec<TransportResult> = ways
+            .iter()
+            .zip(&pooled)
+            .map(|((_, t), s)| result(*t, n, s))
+            .collect();
+        let uds_p50 = results[0].rtt_us.p50;
+        for r in &mut results[2..] {
+            r.p50_speedup_vs_uds = Some(uds_p50 / r.rtt_us.p50);
+        }
+        let mut rest = results.into_iter();
+        let (Some(uds), Some(tcp), Some(mut iox)) = (rest.next(), rest.next(), rest.next()) else {
+            return Err(anyhow!("a transport was not measured"));
+        };
+        for ((name, _), r) in ways[3..].iter().zip(rest) {
+            iox.variants.insert((*name).to_string(), r);
         }
         agents.push((
             n,

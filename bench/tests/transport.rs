@@ -124,6 +124,11 @@ fn the_report_has_the_required_keys_and_finite_numbers() {
                 Some(8240 + 80 * n),
                 "{t} at {n}"
             );
+            assert_eq!(
+                r["round_trips"].as_u64(),
+                Some(20),
+                "{t} at {n}: every round counted"
+            );
             let rtt = r["rtt_us"].as_object().unwrap();
             assert!(rtt.contains_key("p50") && rtt.contains_key("p99"));
             let p50 = finite(&r["rtt_us"]["p50"], "p50");
