@@ -47,8 +47,11 @@ What is simplified (so this loop does less work than hilod, never more):
 * No safety shield (hilod caps the model's acceleration behind leaders and at red lights).
 * No fallback ladder: a non-finite control hands the vehicle to SUMO for the step (hilod answers
   with its expert); no budget, no metrics, no summary beyond the timing JSON.
-* Neighbours and polylines at exactly equal distances may come in a different order than the
-  daemon's (it uses an unstable selection when there are more than K / M).
+* Neighbours and polylines at exactly equal distances (common: a junction's internal lanes start
+  at one point) keep the daemon's candidate order, which is its order too as long as it sorts
+  stably (up to 16 candidates); beyond that Rust's `select_nth_unstable` may reorder them (the model
+  is invariant to that) or, when the cut at M = 16 falls inside such a group, keep other members
+  of it (about 2.6 % of the agents of a dense recording, where the controls then differ).
 
 Timing: per step, wall time of the whole step and of its stages `read` (vehicles, routes, arrivals,
 signals), `features` (ingest, paths, commands, tensors), `model` (one onnxruntime run, 1 intra-op
