@@ -232,6 +232,10 @@ pub struct TransportResult {
     /// Server side: from holding the request to the reply sent (reading every agent, writing
     /// every control, sending; the sockets' receive copy is not in it), µs.
     pub server_us: Quantiles,
+    /// CPU time of the server thread over its wall time, waiting included (1 = a whole core);
+    /// absent where the kernel does not tell.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub server_cpu_share: Option<f64>,
     /// How the server waits.
     pub wait: String,
     /// How the client waits.
@@ -292,6 +296,26 @@ pub struct RunSamples {
     pub send: Vec<Duration>,
     /// Server-side handling times, in order.
     pub server: Vec<Duration>,
+    /// CPU time the server thread used (its waiting included), where the kernel tells it.
+    pub server_cpu: Option<Duration>,
+    /// Wall time of the server loop.
+    pub server_wall: Duration,
+}
+
+impl RunSamples {
+    /// Appends `other`'s samples; the server's CPU and wall times add up.
+    pub fn append(&mut self, other: RunSamples) {
+        let first = self.server_wall.is_zero() && self.rtt.is_empty();
+        self.server_cpu = if first {
+            other.server_cpu
+        } else {
+            self.server_cpu.zip(other.server_cpu).map(|(a, b)| a + b)
+        };
+        self.server_wall += other.server_wall;
+        self.rtt.extend(other.rtt);
+        self.send.extend(other.send);
+        self.server.extend(other.server);
+    }
 }
 
 /// Bytes of a request of `agents` agents.
@@ -512,7 +536,9 @@ struct Timing {
 
 /// The server loop, the same for every transport: receive, read every agent, write the controls,
 /// reply. Returns the handling time of each request.
-fn serve<E: ServerEnd>(end: &mut E, stop: &AtomicBool) -> Result<Vec<Duration>> {
+fn serve<E: ServerEnd>(end: &mut E, stop: &AtomicBool) -> Result<Served> {
+    let cpu0 = thread_cpu_time();
+    let wall0 = Instant::now();
     let mut times = Vec::with_capacity(4096);
     while let Some(req) = end.receive(stop)? {
         let t0 = Instant::now();
@@ -528,7 +554,28 @@ fn serve<E: ServerEnd>(end: &mut E, stop: &AtomicBool) -> Result<Vec<Duration>> 
         req.reply(&reply, control_for)?;
         times.push(t0.elapsed());
     }
-    Ok(times)
+    let wall = wall0.elapsed();
+    let cpu = thread_cpu_time()
+        .zip(cpu0)
+        .map(|(b, a)| b.saturating_sub(a));
+    Ok(Served { times, cpu, wall })
+}
+
+/// What the server loop did.
+struct Served {
+    /// Handling time of each request.
+    times: Vec<Duration>,
+    /// CPU time of the server thread over the loop.
+    cpu: Option<Duration>,
+    /// Wall time of the loop.
+    wall: Duration,
+}
+
+/// CPU time the calling thread has run (`/proc/thread-self/schedstat`, ns), where available.
+fn thread_cpu_time() -> Option<Duration> {
+    let s = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
+    let ns: u64 = s.split_whitespace().next()?.parse().ok()?;
+    Some(Duration::from_nanos(ns))
 }
 
 /// How long a client drives its server.
@@ -582,7 +629,7 @@ where
     let server_stop = Arc::clone(&stop);
     let server = std::thread::Builder::new()
         .name(format!("{name}-server"))
-        .spawn(move || -> Result<Vec<Duration>> {
+        .spawn(move || -> Result<Served> {
             let mut end = match make_server(&server_stop) {
                 Ok(e) => e,
                 Err(e) => {
@@ -607,11 +654,13 @@ where
         .join()
         .map_err(|_| anyhow!("the {name} server thread panicked"))?;
     let timings = client_side?;
-    let server = server_side.with_context(|| format!("{name} server"))?;
+    let served = server_side.with_context(|| format!("{name} server"))?;
     Ok(RunSamples {
         rtt: timings.iter().map(|t| t.rtt).collect(),
         send: timings.iter().map(|t| t.send).collect(),
-        server,
+        server: served.times,
+        server_cpu: served.cpu,
+        server_wall: served.wall,
     })
 }
 
@@ -666,6 +715,14 @@ pub fn round_trips(
 ) -> Result<RunSamples> {
     let spec = RunSpec::new(opts, agents, Length::Count(count));
     run_transport(transport, &spec, &mut check)
+}
+
+/// The server thread's CPU time over its wall time.
+fn cpu_share(s: &RunSamples) -> Option<f64> {
+    let wall = s.server_wall.as_secs_f64();
+    s.server_cpu
+        .filter(|_| wall > 0.0)
+        .map(|c| c.as_secs_f64() / wall)
 }
 
 /// Nearest-rank quantile of sorted microseconds.
@@ -735,6 +792,7 @@ fn result(transport: Transport, agents: usize, samples: &RunSamples) -> Transpor
         response_bytes: response_bytes(agents),
         send_us: quantiles(&samples.send),
         server_us: quantiles(&samples.server),
+        server_cpu_share: cpu_share(samples),
         wait,
         client_wait,
         round_trips: us.len(),
@@ -793,9 +851,7 @@ pub fn compare(opts: &TransportOptions) -> Result<TransportReport> {
             for ((name, t), pool) in ways.iter().zip(&mut pooled) {
                 let s = segment(*t, n, count, opts)
                     .with_context(|| format!("{name}, {n} agents, round {}", round + 1))?;
-                pool.rtt.extend(s.rtt);
-                pool.send.extend(s.send);
-                pool.server.extend(s.server);
+                pool.append(s);
             }
         }
         let mut results: Vec<TransportResult> = ways

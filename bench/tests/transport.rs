@@ -12,6 +12,7 @@ fn options(test: &str) -> TransportOptions {
         agents: vec![3, 17],
         round_trips: 20,
         warmup: 2,
+        rounds: 2,
         service_prefix: format!("hilo-bench-test-{}-{test}", std::process::id()),
         pause: Duration::ZERO,
         waiting: None,

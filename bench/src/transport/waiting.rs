@@ -5,8 +5,8 @@
 //! that load are what it buys.
 
 use super::{
-    ClientWait, Length, Quantiles, RunSpec, ServerWait, TransportOptions, iox, quantiles, scene,
-    verify_reply,
+    ClientWait, Length, Quantiles, RunSamples, RunSpec, ServerWait, TransportOptions, cpu_share,
+    iox, quantiles, scene, verify_reply,
 };
 use anyhow::{Context, Result, anyhow};
 use serde::Serialize;
@@ -58,6 +58,9 @@ pub struct WaitingMode {
     pub rtt_us: Option<Quantiles>,
     /// Round trips done.
     pub round_trips: usize,
+    /// CPU time of the server thread over its wall time, waiting included (1 = a whole core).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub server_cpu_share: Option<f64>,
     /// How the server waited.
     pub wait: String,
 }
@@ -125,15 +128,15 @@ struct Window {
     items: Vec<Duration>,
     /// Seconds the work threads ran, summed over the threads.
     thread_seconds: f64,
-    /// The client's round trips.
-    rtt: Vec<Duration>,
+    /// The client's round trips and the server's times.
+    run: RunSamples,
 }
 
 impl Window {
     fn add(&mut self, other: Window) {
         self.items.extend(other.items);
         self.thread_seconds += other.thread_seconds;
-        self.rtt.extend(other.rtt);
+        self.run.append(other.run);
     }
 
     fn items_per_s(&self, threads: usize) -> f64 {
@@ -162,7 +165,7 @@ fn window(
     let run = match wait {
         None => {
             std::thread::sleep(w.per_mode);
-            Ok(Vec::new())
+            Ok(RunSamples::default())
         }
         Some(server) => {
             let spec = RunSpec {
@@ -173,7 +176,6 @@ fn window(
             iox::run(server, ClientWait::Bridge, &spec, &mut |step, h, c| {
                 verify_reply(step, &base, h, c)
             })
-            .map(|s| s.rtt)
         }
     };
     stop.store(true, Ordering::Relaxed);
@@ -183,7 +185,7 @@ fn window(
         out.items.extend(i);
         out.thread_seconds += e.as_secs_f64();
     }
-    out.rtt = run?;
+    out.run = run?;
     Ok(out)
 }
 
@@ -219,8 +221,9 @@ pub(super) fn measure(opts: &TransportOptions, w: &WaitingOptions) -> Result<Wai
             items_per_s,
             relative_throughput: items_per_s / alone,
             item_us: quantiles(&sum.items),
-            rtt_us: mode.map(|_| quantiles(&sum.rtt)),
-            round_trips: sum.rtt.len(),
+            rtt_us: mode.map(|_| quantiles(&sum.run.rtt)),
+            round_trips: sum.run.rtt.len(),
+            server_cpu_share: mode.and_then(|_| cpu_share(&sum.run)),
             wait: mode.map_or_else(|| "no server".into(), ServerWait::describe),
         }
     });
