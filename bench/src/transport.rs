@@ -18,7 +18,13 @@
 //!   the entry's `variants` hold the other ways (busy-poll, hybrid, a spinning client).
 //! - **Cost of waiting** (`waiting`): CPU-bound threads (a stand-in for inference) run beside a
 //!   server that waits by events, by spinning or by a hybrid, while a client sends steps at a
-//!   steady pace; their throughput against the same threads alone is the price of each way.
+//!   steady pace; their throughput against the same threads alone is the price of each way, and
+//!   `server_cpu_share` (the server thread's CPU time over its wall time, from
+//!   `/proc/thread-self/schedstat`) what the waiter itself burns. Every entry of the comparison
+//!   carries that share too.
+//! - **Fairness on a shared machine**: the transports take turns ([`TransportOptions::rounds`]),
+//!   each turn with a fresh server and client and its own warm-up, so that a change in the
+//!   machine's other load falls on all of them alike.
 //!
 //! Server and client run as two threads of one process: iceoryx2 still goes through shared
 //! memory and its event (a Unix datagram socket), the sockets still through the kernel.
