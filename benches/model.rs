@@ -190,44 +190,65 @@ fn percentile(sorted: &[f64], q: f64) -> f64 {
     sorted[i.min(sorted.len() - 1)]
 }
 
-/// p50, p99 (ms) of the runs and the process CPU time per run (ms, pool threads included).
-struct Figures {
-    p50: f64,
-    p99: f64,
-    cpu: f64,
+/// Run times (ms) and process CPU time (ns, every thread, ONNX Runtime's pool included) of one
+/// configuration over a workload.
+#[derive(Default)]
+struct Samples {
+    times: Vec<f64>,
+    cpu_ns: u64,
 }
 
-/// Times `runs` runs of `batches[seq[k]]`, `gap` apart.
-fn measure(
-    model: &mut OnnxMotion,
-    preallocated: bool,
+impl Samples {
+    /// (p50, p99) in ms.
+    fn quantiles(&self) -> (f64, f64) {
+        let mut t = self.times.clone();
+        t.sort_by(f64::total_cmp);
+        (percentile(&t, 0.5), percentile(&t, 0.99))
+    }
+    /// CPU time per run, ms.
+    fn cpu_per_run(&self) -> f64 {
+        self.cpu_ns as f64 / 1e6 / self.times.len().max(1) as f64
+    }
+}
+
+/// Runs per block of [`interleaved`].
+const BLOCK: usize = 10;
+
+fn run_one(cfg: &Config, model: &mut OnnxMotion, batch: &FeatureBatch, out: &mut Vec<f32>) {
+    if cfg.preallocated {
+        model.run_preallocated(batch, out)
+    } else {
+        model.run(batch, out)
+    }
+    .expect("model run");
+}
+
+/// Runs `seq` (indices into `batches`) on every model, in blocks of [`BLOCK`] runs cycling
+/// through the models, so that whatever else the machine does falls on all of them alike;
+/// `gap` after each run (the model thread is idle between steps in hilod).
+fn interleaved(
+    models: &mut [(Config, OnnxMotion)],
     batches: &[FeatureBatch],
     seq: &[usize],
     gap: Duration,
     out: &mut Vec<f32>,
-) -> Figures {
-    let mut times = Vec::with_capacity(seq.len());
-    let cpu0 = process_cpu_ns();
-    for &k in seq {
-        let t = Instant::now();
-        if preallocated {
-            model.run_preallocated(&batches[k], out)
-        } else {
-            model.run(&batches[k], out)
-        }
-        .expect("model run");
-        times.push(t.elapsed().as_secs_f64() * 1e3);
-        if !gap.is_zero() {
-            std::thread::sleep(gap);
+) -> Vec<Samples> {
+    let mut samples: Vec<Samples> = models.iter().map(|_| Samples::default()).collect();
+    for block in seq.chunks(BLOCK) {
+        for ((cfg, model), s) in models.iter_mut().zip(samples.iter_mut()) {
+            let cpu0 = process_cpu_ns();
+            for &k in block {
+                let t = Instant::now();
+                run_one(cfg, model, &batches[k], out);
+                s.times.push(t.elapsed().as_secs_f64() * 1e3);
+                if !gap.is_zero() {
+                    std::thread::sleep(gap);
+                }
+            }
+            s.cpu_ns += process_cpu_ns().saturating_sub(cpu0);
         }
     }
-    let cpu = (process_cpu_ns() - cpu0) as f64 / 1e6 / seq.len() as f64;
-    times.sort_by(f64::total_cmp);
-    Figures {
-        p50: percentile(&times, 0.5),
-        p99: percentile(&times, 0.99),
-        cpu,
-    }
+    samples
 }
 
 fn sweep(lib: &Path) {
@@ -237,7 +258,7 @@ fn sweep(lib: &Path) {
         .unwrap_or(2);
     let full = features();
     // Fixed sizes, then a walk of ±3 agents a step over 270..=330 (agents entering and
-    // leaving), run every 5 ms as the model thread is idle between steps in hilod.
+    // leaving), 5 ms between runs.
     let (lo, hi) = (270usize, 330usize);
     let mut batches: Vec<FeatureBatch> = Vec::new();
     for b in [300usize, 1000].into_iter().chain(lo..=hi) {
@@ -260,51 +281,77 @@ fn sweep(lib: &Path) {
         v.dedup();
         v.len()
     };
-    let reference = {
-        let mut m = load(lib, HILOD, OrtTuning::default());
-        let mut out = Vec::new();
-        m.run(&batches[0], &mut out).expect("model run");
-        out
-    };
+    let (n300, n1000) = (200usize, 60usize);
     println!(
-        "ONNX Runtime sweep: {} at B = 300 (300 runs back to back), B = 1000 (100 runs), varying \
-         B ({} runs over {distinct} sizes in {lo}..={hi}, after 100 untimed, 5 ms apart); {} \
-         cores; {rounds} round(s)\n",
+        "ONNX Runtime sweep, {}, run times in ms: B = 300 ({n300} runs back to back per \
+         configuration, then {n300} runs 5 ms apart), B = 1000 ({n1000} runs), varying B ({} runs \
+         over {distinct} sizes in {lo}..={hi}, ±3 a step, after 100 untimed, 5 ms apart); configurations interleaved in blocks of {BLOCK} runs; \
+         {} cores; {rounds} round(s)\n",
         Path::new(MODEL).file_name().unwrap().to_string_lossy(),
         timed.len(),
         std::thread::available_parallelism().map_or(0, |n| n.get()),
     );
     println!(
-        "| round | configuration | B=300 p50 | B=300 p99 | B=1000 p50 | B=1000 p99 | varying p50 | \
-         varying p99 | CPU ms / run (varying) | max abs diff vs baseline |"
+        "| round | configuration | B=300 p50 / p99 | B=300 5 ms apart | varying B | B=1000 | CPU ms \
+         / run (varying) | max abs diff vs baseline |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|");
     let mut out = Vec::new();
     for round in 1..=rounds {
-        for cfg in configs() {
-            let mut model = load(lib, cfg.settings, cfg.tuning);
-            let p = cfg.preallocated;
-            let fixed300 = measure(&mut model, p, &batches, &[0; 300], Duration::ZERO, &mut out);
-            let diff = out
-                .iter()
-                .zip(&reference)
-                .map(|(a, b)| (a - b).abs())
-                .fold(0.0f32, f32::max);
-            let fixed1000 = measure(&mut model, p, &batches, &[1; 100], Duration::ZERO, &mut out);
-            let gap = Duration::from_millis(5);
-            measure(&mut model, p, &batches, warm, gap, &mut out);
-            let varying = measure(&mut model, p, &batches, timed, gap, &mut out);
+        let mut models: Vec<(Config, OnnxMotion)> = configs()
+            .into_iter()
+            .map(|c| {
+                let m = load(lib, c.settings, c.tuning);
+                (c, m)
+            })
+            .collect();
+        // Outputs at B = 300 against the baseline's.
+        let mut reference = Vec::new();
+        let mut diffs = Vec::new();
+        for (k, (cfg, model)) in models.iter_mut().enumerate() {
+            run_one(cfg, model, &batches[0], &mut out);
+            if k == 0 {
+                reference = out.clone();
+            }
+            diffs.push(
+                out.iter()
+                    .zip(&reference)
+                    .map(|(a, b)| (a - b).abs())
+                    .fold(0.0f32, f32::max),
+            );
+        }
+        let load = || std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
+        eprintln!("round {round}: load average before: {}", load().trim());
+        let fixed300 = interleaved(
+            &mut models,
+            &batches,
+            &vec![0; n300],
+            Duration::ZERO,
+            &mut out,
+        );
+        let fixed1000 = interleaved(
+            &mut models,
+            &batches,
+            &vec![1; n1000],
+            Duration::ZERO,
+            &mut out,
+        );
+        let gap = Duration::from_millis(5);
+        let paced300 = interleaved(&mut models, &batches, &vec![0; n300], gap, &mut out);
+        interleaved(&mut models, &batches, warm, gap, &mut out);
+        let varying = interleaved(&mut models, &batches, timed, gap, &mut out);
+        eprintln!("round {round}: load average after: {}", load().trim());
+        for (k, (cfg, _)) in models.iter().enumerate() {
+            let (a50, a99) = fixed300[k].quantiles();
+            let (b50, b99) = fixed1000[k].quantiles();
+            let (c50, c99) = varying[k].quantiles();
+            let (d50, d99) = paced300[k].quantiles();
             println!(
-                "| {round} | {} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.1e} |",
+                "| {round} | {} | {a50:.2} / {a99:.2} | {d50:.2} / {d99:.2} | {c50:.2} / {c99:.2} \
+                 | {b50:.2} / {b99:.2} | {:.2} | {:.1e} |",
                 cfg.name,
-                fixed300.p50,
-                fixed300.p99,
-                fixed1000.p50,
-                fixed1000.p99,
-                varying.p50,
-                varying.p99,
-                varying.cpu,
-                diff,
+                varying[k].cpu_per_run(),
+                diffs[k],
             );
         }
     }
