@@ -5,9 +5,11 @@
 //! - [`sumo_run`]: the real scenario through hilo-sumo, read back into the same figures;
 //! - [`transport`]: the same step payloads and server loop over iceoryx2, a Unix domain socket
 //!   and TCP loopback;
-//! - [`baseline`]: the Python TraCI + numpy + onnxruntime loop against hilo-sumo.
+//! - [`baseline`]: the Python TraCI + numpy + onnxruntime loop against hilo-sumo;
+//! - [`platform`]: how late a real-time thread wakes on this machine (the floor of any budget).
 
 pub mod baseline;
+pub mod platform;
 pub mod run;
 pub mod scene;
 pub mod sumo_run;

@@ -14,7 +14,7 @@
 use anyhow::{Context, Result, bail};
 use clap::Parser;
 use hilo_bench::run::{DaemonSpec, RunResult, RunSpec};
-use hilo_bench::{baseline, sumo_run, transport};
+use hilo_bench::{baseline, platform, sumo_run, transport};
 use hilo_bridge::map::RoadMap;
 use hilo_bridge::python;
 use hilo_bridge::sumo::{ReadPath, Sumo, SumoOptions};
@@ -178,6 +178,14 @@ fn main() -> Result<()> {
             args.slow_model.display()
         );
     }
+    let jitter_idle = platform::wake_jitter(
+        std::time::Duration::from_secs(3),
+        std::time::Duration::from_micros(500),
+    );
+    eprintln!(
+        "[bench] wake-up lateness of a {} thread (0.5 ms sleeps, 3 s): p99.9 {:.3} ms, max {:.3} ms",
+        jitter_idle.policy, jitter_idle.late_ms.p999, jitter_idle.late_ms.max
+    );
     let mut runs: Vec<RunResult> = Vec::new();
     for (i, spec) in specs.iter().enumerate() {
         let prefix = format!("hilo-bench-{}-{i}", std::process::id());
@@ -271,6 +279,7 @@ fn main() -> Result<()> {
         "scenario": args.scenario,
         "budget_ms": args.budget_ms,
         "machine": machine(),
+        "wake_jitter": jitter_idle,
         "runs": runs,
         "transport": transport,
         "baseline": baseline,

@@ -32,6 +32,10 @@ pub struct Args {
     /// 300 agents) and leaves a core to the simulator.
     #[arg(long, default_value_t = 1)]
     pub threads: usize,
+    /// Do not lock hilod's memory in RAM (by default it calls mlockall, so that no page fault
+    /// on evicted code or data stalls the serving path).
+    #[arg(long)]
+    pub no_mlock: bool,
     /// Cross-session batching: how long, after the first request of a step, to wait for the
     /// other sessions stepping together (sessions seen in the last 200 ms), in milliseconds.
     #[arg(long, default_value_t = 0.5)]
@@ -101,6 +105,8 @@ pub struct Config {
     pub rt_priority: i32,
     /// How long to wait for the other sessions of a step.
     pub batch_window: Duration,
+    /// Lock the process's memory in RAM.
+    pub lock_memory: bool,
     /// Largest session capacity.
     pub max_agents: u32,
     /// Most sessions.
@@ -161,6 +167,7 @@ impl Args {
             threads: self.threads,
             rt_priority: self.rt_priority,
             batch_window: Duration::from_secs_f64(self.batch_window_ms / 1000.0),
+            lock_memory: !self.no_mlock,
             max_agents: self.max_agents,
             max_sessions: self.max_sessions,
             session_timeout: Duration::from_secs_f64(self.session_timeout_s),

@@ -54,6 +54,20 @@ pub fn make_current_thread_realtime(priority: i32) -> Serving {
     }
 }
 
+/// Locks the process's memory, present and future, in RAM (`mlockall`): the serving path then
+/// never waits on a page fault for code or data that the page cache let go of (a machine busy
+/// writing files evicts clean pages, and reading them back from disk stalls any thread, real-time
+/// or not, for tens of milliseconds).
+pub fn lock_memory() -> io::Result<()> {
+    // SAFETY: mlockall has no memory-safety preconditions.
+    let r = unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) };
+    if r == 0 {
+        Ok(())
+    } else {
+        Err(io::Error::last_os_error())
+    }
+}
+
 /// Sets the calling thread's niceness (raising it needs no privilege).
 pub fn set_current_thread_nice(nice: i32) -> io::Result<()> {
     // SAFETY: gettid has no preconditions.

@@ -143,6 +143,15 @@ impl Server {
             ),
         }
         let model_nice = serving.model_nice();
+        if cfg.lock_memory {
+            match priority::lock_memory() {
+                Ok(()) => info!("memory locked in RAM (mlockall)"),
+                Err(e) => warn!(
+                    "mlockall refused ({e}): pages evicted under I/O pressure can stall the \
+                     serving path; grant CAP_IPC_LOCK or a memlock limit, or pass --no-mlock"
+                ),
+            }
+        }
         let worker = match &cfg.model {
             Some(path) => {
                 let lib = cfg
