@@ -18,7 +18,14 @@ fn hilo_bench_writes_the_documented_json_and_counts_the_fallbacks() {
     cmd.current_dir(root())
         .arg("--scenario")
         .arg(default_scenario())
-        .args(["--agents", "20,60", "--sessions", "2", "--session-agents", "40"])
+        .args([
+            "--agents",
+            "20,60",
+            "--sessions",
+            "2",
+            "--session-agents",
+            "40",
+        ])
         .args(["--steps", "40", "--warmup", "5", "--load-threads", "1"])
         .arg("--model")
         .arg(root().join("models/onnx/wayformer-command.onnx"))
@@ -47,10 +54,24 @@ fn hilo_bench_writes_the_documented_json_and_counts_the_fallbacks() {
     let labels: Vec<&str> = runs.iter().map(|r| r["label"].as_str().unwrap()).collect();
     assert_eq!(
         labels,
-        ["scale", "scale", "sessions", "loaded", "slow", "slow-loaded", "sumo"]
+        [
+            "scale",
+            "scale",
+            "sessions",
+            "loaded",
+            "slow",
+            "slow-loaded",
+            "sumo"
+        ]
     );
     for r in runs {
-        for k in ["agents", "sessions", "steps", "late_responses", "fallback_fraction"] {
+        for k in [
+            "agents",
+            "sessions",
+            "steps",
+            "late_responses",
+            "fallback_fraction",
+        ] {
             assert!(r[k].is_number(), "runs[].{k} missing in {r}");
         }
         for k in ["p50", "p99", "p999", "max"] {
@@ -58,7 +79,10 @@ fn hilo_bench_writes_the_documented_json_and_counts_the_fallbacks() {
             assert!(v > 0.0 && v.is_finite(), "step_ms.{k} = {v}");
         }
         for stage in ["featurize", "planner", "motion"] {
-            assert!(r["stages_ms"][stage].is_number(), "stages_ms.{stage} in {r}");
+            assert!(
+                r["stages_ms"][stage].is_number(),
+                "stages_ms.{stage} in {r}"
+            );
         }
         assert_eq!(r["missing_responses"], 0, "a step went unanswered: {r}");
     }
@@ -66,7 +90,10 @@ fn hilo_bench_writes_the_documented_json_and_counts_the_fallbacks() {
     for r in synthetic {
         assert_eq!(r["steps"], 40);
         for stage in ["request_write", "wakeup", "response_read"] {
-            assert!(r["stages_ms"][stage].is_number(), "stages_ms.{stage} in {r}");
+            assert!(
+                r["stages_ms"][stage].is_number(),
+                "stages_ms.{stage} in {r}"
+            );
         }
         // Every agent of every timed step has a control, from one source or another.
         let answered: u64 = r["sources"]
@@ -100,8 +127,7 @@ fn hilo_bench_writes_the_documented_json_and_counts_the_fallbacks() {
         }
     }
     assert_eq!(
-        t["agents_300"]["iceoryx2"]["payload_bytes"],
-        t["agents_300"]["uds"]["payload_bytes"],
+        t["agents_300"]["iceoryx2"]["payload_bytes"], t["agents_300"]["uds"]["payload_bytes"],
         "the same payload over every transport"
     );
     assert!(out.join("bench.png").is_file());
