@@ -34,8 +34,8 @@ pub struct WaitingOptions {
 impl Default for WaitingOptions {
     fn default() -> Self {
         Self {
-            per_mode: Duration::from_millis(500),
-            rounds: 3,
+            per_mode: Duration::from_millis(300),
+            rounds: 5,
             inference_threads: 0,
             work_size: 128,
             agents: 300,
@@ -49,7 +49,8 @@ impl Default for WaitingOptions {
 pub struct WaitingMode {
     /// Work items per second, all threads together.
     pub items_per_s: f64,
-    /// Throughput relative to the threads alone (1 = no cost).
+    /// Throughput relative to the threads alone (1 = no cost): the median over the rounds of
+    /// this round's throughput over the same round's threads-alone throughput.
     pub relative_throughput: f64,
     /// Time of one work item, µs.
     pub item_us: Quantiles,
@@ -206,27 +207,38 @@ pub(super) fn measure(opts: &TransportOptions, w: &WaitingOptions) -> Result<Wai
         Some(ServerWait::Hybrid(opts.hybrid_spin)),
     ];
     let mut sums: Vec<Window> = modes.iter().map(|_| Window::default()).collect();
+    // Per mode, each round's throughput over that round's threads-alone throughput.
+    let mut ratios: Vec<Vec<f64>> = modes.iter().map(|_| Vec::new()).collect();
     for _ in 0..w.rounds.max(1) {
-        for (mode, sum) in modes.iter().zip(&mut sums) {
+        let mut alone = f64::NAN;
+        for ((mode, sum), ratio) in modes.iter().zip(&mut sums).zip(&mut ratios) {
             let got = window(*mode, opts, w, threads).with_context(|| {
                 mode.map_or_else(|| "work threads alone".into(), ServerWait::describe)
             })?;
+            let ips = got.items_per_s(threads);
+            if mode.is_none() {
+                alone = ips;
+            }
+            ratio.push(ips / alone);
             sum.add(got);
         }
     }
-    let alone = sums[0].items_per_s(threads);
-    let mut results = modes.iter().zip(&sums).map(|(mode, sum)| {
-        let items_per_s = sum.items_per_s(threads);
-        WaitingMode {
-            items_per_s,
-            relative_throughput: items_per_s / alone,
-            item_us: quantiles(&sum.items),
-            rtt_us: mode.map(|_| quantiles(&sum.run.rtt)),
-            round_trips: sum.run.rtt.len(),
-            server_cpu_share: mode.and_then(|_| cpu_share(&sum.run)),
-            wait: mode.map_or_else(|| "no server".into(), ServerWait::describe),
-        }
-    });
+    let mut results = modes
+        .iter()
+        .zip(&sums)
+        .zip(&mut ratios)
+        .map(|((mode, sum), ratio)| {
+            ratio.sort_by(f64::total_cmp);
+            WaitingMode {
+                items_per_s: sum.items_per_s(threads),
+                relative_throughput: ratio[ratio.len() / 2],
+                item_us: quantiles(&sum.items),
+                rtt_us: mode.map(|_| quantiles(&sum.run.rtt)),
+                round_trips: sum.run.rtt.len(),
+                server_cpu_share: mode.and_then(|_| cpu_share(&sum.run)),
+                wait: mode.map_or_else(|| "no server".into(), ServerWait::describe),
+            }
+        });
     let mut next = || {
         results
             .next()
