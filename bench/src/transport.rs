@@ -43,6 +43,7 @@ mod waiting;
 pub use waiting::{WaitingMode, WaitingOptions, WaitingReport};
 
 use anyhow::{Context, Result, anyhow, ensure};
+use hilo_daemon::priority::{Serving, make_current_thread_realtime};
 use hilo_wire::types::{
     AgentControl, AgentState, ErrorCode, LAYOUT_VERSION, ROUTE_LANES, Source, StageTimes,
     StepHeader, StepReplyHeader,
@@ -57,6 +58,9 @@ use std::time::{Duration, Instant};
 
 /// How long an events waiter sleeps at most before looking again (hilod's `timed_wait`).
 pub const EVENT_TIMEOUT: Duration = Duration::from_millis(5);
+
+/// hilod's default `--rt-priority` for its serving thread.
+pub const HILOD_RT_PRIORITY: i32 = 10;
 
 /// Session id written into every bench request.
 pub const BENCH_SESSION: u64 = 1;
@@ -183,6 +187,12 @@ pub struct TransportOptions {
     pub client_wait: ClientWait,
     /// Also measure the other iceoryx2 ways of waiting (the entry's `variants`).
     pub iceoryx2_variants: bool,
+    /// `SCHED_FIFO` priority of the server threads that sleep while they wait (iceoryx2 by
+    /// events, the sockets' blocking reads), as hilod's serving thread (`--rt-priority`, default
+    /// 10); 0: normal scheduling. Servers that spin (busy-poll, hybrid) always run normally: a
+    /// spinning real-time thread would starve its core. Where the policy is refused, the server
+    /// runs normally and `server_policy` says why.
+    pub server_rt_priority: i32,
     /// Longest wait for one reply before the run fails.
     pub timeout: Duration,
     /// The cost-of-waiting measurement (`waiting`); `None` skips it.
@@ -202,6 +212,7 @@ impl Default for TransportOptions {
             server_wait: ServerWait::Events,
             client_wait: ClientWait::Bridge,
             iceoryx2_variants: true,
+            server_rt_priority: HILOD_RT_PRIORITY,
             timeout: Duration::from_secs(2),
             waiting: Some(WaitingOptions::default()),
         }
@@ -242,6 +253,8 @@ pub struct TransportResult {
     /// absent where the kernel does not tell.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub server_cpu_share: Option<f64>,
+    /// The server thread's scheduling (see [`TransportOptions::server_rt_priority`]).
+    pub server_policy: String,
     /// How the server waits.
     pub wait: String,
     /// How the client waits.
@@ -306,6 +319,8 @@ pub struct RunSamples {
     pub server_cpu: Option<Duration>,
     /// Wall time of the server loop.
     pub server_wall: Duration,
+    /// The server thread's scheduling (`SCHED_FIFO 10`, `normal`, or why real time was refused).
+    pub server_policy: String,
 }
 
 impl RunSamples {
@@ -318,6 +333,9 @@ impl RunSamples {
             self.server_cpu.zip(other.server_cpu).map(|(a, b)| a + b)
         };
         self.server_wall += other.server_wall;
+        if first {
+            self.server_policy = other.server_policy;
+        }
         self.rtt.extend(other.rtt);
         self.send.extend(other.send);
         self.server.extend(other.server);
@@ -564,7 +582,12 @@ fn serve<E: ServerEnd>(end: &mut E, stop: &AtomicBool) -> Result<Served> {
     let cpu = thread_cpu_time()
         .zip(cpu0)
         .map(|(b, a)| b.saturating_sub(a));
-    Ok(Served { times, cpu, wall })
+    Ok(Served {
+        times,
+        cpu,
+        wall,
+        policy: Serving::Normal,
+    })
 }
 
 /// What the server loop did.
@@ -575,6 +598,8 @@ struct Served {
     cpu: Option<Duration>,
     /// Wall time of the loop.
     wall: Duration,
+    /// The scheduling the server thread got.
+    policy: Serving,
 }
 
 /// CPU time the calling thread has run (`/proc/thread-self/schedstat`, ns), where available.
@@ -601,6 +626,8 @@ struct RunSpec {
     pause: Duration,
     timeout: Duration,
     prefix: String,
+    /// `SCHED_FIFO` priority of the server thread (0: normal scheduling).
+    server_rt_priority: i32,
 }
 
 static RUNS: AtomicU64 = AtomicU64::new(0);
@@ -614,6 +641,7 @@ impl RunSpec {
             pause: opts.pause,
             timeout: opts.timeout,
             prefix: format!("{}-{run}", opts.service_prefix),
+            server_rt_priority: 0,
         }
     }
 }
@@ -633,9 +661,11 @@ where
     let stop = Arc::new(AtomicBool::new(false));
     let (ready_tx, ready_rx) = mpsc::channel::<std::result::Result<(), String>>();
     let server_stop = Arc::clone(&stop);
+    let rt = spec.server_rt_priority;
     let server = std::thread::Builder::new()
         .name(format!("{name}-server"))
         .spawn(move || -> Result<Served> {
+            let policy = make_current_thread_realtime(rt);
             let mut end = match make_server(&server_stop) {
                 Ok(e) => e,
                 Err(e) => {
@@ -644,7 +674,9 @@ where
                 }
             };
             let _ = ready_tx.send(Ok(()));
-            serve(&mut end, &server_stop)
+            let mut served = serve(&mut end, &server_stop)?;
+            served.policy = policy;
+            Ok(served)
         })
         .with_context(|| format!("cannot start the {name} server thread"))?;
     let client_side = (|| -> Result<Vec<Timing>> {
@@ -667,7 +699,17 @@ where
         server: served.times,
         server_cpu: served.cpu,
         server_wall: served.wall,
+        server_policy: describe_policy(&served.policy),
     })
+}
+
+/// The scheduling a server thread got, for reports.
+fn describe_policy(p: &Serving) -> String {
+    match p {
+        Serving::Realtime(prio) => format!("SCHED_FIFO {prio}"),
+        Serving::Normal => "normal".into(),
+        Serving::Refused(why) => format!("normal (SCHED_FIFO refused: {why})"),
+    }
 }
 
 /// Drives `client` for `spec`, checking every reply.
@@ -710,6 +752,20 @@ fn run_transport(
     }
 }
 
+/// The `SCHED_FIFO` priority a server waiting this way gets: hilod's priority for servers that
+/// sleep while they wait (events, blocking reads), normal scheduling for those that spin.
+fn rt_priority_for(transport: Transport, opts: &TransportOptions) -> i32 {
+    match transport {
+        Transport::Iceoryx2 {
+            server: ServerWait::Events,
+            ..
+        }
+        | Transport::Uds
+        | Transport::Tcp => opts.server_rt_priority,
+        Transport::Iceoryx2 { .. } => 0,
+    }
+}
+
 /// Runs `count` round trips of `agents` agents over `transport` with `opts`' pacing and prefix;
 /// `check(step, header, controls)` sees every reply (outside the timed part).
 pub fn round_trips(
@@ -719,7 +775,10 @@ pub fn round_trips(
     opts: &TransportOptions,
     mut check: impl FnMut(u64, &StepReplyHeader, &[AgentControl]) -> Result<()>,
 ) -> Result<RunSamples> {
-    let spec = RunSpec::new(opts, agents, Length::Count(count));
+    let spec = RunSpec {
+        server_rt_priority: rt_priority_for(transport, opts),
+        ..RunSpec::new(opts, agents, Length::Count(count))
+    };
     run_transport(transport, &spec, &mut check)
 }
 
@@ -799,6 +858,7 @@ fn result(transport: Transport, agents: usize, samples: &RunSamples) -> Transpor
         send_us: quantiles(&samples.send),
         server_us: quantiles(&samples.server),
         server_cpu_share: cpu_share(samples),
+        server_policy: samples.server_policy.clone(),
         wait,
         client_wait,
         round_trips: us.len(),

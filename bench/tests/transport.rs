@@ -130,6 +130,7 @@ fn the_report_has_the_required_keys_and_finite_numbers() {
                 Some(20),
                 "{t} at {n}: every round counted"
             );
+            assert!(r["server_policy"].is_string(), "{t} at {n}");
             let rtt = r["rtt_us"].as_object().unwrap();
             assert!(rtt.contains_key("p50") && rtt.contains_key("p99"));
             let p50 = finite(&r["rtt_us"]["p50"], "p50");

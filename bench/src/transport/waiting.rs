@@ -5,8 +5,8 @@
 //! that load are what it buys.
 
 use super::{
-    ClientWait, Length, Quantiles, RunSamples, RunSpec, ServerWait, TransportOptions, cpu_share,
-    iox, quantiles, scene, verify_reply,
+    ClientWait, Length, Quantiles, RunSamples, RunSpec, ServerWait, Transport, TransportOptions,
+    cpu_share, iox, quantiles, rt_priority_for, scene, verify_reply,
 };
 use anyhow::{Context, Result, anyhow};
 use serde::Serialize;
@@ -62,6 +62,9 @@ pub struct WaitingMode {
     /// CPU time of the server thread over its wall time, waiting included (1 = a whole core).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub server_cpu_share: Option<f64>,
+    /// The server thread's scheduling (absent for the threads alone).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub server_policy: Option<String>,
     /// How the server waited.
     pub wait: String,
 }
@@ -171,6 +174,13 @@ fn window(
         Some(server) => {
             let spec = RunSpec {
                 pause: w.pause,
+                server_rt_priority: rt_priority_for(
+                    Transport::Iceoryx2 {
+                        server,
+                        client: ClientWait::Bridge,
+                    },
+                    opts,
+                ),
                 ..RunSpec::new(opts, w.agents, Length::For(w.per_mode))
             };
             let base = scene(w.agents);
@@ -236,6 +246,7 @@ pub(super) fn measure(opts: &TransportOptions, w: &WaitingOptions) -> Result<Wai
                 rtt_us: mode.map(|_| quantiles(&sum.run.rtt)),
                 round_trips: sum.run.rtt.len(),
                 server_cpu_share: mode.and_then(|_| cpu_share(&sum.run)),
+                server_policy: mode.map(|_| sum.run.server_policy.clone()),
                 wait: mode.map_or_else(|| "no server".into(), ServerWait::describe),
             }
         });
