@@ -155,11 +155,19 @@ fn the_report_has_the_required_keys_and_finite_numbers() {
     }
 }
 
-/// The full comparison with the default options (about 15 s), printed as JSON:
-/// `cargo test --release -p hilo-bench --test transport -- --ignored --nocapture`.
+/// The full comparison with the default options (under a minute), printed as JSON:
+/// `cargo test --release -p hilo-bench --test transport -- --ignored --nocapture`;
+/// `HILO_TRANSPORT_RT_PRIORITY=0` runs every server under normal scheduling.
 #[test]
 #[ignore = "a measurement, not a test: run it by hand"]
 fn full_comparison() {
-    let report = compare(&TransportOptions::default()).expect("the comparison runs");
+    let mut opts = TransportOptions::default();
+    if let Some(p) = std::env::var("HILO_TRANSPORT_RT_PRIORITY")
+        .ok()
+        .and_then(|v| v.parse().ok())
+    {
+        opts.server_rt_priority = p;
+    }
+    let report = compare(&opts).expect("the comparison runs");
     println!("{}", serde_json::to_string_pretty(&report).unwrap());
 }
