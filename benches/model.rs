@@ -10,7 +10,8 @@
 //! `HILO_ORT_SWEEP=1 cargo bench --bench model` runs the ONNX Runtime tuning sweep of
 //! `docs/ort-tuning.md` instead: p50 / p99 of a run per session setting at B = 300, B = 1000
 //! and batch sizes varying step to step, printed as a Markdown table (`HILO_ORT_SWEEP_ROUNDS`,
-//! default 2, repeats the whole sweep, configurations interleaved).
+//! default 2, repeats the whole sweep; `HILO_ORT_SWEEP_CONFIGS=0,7,8` runs only those
+//! configurations of [`configs`]).
 
 mod common;
 
@@ -171,7 +172,36 @@ fn configs() -> Vec<Config> {
             false,
         ),
         c("pre-allocated output", one, base, true),
+        c(
+            "baseline again (a second session: the noise floor)",
+            one,
+            base,
+            false,
+        ),
     ]
+}
+
+/// The configurations of `HILO_ORT_SWEEP_CONFIGS` (indices into [`configs`], comma-separated;
+/// the baseline, 0, always comes first), or all of them.
+fn selected() -> Vec<Config> {
+    let all = configs();
+    let Ok(list) = std::env::var("HILO_ORT_SWEEP_CONFIGS") else {
+        return all;
+    };
+    let mut keep: Vec<usize> = vec![0];
+    for k in list
+        .split(',')
+        .filter_map(|k| k.trim().parse::<usize>().ok())
+    {
+        if k < all.len() && !keep.contains(&k) {
+            keep.push(k);
+        }
+    }
+    all.into_iter()
+        .enumerate()
+        .filter(|(k, _)| keep.contains(k))
+        .map(|(_, c)| c)
+        .collect()
 }
 
 /// CPU time of every thread of this process so far (`/proc/self/task/*/schedstat`), ns.
@@ -214,6 +244,9 @@ impl Samples {
 /// Runs per block of [`interleaved`].
 const BLOCK: usize = 10;
 
+/// Pause before each block of [`interleaved`].
+const SETTLE: Duration = Duration::from_millis(20);
+
 fn run_one(cfg: &Config, model: &mut OnnxMotion, batch: &FeatureBatch, out: &mut Vec<f32>) {
     if cfg.preallocated {
         model.run_preallocated(batch, out)
@@ -234,8 +267,14 @@ fn interleaved(
     out: &mut Vec<f32>,
 ) -> Vec<Samples> {
     let mut samples: Vec<Samples> = models.iter().map(|_| Samples::default()).collect();
-    for block in seq.chunks(BLOCK) {
-        for ((cfg, model), s) in models.iter_mut().zip(samples.iter_mut()) {
+    let n = models.len();
+    for (cycle, block) in seq.chunks(BLOCK).enumerate() {
+        // Each cycle starts one configuration later, so none always follows the same one.
+        for m in (0..n).map(|m| (m + cycle) % n) {
+            let (cfg, model) = &mut models[m];
+            let s = &mut samples[m];
+            // Let a spinning pool of the previous block go idle before this one starts.
+            std::thread::sleep(SETTLE);
             let cpu0 = process_cpu_ns();
             for &k in block {
                 let t = Instant::now();
@@ -285,7 +324,8 @@ fn sweep(lib: &Path) {
     println!(
         "ONNX Runtime sweep, {}, run times in ms: B = 300 ({n300} runs back to back per \
          configuration, then {n300} runs 5 ms apart), B = 1000 ({n1000} runs), varying B ({} runs \
-         over {distinct} sizes in {lo}..={hi}, ±3 a step, after 100 untimed, 5 ms apart); configurations interleaved in blocks of {BLOCK} runs; \
+         over {distinct} sizes in {lo}..={hi}, ±3 a step, after 100 untimed, 5 ms apart); \
+         configurations interleaved in blocks of {BLOCK} runs, in rotating order, 20 ms apart; \
          {} cores; {rounds} round(s)\n",
         Path::new(MODEL).file_name().unwrap().to_string_lossy(),
         timed.len(),
@@ -298,7 +338,7 @@ fn sweep(lib: &Path) {
     println!("|---|---|---|---|---|---|---|---|");
     let mut out = Vec::new();
     for round in 1..=rounds {
-        let mut models: Vec<(Config, OnnxMotion)> = configs()
+        let mut models: Vec<(Config, OnnxMotion)> = selected()
             .into_iter()
             .map(|c| {
                 let m = load(lib, c.settings, c.tuning);
