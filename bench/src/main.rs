@@ -52,6 +52,10 @@ struct Args {
     /// skipped when the file is missing.
     #[arg(long, default_value = "build/models/wayformer-slow.onnx")]
     slow_model: PathBuf,
+    /// A model to swap to and back during a run of --session-agents agents (hot swap under load:
+    /// late responses and lost steps are counted as in every run).
+    #[arg(long)]
+    swap_model: Option<PathBuf>,
     /// Spinning threads beside the budget runs under load (0 skips them).
     #[arg(long, default_value_t = 2)]
     load_threads: usize,
@@ -145,6 +149,7 @@ fn main() -> Result<()> {
         load_threads,
         label: label.to_string(),
         client_rt_priority: args.client_rt_priority,
+        swaps: Vec::new(),
     };
     for &n in &args.agents {
         specs.push(spec(n, 1, &args.model, 0, "scale"));
@@ -160,6 +165,12 @@ fn main() -> Result<()> {
             args.load_threads,
             "loaded",
         ));
+    }
+    if let Some(other) = &args.swap_model {
+        // Swap to the other model and back while the session runs.
+        let mut s = spec(args.session_agents, 1, &args.model, 0, "swap");
+        s.swaps = vec![other.clone(), args.model.clone()];
+        specs.push(s);
     }
     if args.slow_model.is_file() {
         specs.push(spec(args.session_agents, 1, &args.slow_model, 0, "slow"));

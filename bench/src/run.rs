@@ -40,6 +40,22 @@ pub struct RunSpec {
     /// SCHED_FIFO priority of the session threads (0: normal), so that a starved CPU delays the
     /// daemon's answers and not the client's reading of them.
     pub client_rt_priority: i32,
+    /// Models to swap to during the run (`hiloctl swap` over the control service), evenly spaced
+    /// over the timed steps, sent by the first session between two of its steps.
+    pub swaps: Vec<PathBuf>,
+}
+
+/// One swap during a run, as the daemon answered it.
+#[derive(Debug, Clone, Serialize)]
+pub struct SwapOutcome {
+    /// The model asked for.
+    pub model: String,
+    /// Step the request was sent after.
+    pub sent_after_step: u64,
+    /// Step whose reply header first named the new model (none if refused or never).
+    pub serving_from_step: Option<u64>,
+    /// The daemon's answer: "ok: …" or the refusal.
+    pub reply: String,
 }
 
 /// How to start the daemon.
@@ -98,6 +114,10 @@ pub struct RunResult {
     pub multi_session_batches: u64,
     /// The daemon's stage times of its slowest step, ms (where an overrun came from).
     pub slowest_step_ms: BTreeMap<String, f64>,
+    /// Model swaps during the run.
+    pub swaps: Vec<SwapOutcome>,
+    /// Distinct model ids the reply headers named over the run.
+    pub models_seen: Vec<String>,
 }
 
 /// Per-session samples, merged after the run.
@@ -124,6 +144,8 @@ struct Samples {
     model_id: String,
     client_rt: i32,
     slowest: Option<StageTimes>,
+    swaps: Vec<SwapOutcome>,
+    models_seen: Vec<String>,
 }
 
 impl Samples {
@@ -154,6 +176,12 @@ impl Samples {
             self.model_id = o.model_id;
         }
         self.client_rt = self.client_rt.max(o.client_rt);
+        self.swaps.extend(o.swaps);
+        for m in o.models_seen {
+            if !self.models_seen.contains(&m) {
+                self.models_seen.push(m);
+            }
+        }
         if let Some(t) = o.slowest
             && self.slowest.is_none_or(|s| t.total_us > s.total_us)
         {
@@ -344,6 +372,8 @@ fn drive(
         stages_ms: stages,
         multi_session_batches: all.multi,
         slowest_step_ms: all.slowest.map(stage_map).unwrap_or_default(),
+        swaps: all.swaps,
+        models_seen: all.models_seen,
     })
 }
 
@@ -402,23 +432,65 @@ fn session(
     let mut signals = Vec::new();
     let late_after = budget + Duration::from_millis(1);
     let mut controls: Vec<AgentControl> = Vec::with_capacity(n);
+    // The first session sends the swaps: (step to send after, model).
+    let schedule: Vec<(u64, &PathBuf)> = if k == 0 {
+        let every = spec.steps as u64 / (spec.swaps.len() as u64 + 1);
+        spec.swaps
+            .iter()
+            .enumerate()
+            .map(|(i, m)| (spec.warmup as u64 + every * (i as u64 + 1), m))
+            .collect()
+    } else {
+        Vec::new()
+    };
+    let mut next_swap = 0;
+    let mut last_model: Option<String> = None;
+    let mut in_flight: Option<(hilo_wire::client::PendingControl, usize)> = None;
     for step in 0..(spec.warmup + spec.steps) as u64 {
+        if let Some((pending, i)) = &in_flight {
+            let answer = match pending.try_take() {
+                Ok(None) => None,
+                Ok(Some(h)) => Some(format!("ok: {}", read_str(&h.message))),
+                Err(e) => Some(format!("refused: {e}")),
+            };
+            if let Some(reply) = answer {
+                s.swaps[*i].reply = reply;
+                in_flight = None;
+            }
+        }
+        if in_flight.is_none()
+            && let Some(&(at, model)) = schedule.get(next_swap)
+            && step >= at
+        {
+            let pending = client
+                .send_swap(&model.display().to_string())
+                .map_err(|e| anyhow::anyhow!("swap to {}: {e}", model.display()))?;
+            s.swaps.push(SwapOutcome {
+                model: model.display().to_string(),
+                sent_after_step: step,
+                serving_from_step: None,
+                reply: "no answer before the run ended".into(),
+            });
+            in_flight = Some((pending, s.swaps.len() - 1));
+            next_swap += 1;
+        }
         barrier.wait();
         scene.signals(&mut signals);
         let t0 = Instant::now();
         let pending = client
-            .send_step(n, |h, agents| {
-                h.session = id;
-                h.step = step + 1;
-                h.sim_time = step as f64 * 0.1;
-                h.dt = 0.1;
-                h.seed = step as u32;
-                h.signal_count = signals.len() as u32;
-                h.signals[..signals.len()].copy_from_slice(&signals);
-                for (i, a) in agents.iter_mut().enumerate() {
-                    *a = scene.state(i);
-                }
-            })
+            .send_step_each(
+                n,
+                |h| {
+                    h.session = id;
+                    h.step = step + 1;
+                    h.sim_time = step as f64 * 0.1;
+                    h.dt = 0.1;
+                    h.seed = step as u32;
+                    h.signal_count = signals.len() as u32;
+                    h.signals[..signals.len()].copy_from_slice(&signals);
+                },
+                |i| scene.state(i),
+            )
             .map_err(|e| anyhow::anyhow!("step {step}: {e}"))?;
         let written = pending.sent() - t0;
         let outcome = pending.wait_response(pending.sent() + budget + MISSING_AFTER);
@@ -469,9 +541,19 @@ fn session(
                             _ => s.none += 1,
                         }
                     }
+                    let id = read_str(&h.motion_model);
                     if s.model_id.is_empty() {
-                        s.model_id = read_str(&h.motion_model);
+                        s.model_id = id.clone();
                     }
+                    if last_model.as_ref().is_some_and(|m| *m != id)
+                        && let Some(w) = s.swaps.iter_mut().find(|w| w.serving_from_step.is_none())
+                    {
+                        w.serving_from_step = Some(step);
+                    }
+                    if !s.models_seen.contains(&id) {
+                        s.models_seen.push(id.clone());
+                    }
+                    last_model = Some(id);
                 }
             }
             Err(_) => {

@@ -153,6 +153,8 @@ pub fn read(out: &Path, budget_ms: u64, scenario: &Path) -> Result<SumoFigures> 
         stages_ms: stages,
         multi_session_batches: 0,
         slowest_step_ms: BTreeMap::new(),
+        swaps: Vec::new(),
+        models_seen: vec![d["motion_model"].as_str().unwrap_or_default().to_string()],
     };
     Ok(SumoFigures {
         run,

@@ -389,7 +389,7 @@ impl DaemonClient {
         sim_time: f64,
         signals: &[u8],
         n: usize,
-        mut fill: impl FnMut(usize) -> AgentState,
+        fill: impl FnMut(usize) -> AgentState,
     ) -> Result<StepAnswer, ClientError> {
         // The previous step's unanswered request: did its answer come after all?
         if let Some(p) = self.stale.take() {
@@ -409,19 +409,20 @@ impl DaemonClient {
         let deadline = self.deadline();
         let budget = self.budget();
         let (dt, seed) = (self.cfg.dt, self.cfg.seed);
-        let pending = self.client()?.send_step(n, |h, agents| {
-            h.flags = 0;
-            h.session = session;
-            h.step = step;
-            h.sim_time = sim_time;
-            h.dt = dt;
-            h.signal_count = signals.len() as u32;
-            h.seed = seed ^ (step as u32);
-            h.signals[..signals.len()].copy_from_slice(signals);
-            for (i, a) in agents.iter_mut().enumerate() {
-                *a = fill(i);
-            }
-        })?;
+        let pending = self.client()?.send_step_each(
+            n,
+            |h| {
+                h.flags = 0;
+                h.session = session;
+                h.step = step;
+                h.sim_time = sim_time;
+                h.dt = dt;
+                h.signal_count = signals.len() as u32;
+                h.seed = seed ^ (step as u32);
+                h.signals[..signals.len()].copy_from_slice(signals);
+            },
+            fill,
+        )?;
         if !pending.reached_a_server() {
             tracing::warn!("hilod is gone (no server): SUMO drives; reconnecting");
             self.stats.late += 1;

@@ -174,9 +174,30 @@ fn poll<T>(
         if now - start < POLL_SPIN {
             core::hint::spin_loop();
         } else {
+            fine_timer_slack();
             std::thread::sleep(POLL_SLEEP.min(deadline - now));
         }
     }
+}
+
+/// Timer slack of a waiting thread, ns. Linux's default (50 µs) stretches every 50 µs poll sleep
+/// to ~120 µs (measured), and a reply to wait that long.
+const TIMER_SLACK_NS: libc::c_ulong = 1_000;
+
+thread_local! {
+    static SLACK_SET: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Sets the calling thread's timer slack to [`TIMER_SLACK_NS`], once per thread.
+fn fine_timer_slack() {
+    SLACK_SET.with(|set| {
+        if !set.get() {
+            // SAFETY: PR_SET_TIMERSLACK takes one integer argument and changes only the calling
+            // thread's timer slack.
+            unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, TIMER_SLACK_NS) };
+            set.set(true);
+        }
+    });
 }
 
 impl Client {
@@ -349,6 +370,44 @@ impl Client {
     }
 }
 
+impl Client {
+    /// Sends one step of `n` agents, writing each agent once, in place in shared memory:
+    /// `header` fills the header (`layout_version` and `agents` are set for the caller), and
+    /// `agent(i)` gives agent `i`. Cheaper than [`Client::send_step`] for large steps (no
+    /// default-initialisation pass: ~10–20 % of a 3000-agent round trip, measured).
+    pub fn send_step_each(
+        &self,
+        n: usize,
+        header: impl FnOnce(&mut StepHeader),
+        mut agent: impl FnMut(usize) -> AgentState,
+    ) -> Result<PendingStep, ClientError> {
+        if n > self.cfg.max_agents {
+            return Err(ClientError::Capacity(n, self.cfg.max_agents));
+        }
+        let mut req = self
+            .ports
+            .step
+            .loan_slice_uninit(n)
+            .map_err(ipc("step loan"))?;
+        {
+            let h = req.user_header_mut();
+            *h = StepHeader::default();
+            header(h);
+            h.layout_version = LAYOUT_VERSION;
+            h.agents = n as u32;
+        }
+        for (i, a) in req.payload_mut().iter_mut().enumerate() {
+            a.write(agent(i));
+        }
+        // SAFETY: every agent was written just above.
+        let req = unsafe { req.assume_init() };
+        let sent = Instant::now();
+        let pending = req.send().map_err(ipc("step send"))?;
+        let _ = self.ports.wake.notify();
+        Ok(PendingStep { pending, sent })
+    }
+}
+
 impl PendingControl {
     /// When the request was sent.
     pub fn sent(&self) -> Instant {
@@ -436,6 +495,50 @@ mod tests {
         let prefix = format!("hilo-wire-test-{}-{test}", std::process::id());
         Client::connect(&ClientConfig::new(&prefix, &format!("wire-{test}"), 2))
             .expect("ports can be created without a daemon")
+    }
+
+    #[test]
+    fn send_step_each_writes_every_agent_once_and_the_header_whole() {
+        let prefix = format!("hilo-wire-test-{}-each", std::process::id());
+        let node = service::node("wire-each-server", false).unwrap();
+        let server = service::step_service(&node, &ServiceNames::new(&prefix))
+            .unwrap()
+            .server_builder()
+            .initial_max_slice_len(8)
+            .create()
+            .unwrap();
+        let client = Client::connect(&ClientConfig::new(&prefix, "wire-each", 8)).unwrap();
+        let mut calls = Vec::new();
+        let _pending = client
+            .send_step_each(
+                5,
+                |h| {
+                    h.session = 7;
+                    h.step = 3;
+                    h.agents = 99; // overwritten: the count is the slice's
+                },
+                |i| {
+                    calls.push(i);
+                    AgentState {
+                        id: 100 + i as u64,
+                        x: i as f32,
+                        ..AgentState::default()
+                    }
+                },
+            )
+            .unwrap();
+        assert_eq!(calls, [0, 1, 2, 3, 4]);
+        let req = loop {
+            if let Some(r) = server.receive().unwrap() {
+                break r;
+            }
+        };
+        let h = *req.user_header();
+        assert_eq!((h.session, h.step, h.agents), (7, 3, 5));
+        assert_eq!(h.layout_version, LAYOUT_VERSION);
+        let ids: Vec<u64> = req.payload().iter().map(|a| a.id).collect();
+        assert_eq!(ids, [100, 101, 102, 103, 104]);
+        assert_eq!(req.payload()[4].x, 4.0);
     }
 
     #[test]
