@@ -27,7 +27,7 @@ INGOLSTADT := ../shared/scenarios/ingolstadt7/ingolstadt7.sumocfg
 ACOSTA := ../shared/scenarios/bologna_acosta/run.sumocfg
 RECORD := $(BIN)/hilo-sumo record --no-progress
 
-.PHONY: demo test build scenario models lint unit integration pytest clean help data train export-models eval bench
+.PHONY: demo test build scenario models lint unit integration pytest clean help data train export-models eval bench benches
 
 help:
 	@echo "make demo   set up everything, then run the default scenario ($(STEPS) steps) with the trained model"
@@ -135,7 +135,8 @@ models: $(MODELS)/wayformer-untrained.onnx $(MODELS)/wayformer-untrained-seed1.o
 # transports, the Python TraCI baseline -> out/bench/bench.{json,png}.
 BENCH_ARGS ?=
 bench: build $(SCENARIO) models
-	$(BIN)/hilo-bench --scenario $(SCENARIO) --slow-model $(MODELS)/wayformer-slow.onnx $(BENCH_ARGS)
+	$(BIN)/hilo-bench --scenario $(SCENARIO) --model $(COMMAND_MODEL) --slow-model $(MODELS)/wayformer-slow.onnx \
+	  --swap-model $(PASSIVE_MODEL) $(BENCH_ARGS)
 
 lint: $(VENV)/.runtime
 	$(CARGO) fmt --all --check
@@ -154,7 +155,13 @@ pytest: $(VENV)/.train models
 	HILO_RECORDED_INPUTS=$(abspath build/recorded) HILO_DATASET=$(abspath build/dataset-ci) \
 	$(PY) -m pytest models/tests scripts -q
 
-test: lint integration pytest
+# The criterion benches with a short measurement time: they stay compiling and honest in CI
+# (figures from full runs: README "Benchmarks", docs/ort-tuning.md).
+benches: build models
+	$(CARGO) bench --bench featurize --bench planner --bench model --bench request_write -- \
+	  --warm-up-time 0.1 --measurement-time 0.3 --sample-size 10 --noplot
+
+test: lint integration pytest benches
 
 clean:
 	rm -rf build out target

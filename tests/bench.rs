@@ -33,7 +33,9 @@ fn hilo_bench_writes_the_documented_json_and_counts_the_fallbacks() {
         .arg(model("wayformer-slow.onnx"))
         // A budget the slow model cannot keep even at 40 agents: its runs overrun every step.
         .args(["--budget-ms", "6", "--sumo-steps", "30"])
-        .args(["--transport-round-trips", "200", "--baseline-steps", "0"])
+        .args(["--transport-round-trips", "200", "--baseline-steps", "20"])
+        .arg("--swap-model")
+        .arg(root().join("models/onnx/wayformer-passive.onnx"))
         .arg("--bin-dir")
         .arg(bin("hilod").parent().unwrap())
         .arg("--out")
@@ -59,6 +61,7 @@ fn hilo_bench_writes_the_documented_json_and_counts_the_fallbacks() {
             "scale",
             "sessions",
             "loaded",
+            "swap",
             "slow",
             "slow-loaded",
             "sumo"
@@ -86,7 +89,7 @@ fn hilo_bench_writes_the_documented_json_and_counts_the_fallbacks() {
         }
         assert_eq!(r["missing_responses"], 0, "a step went unanswered: {r}");
     }
-    let synthetic = &runs[..6];
+    let synthetic = &runs[..7];
     for r in synthetic {
         assert_eq!(r["steps"], 40);
         for stage in ["request_write", "wakeup", "response_read"] {
@@ -110,7 +113,7 @@ fn hilo_bench_writes_the_documented_json_and_counts_the_fallbacks() {
     // The two sessions stepped together were served in shared batches.
     assert!(runs[2]["multi_session_batches"].as_u64().unwrap() > 0);
     // The slow model overruns its deadline: the fallback ladder answers, and it is counted.
-    for r in &runs[4..6] {
+    for r in &runs[5..7] {
         assert!(r["fallback_fraction"].as_f64().unwrap() > 0.5, "{r}");
         let s = &r["sources"];
         assert!(s["expert"].as_u64().unwrap() + s["shifted"].as_u64().unwrap() > 0);
@@ -130,5 +133,28 @@ fn hilo_bench_writes_the_documented_json_and_counts_the_fallbacks() {
         t["agents_300"]["iceoryx2"]["payload_bytes"], t["agents_300"]["uds"]["payload_bytes"],
         "the same payload over every transport"
     );
+    // The swap run: to the passive model and back, both done; the first took over during the
+    // run (the second may finish after this short run's last step).
+    let swaps = runs[4]["swaps"].as_array().unwrap();
+    assert_eq!(swaps.len(), 2, "{swaps:?}");
+    for w in swaps {
+        assert!(
+            w["reply"].as_str().unwrap().starts_with("ok: swapped to"),
+            "{w}"
+        );
+    }
+    assert!(
+        swaps[0]["serving_from_step"].as_u64().unwrap()
+            > swaps[0]["sent_after_step"].as_u64().unwrap()
+    );
+    assert_eq!(runs[4]["models_seen"].as_array().unwrap().len(), 2);
+    let b = &report["baseline"];
+    for k in ["python_step_ms", "hilo_step_ms"] {
+        for q in ["p50", "p99"] {
+            assert!(b[k][q].as_f64().unwrap() > 0.0, "baseline.{k}.{q}");
+        }
+    }
+    assert!(b["speedup"].as_f64().unwrap() > 0.0);
+    assert!(b["scenario"].as_str().unwrap().ends_with("grid.sumocfg"));
     assert!(out.join("bench.png").is_file());
 }

@@ -565,6 +565,13 @@ fn session(
         }
         scene.advance();
     }
+    // A swap sent late in the run: its answer still counts (the step it took over does not).
+    if let Some((pending, i)) = in_flight {
+        s.swaps[i].reply = match pending.wait(Instant::now() + Duration::from_secs(30)) {
+            Ok(h) => format!("ok: {}", read_str(&h.message)),
+            Err(e) => format!("refused: {e}"),
+        };
+    }
     let _ = client.close(id, Duration::from_secs(2));
     Ok(s)
 }
