@@ -1,7 +1,9 @@
 """Plots hilo-bench's JSON: daemon step time against agents (p50/p99/p99.9/max, one session),
-the stage split at each N, and the multi-session and budget runs beside them.
+the stage split at each N, and the multi-session and budget runs beside them; with --markdown,
+also writes the figures as Markdown tables.
 
-    python scripts/plot_bench.py --json out/bench/bench.json --out out/bench/bench.png
+    python scripts/plot_bench.py --json out/bench/bench.json --out out/bench/bench.png \
+        --markdown out/bench/bench.md
 """
 
 from __future__ import annotations
@@ -66,12 +68,69 @@ def plot(report: dict, out: Path) -> None:
     fig.savefig(out, dpi=110)
 
 
+def _f(v: float) -> str:
+    return f"{v:.2f}" if v < 100 else f"{v:.0f}"
+
+
+def markdown(report: dict) -> str:
+    """The JSON's figures as Markdown tables (runs, transports, baseline, the machine's floor)."""
+    out = []
+    budget = report.get("budget_ms", 40)
+    j = report.get("wake_jitter")
+    if j:
+        out.append(f"Machine: {report.get('machine', {}).get('cpu', '?')}, "
+                   f"{report.get('machine', {}).get('cores', '?')} cores. Wake-up lateness of a "
+                   f"{j['policy']} thread sleeping {j['sleep_us']} µs ({j['samples']} sleeps): p50 "
+                   f"{j['late_ms']['p50']:.3f}, p99.9 {j['late_ms']['p999']:.3f}, max "
+                   f"{j['late_ms']['max']:.3f} ms; {j['over_1ms']} over 1 ms.\n")
+    out.append(f"Budget {budget} ms. Daemon step = hilod's request received → response sent; round "
+               "trip = the client's request written → reply read; late = round trip over budget + 1 ms "
+               "or no reply. Stage columns are medians.\n")
+    out.append("| run | agents × sessions | steps | load threads | daemon step p50 / p99 / p99.9 / max (ms) "
+               "| round trip max (ms) | late | fallback | featurize | planner | motion (ms) |")
+    out.append("|---|---|---:|---:|---|---:|---:|---:|---:|---:|---:|")
+    for r in report.get("runs", []):
+        s, st = r["step_ms"], r["stages_ms"]
+        name = r["label"] + (f" ({Path(r['model']).name})" if r.get("model") else "")
+        out.append(f"| {name} | {r['agents']} × {r['sessions']} | {r['steps']} | {r.get('load_threads', 0)} | "
+                   f"{_f(s['p50'])} / {_f(s['p99'])} / {_f(s['p999'])} / {_f(s['max'])} | "
+                   f"{_f(r.get('round_trip_ms', {}).get('max', 0.0))} | {r['late_responses']} | "
+                   f"{r['fallback_fraction']:.3g} | {_f(st.get('featurize', 0.0))} | "
+                   f"{_f(st.get('planner', 0.0))} | {_f(st.get('motion', 0.0))} |")
+    swaps = [(r, w) for r in report.get("runs", []) for w in r.get("swaps", [])]
+    if swaps:
+        out.append("\nSwaps:\n")
+        for r, w in swaps:
+            out.append(f"- {Path(w['model']).name}: sent after step {w['sent_after_step']}, serving from "
+                       f"step {w['serving_from_step']}; {w['reply']}")
+    t = report.get("transport")
+    if t:
+        out.append("\n| payload | transport | request bytes | round trip p50 / p99 (µs) |")
+        out.append("|---|---|---:|---|")
+        for n in sorted(k for k in t if k.startswith("agents_")):
+            for name in ("iceoryx2", "uds", "tcp"):
+                e = t[n][name]
+                out.append(f"| {n.split('_')[1]} agents | {name} | {e['payload_bytes']} | "
+                           f"{e['rtt_us']['p50']:.1f} / {e['rtt_us']['p99']:.1f} |")
+    b = report.get("baseline")
+    if b:
+        out.append(f"\nBaseline ({b['scenario']}, {b.get('steps', '?')} steps): Python TraCI + numpy + "
+                   f"onnxruntime step p50 / p99 {b['python_step_ms']['p50']:.2f} / {b['python_step_ms']['p99']:.2f} ms, "
+                   f"hilo-sumo step {b['hilo_step_ms']['p50']:.2f} / {b['hilo_step_ms']['p99']:.2f} ms: "
+                   f"speedup {b['speedup']:.2f}× at the median.")
+    return "\n".join(out) + "\n"
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--json", type=Path, required=True)
     p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--markdown", type=Path, help="also write the figures as Markdown tables")
     args = p.parse_args(argv)
-    plot(json.loads(args.json.read_text()), args.out)
+    report = json.loads(args.json.read_text())
+    plot(report, args.out)
+    if args.markdown:
+        args.markdown.write_text(markdown(report))
     return 0
 
 

@@ -247,3 +247,41 @@ fn a_wrong_layout_version_is_refused() {
     assert_eq!(r.error, ErrorCode::WrongVersion as u32);
     assert!(read_str(&r.message).contains("layout_version"));
 }
+
+#[test]
+fn agents_the_planner_has_no_time_for_brake_and_are_counted() {
+    // A 3 ms budget with the 2 ms guard margin leaves the planner no time at all: every
+    // controlled agent goes unassessed, which is what a scene too large for the budget meets.
+    let p = prefix("unassessed");
+    let dir = out_dir("protocol-unassessed");
+    let _d = Daemon::start(&p, &["--budget-ms", "3"], &dir.join("hilod.log"));
+    let client = Client::connect(&ClientConfig::new(&p, "t-unassessed", 8)).unwrap();
+    let open = client
+        .open(config(8), &road(), Duration::from_secs(5))
+        .unwrap();
+    // Free road at 8 m/s: assessed, the expert would speed up (see the test above).
+    let agents = [car(1, 20.0, 0), car(2, 60.0, 1)];
+    for n in 1..=3 {
+        let (reply, controls) = step(&client, open.session, n, &agents, SIGNAL_GREEN).unwrap();
+        assert_eq!(
+            reply.status,
+            Status::Ok as u32,
+            "{}",
+            read_str(&reply.message)
+        );
+        assert_eq!(reply.from_expert, 2);
+        for c in &controls {
+            assert_eq!(c.source, Source::Expert as u32);
+            assert!(
+                c.accel <= -2.0,
+                "an unassessed agent brakes: accel {}",
+                c.accel
+            );
+            assert!(c.steer.is_finite());
+        }
+    }
+    let status = client.status(Duration::from_secs(5)).unwrap();
+    let message = read_str(&status.message);
+    assert!(message.contains("unassessed=6"), "{message}");
+    client.close(open.session, Duration::from_secs(5)).unwrap();
+}

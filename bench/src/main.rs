@@ -90,7 +90,7 @@ struct Args {
     /// The figures, as JSON.
     #[arg(long, default_value = "out/bench/bench.json")]
     json: PathBuf,
-    /// Latency against N, as PNG (needs the venv's matplotlib).
+    /// Latency against N, as PNG (needs the venv's matplotlib); the tables go beside the JSON as .md.
     #[arg(long, default_value = "out/bench/bench.png")]
     plot: PathBuf,
     /// Log filter.
@@ -347,8 +347,8 @@ fn machine() -> serde_json::Value {
     })
 }
 
-/// Draws the PNG with the venv's matplotlib (`scripts/plot_bench.py`); a failure is reported,
-/// not fatal (the JSON is written already).
+/// Draws the PNG and writes the Markdown tables beside the JSON with the venv's matplotlib
+/// (`scripts/plot_bench.py`); a failure is reported, not fatal (the JSON is written already).
 fn plot(python: &Path, json: &Path, png: &Path) {
     let status = std::process::Command::new(python)
         .arg("scripts/plot_bench.py")
@@ -356,9 +356,15 @@ fn plot(python: &Path, json: &Path, png: &Path) {
         .arg(json)
         .arg("--out")
         .arg(png)
+        .arg("--markdown")
+        .arg(json.with_extension("md"))
         .status();
     match status {
-        Ok(s) if s.success() => eprintln!("[bench] wrote {}", png.display()),
+        Ok(s) if s.success() => eprintln!(
+            "[bench] wrote {} and {}",
+            png.display(),
+            json.with_extension("md").display()
+        ),
         Ok(s) => eprintln!("[bench] plotting failed ({s}); the JSON is complete"),
         Err(e) => eprintln!(
             "[bench] cannot run {}: {e}; the JSON is complete",

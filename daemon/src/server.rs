@@ -67,6 +67,9 @@ struct Slot {
     pending: Option<(StepRequest, Instant)>,
     refusal: Option<Refusal>,
     times: StageTimes,
+    /// Agents whose situation was not assessed this step: the planner ran out of budget before
+    /// it reached them (they brake, see [`Server::serve_batch`]).
+    unassessed: Vec<bool>,
 }
 
 impl Slot {
@@ -112,8 +115,13 @@ pub struct Server {
     incoming: Vec<(StepRequest, Instant)>,
 }
 
-/// How often the serving thread takes in new requests while it waits for the model.
-const STASH_EVERY: Duration = Duration::from_micros(500);
+/// Acceleration of a controlled agent the planner had no time to assess, m/s²: a firm, not an
+/// emergency, brake (the expert's IDM brakes comfortably at -3).
+const UNASSESSED_BRAKE: f32 = -2.0;
+
+/// How often the serving thread looks for the model's result, and takes in new requests, while it
+/// waits for the model.
+const STASH_EVERY: Duration = Duration::from_micros(200);
 
 /// A model being loaded off the serving path, and the request waiting for the outcome (none when
 /// the watcher reloads the active file).
@@ -606,6 +614,7 @@ impl Server {
             pending: None,
             refusal: None,
             times: StageTimes::default(),
+            unassessed: Vec::with_capacity(n),
         });
         Ok((id, c.max_agents))
     }
@@ -722,6 +731,12 @@ impl Server {
             .min()
             .expect("serve_batch is called with at least one pending step: this is a bug");
         let model_deadline = first_arrival + self.cfg.budget.saturating_sub(self.cfg.margin);
+        // Past this, the planner stops assessing situations: the agents it has not reached brake
+        // (the last rung of the ladder), so that even a scene too large for the budget is
+        // answered on time. It keeps one more margin for their controls and the responses.
+        let planner_cutoff = model_deadline
+            .checked_sub(self.cfg.margin)
+            .unwrap_or(model_deadline);
         let batch_agents: u32 = self
             .batch_order
             .iter()
@@ -761,7 +776,11 @@ impl Server {
                 (a.error == ErrorCode::None).then(|| nalgebra::Vector2::new(a.state.x, a.state.y))
             }));
             slot.tracks.build(&sess.map, &sess.agents);
+            let n = sess.agents.len();
             slot.situations.clear();
+            slot.situations.resize(n, Situation::none());
+            slot.unassessed.clear();
+            slot.unassessed.resize(n, false);
             let scene = situation::Scene {
                 map: &sess.map,
                 agents: &sess.agents,
@@ -769,22 +788,35 @@ impl Server {
                 grid: &slot.grid,
                 signals: &sess.signals,
             };
-            for i in 0..sess.agents.len() {
+            // Each step starts at another agent, so that when the budget cuts the pass short it
+            // is not always the same agents that go unassessed.
+            let start = if n == 0 {
+                0
+            } else {
+                (sess.step as usize).wrapping_mul(7919) % n
+            };
+            let mut out_of_time = false;
+            for (m, i) in (start..n).chain(0..start).enumerate() {
+                if m % 32 == 0 && !out_of_time && Instant::now() >= planner_cutoff {
+                    out_of_time = true;
+                }
                 let a = &sess.agents[i];
                 // Context agents need only their path (for the features); leaders, stop lines
                 // and crossings are assessed for the agents hilo drives.
-                let sit = if a.error != ErrorCode::None {
+                slot.situations[i] = if a.error != ErrorCode::None {
                     Situation::none()
-                } else if a.controlled {
+                } else if a.controlled && !out_of_time {
                     situation::assess(&scene, i, &mut self.scratch)
                 } else {
+                    slot.unassessed[i] = a.controlled;
                     Situation::on_path(
                         slot.tracks.paths[i],
                         sess.map.lane(a.state.lane).speed_limit,
                     )
                 };
-                slot.situations.push(sit);
             }
+            let cut = slot.unassessed.iter().filter(|&&u| u).count() as u64;
+            self.stats.unassessed += cut;
             slot.commands.resize(sess.agents.len(), Command::none());
             if let Err(e) = self.planner.plan(
                 &sess.map,
@@ -812,7 +844,12 @@ impl Server {
                 if a.error == ErrorCode::None && a.controlled {
                     let (acc, steer) =
                         expert::control(&sess.map, &a.state, &slot.situations[i], cmd, &self.idm);
-                    c.accel = acc;
+                    // Unassessed: it steers along its path and brakes, leader or not.
+                    c.accel = if slot.unassessed[i] {
+                        acc.min(UNASSESSED_BRAKE)
+                    } else {
+                        acc
+                    };
                     c.steer = steer;
                     c.source = Source::Expert as u32;
                 }
@@ -888,6 +925,12 @@ impl Server {
             self.fallback_shifted();
             return;
         };
+        if Instant::now() >= deadline {
+            // No time left even to featurize: the ladder answers.
+            self.spare = Some(job);
+            self.fallback_shifted();
+            return;
+        }
         {
             let views: Vec<SessionView<'_>> = order.iter().map(|&k| self.slots[k].view()).collect();
             self.featurizer.build(&views, &mut job.batch);
@@ -944,8 +987,8 @@ impl Server {
             let k = self.batch_order[v as usize];
             let slot = &mut self.slots[k];
             let agent = slot.session.agents[i as usize];
-            if !agent.controlled {
-                continue;
+            if !agent.controlled || slot.unassessed[i as usize] {
+                continue; // unassessed agents keep braking: no shield could check the model
             }
             let r = &job.out[row * per..(row + 1) * per];
             if r.iter().any(|x| !x.is_finite()) {
@@ -989,7 +1032,7 @@ impl Server {
             let slot = &mut self.slots[k];
             let step = slot.session.step;
             for (i, a) in slot.session.agents.iter().enumerate() {
-                if !a.controlled || a.error != ErrorCode::None {
+                if !a.controlled || a.error != ErrorCode::None || slot.unassessed[i] {
                     continue;
                 }
                 if let Some(plan) = slot.session.plan(a.slot) {

@@ -31,6 +31,8 @@ pub struct Stats {
     pub late: u64,
     /// Model runs that missed the deadline.
     pub model_late: u64,
+    /// Controlled agent-steps the planner had no time to assess (they braked).
+    pub unassessed: u64,
     /// Requests refused whole.
     pub refused: u64,
     /// Controlled agent-steps by source.
@@ -64,6 +66,7 @@ impl Stats {
             steps: 0,
             late: 0,
             model_late: 0,
+            unassessed: 0,
             refused: 0,
             from_model: 0,
             from_shifted: 0,
@@ -132,10 +135,11 @@ impl Stats {
     /// One-line status for the status reply.
     pub fn summary(&self, sessions: usize) -> String {
         format!(
-            "sessions={sessions} steps={} late={} model_late={} refused={} multi_session_batches={} max_batch_sessions={} p50_ms={:.3} p99_ms={:.3} max_ms={:.3} fallback={:.4} shielded={:.4} swaps={} swaps_refused={}",
+            "sessions={sessions} steps={} late={} model_late={} unassessed={} refused={} multi_session_batches={} max_batch_sessions={} p50_ms={:.3} p99_ms={:.3} max_ms={:.3} fallback={:.4} shielded={:.4} swaps={} swaps_refused={}",
             self.steps,
             self.late,
             self.model_late,
+            self.unassessed,
             self.refused,
             self.multi_session_batches,
             self.max_batch_sessions,

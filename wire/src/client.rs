@@ -43,8 +43,10 @@ use std::time::{Duration, Instant};
 
 /// Sleep between polls once the initial spin is over.
 pub const POLL_SLEEP: Duration = Duration::from_micros(50);
-/// Initial busy-wait before sleeping.
-pub const POLL_SPIN: Duration = Duration::from_micros(20);
+/// Initial busy-wait before sleeping: long enough for a reply that needs no inference (a control
+/// request, a small step on an idle machine, whose wake-up alone can take ~100 µs in a VM), short
+/// enough to leave the cores to the daemon during a real step (0.2 ms of a ~10 ms step).
+pub const POLL_SPIN: Duration = Duration::from_micros(200);
 
 /// Client settings.
 #[derive(Debug, Clone)]

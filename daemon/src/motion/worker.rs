@@ -4,7 +4,7 @@
 
 use super::{MotionError, MotionModel, Terminator, Variant};
 use crate::scene::featurizer::FeatureBatch;
-use std::sync::mpsc::{Receiver, RecvTimeoutError, Sender, channel};
+use std::sync::mpsc::{Receiver, Sender, TryRecvError, channel};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
@@ -132,11 +132,16 @@ impl MotionWorker {
 
     /// Waits for the run in flight until `deadline`; past it, terminates the run.
     pub fn wait_until(&mut self, deadline: Instant) -> Wait {
-        self.wait_until_with(deadline, Duration::MAX, || {})
+        self.wait_until_with(deadline, Duration::from_micros(200), || {})
     }
 
     /// [`MotionWorker::wait_until`], calling `between` every `every` while it waits (the serving
     /// thread takes in requests that arrive meanwhile, so that their budget starts on time).
+    ///
+    /// It polls (`try_recv`, then sleeps `every`) rather than blocking on the channel: a blocked
+    /// receiver registers with the channel's waker, whose lock the model thread then takes to
+    /// wake it, and a model thread preempted while holding it (a busy machine) would hold up the
+    /// real-time serving thread with it: a priority inversion. Polling takes no lock.
     pub fn wait_until_with(
         &mut self,
         deadline: Instant,
@@ -147,6 +152,17 @@ impl MotionWorker {
             return Wait::Idle;
         }
         loop {
+            match self.rx.try_recv() {
+                Ok(job) => {
+                    self.busy = false;
+                    return Wait::Done(job);
+                }
+                Err(TryRecvError::Disconnected) => {
+                    self.busy = false;
+                    return Wait::Idle;
+                }
+                Err(TryRecvError::Empty) => {}
+            }
             let now = Instant::now();
             if now >= deadline {
                 if let Some(t) = &self.terminator {
@@ -154,17 +170,8 @@ impl MotionWorker {
                 }
                 return Wait::Late;
             }
-            match self.rx.recv_timeout((deadline - now).min(every)) {
-                Ok(job) => {
-                    self.busy = false;
-                    return Wait::Done(job);
-                }
-                Err(RecvTimeoutError::Timeout) => between(),
-                Err(RecvTimeoutError::Disconnected) => {
-                    self.busy = false;
-                    return Wait::Idle;
-                }
-            }
+            std::thread::sleep((deadline - now).min(every));
+            between();
         }
     }
 
