@@ -113,6 +113,28 @@ pub struct Server {
     model_nice: i32,
     /// Step requests that arrived while a batch was served, with their arrival.
     incoming: Vec<(StepRequest, Instant)>,
+    /// What the planner's work after the situations (command policy, controls) costs per agent
+    /// lately, µs (moving average): reserved before the planner's cutoff.
+    post_us_per_agent: f64,
+    /// Featurizing and a model run per agent lately, µs (moving averages).
+    featurize_us_per_agent: f64,
+    model_us_per_agent: f64,
+    /// Rows of the model run in flight.
+    last_rows: usize,
+    /// Steps in a row whose model run was predicted not to fit.
+    skipped_in_a_row: u64,
+}
+
+/// Every this many predicted-hopeless steps in a row, the model is tried anyway.
+const PROBE_EVERY: u64 = 50;
+
+/// Rows of a finished or late run, for the cost estimate (0 when none ran).
+fn job_rows_for_estimate(w: &Wait) -> usize {
+    match w {
+        Wait::Done(job) => job.batch.rows,
+        Wait::Late => usize::MAX,
+        Wait::Idle => 0,
+    }
 }
 
 /// Acceleration of a controlled agent the planner had no time to assess, m/s²: a firm, not an
@@ -259,6 +281,11 @@ impl Server {
             active,
             model_nice,
             incoming: Vec::new(),
+            post_us_per_agent: 5.0,
+            featurize_us_per_agent: 3.0,
+            model_us_per_agent: 15.0,
+            last_rows: 0,
+            skipped_in_a_row: 0,
         })
     }
 
@@ -731,12 +758,6 @@ impl Server {
             .min()
             .expect("serve_batch is called with at least one pending step: this is a bug");
         let model_deadline = first_arrival + self.cfg.budget.saturating_sub(self.cfg.margin);
-        // Past this, the planner stops assessing situations: the agents it has not reached brake
-        // (the last rung of the ladder), so that even a scene too large for the budget is
-        // answered on time. It keeps one more margin for their controls and the responses.
-        let planner_cutoff = model_deadline
-            .checked_sub(self.cfg.margin)
-            .unwrap_or(model_deadline);
         let batch_agents: u32 = self
             .batch_order
             .iter()
@@ -748,6 +769,13 @@ impl Server {
             })
             .sum();
         let batch_sessions = self.batch_order.len() as u32;
+        // Past this, the planner stops assessing situations: the agents it has not reached brake
+        // (the last rung of the ladder), so that even a scene too large for the budget is
+        // answered on time. It keeps one more margin, and the time the rest of the planner (the
+        // command policy, every agent's control) took per agent lately, with room to spare.
+        let reserve = self.cfg.margin
+            + Duration::from_secs_f64(1.5e-6 * self.post_us_per_agent * batch_agents as f64);
+        let planner_cutoff = model_deadline.checked_sub(reserve).unwrap_or(first_arrival);
         self.stats.record_batch(batch_sessions);
 
         // Ingest, situations, commands and the expert's controls, per session.
@@ -817,6 +845,7 @@ impl Server {
             }
             let cut = slot.unassessed.iter().filter(|&&u| u).count() as u64;
             self.stats.unassessed += cut;
+            let t_post = Instant::now();
             slot.commands.resize(sess.agents.len(), Command::none());
             if let Err(e) = self.planner.plan(
                 &sess.map,
@@ -856,6 +885,10 @@ impl Server {
                 slot.controls.push(c);
             }
             slot.times.planner_us = t1.elapsed().as_micros() as u32;
+            if n >= 50 {
+                let per_agent = t_post.elapsed().as_secs_f64() * 1e6 / n as f64;
+                self.post_us_per_agent = 0.8 * self.post_us_per_agent + 0.2 * per_agent;
+            }
         }
 
         // Motion: one batched model run for every session in the batch, within the deadline.
@@ -925,11 +958,29 @@ impl Server {
             self.fallback_shifted();
             return;
         };
-        if Instant::now() >= deadline {
-            // No time left even to featurize: the ladder answers.
+        // Featurizing and the model run cost about this much per agent lately: if they cannot end
+        // before the deadline, they are not started (the ladder answers at once, and no doomed
+        // run takes a core). Every `PROBE_EVERY`-th skip tries anyway, so that the estimate
+        // follows a machine that got faster.
+        let agents: usize = order
+            .iter()
+            .map(|&k| self.slots[k].session.agents.len())
+            .sum();
+        let predicted = Duration::from_secs_f64(
+            1e-6 * (self.featurize_us_per_agent + self.model_us_per_agent) * agents as f64,
+        );
+        let hopeless = Instant::now() + predicted >= deadline;
+        if hopeless {
+            self.skipped_in_a_row += 1;
+        }
+        if hopeless && !self.skipped_in_a_row.is_multiple_of(PROBE_EVERY) {
+            self.stats.model_skipped += 1;
             self.spare = Some(job);
             self.fallback_shifted();
             return;
+        }
+        if !hopeless {
+            self.skipped_in_a_row = 0;
         }
         {
             let views: Vec<SessionView<'_>> = order.iter().map(|&k| self.slots[k].view()).collect();
@@ -939,12 +990,17 @@ impl Server {
         for &k in order {
             self.slots[k].times.featurize_us = featurize_us;
         }
+        if job.batch.rows >= 50 {
+            let per_agent = featurize_us as f64 / job.batch.rows as f64;
+            self.featurize_us_per_agent = 0.8 * self.featurize_us_per_agent + 0.2 * per_agent;
+        }
         if job.batch.rows == 0 || Instant::now() >= deadline {
             self.spare = Some(job);
             self.fallback_shifted();
             return;
         }
         let t1 = Instant::now();
+        self.last_rows = job.batch.rows;
         if let Err(job) = worker.submit(job) {
             self.spare = Some(job);
             self.fallback_shifted();
@@ -959,6 +1015,15 @@ impl Server {
         let motion_us = t1.elapsed().as_micros() as u32;
         for &k in order {
             self.slots[k].times.motion_us = motion_us;
+        }
+        if job_rows_for_estimate(&outcome) >= 50 {
+            // A late run counts as at least the time it was given.
+            let (rows, us) = match &outcome {
+                Wait::Done(job) => (job.batch.rows, job.elapsed.as_secs_f64() * 1e6),
+                _ => (self.last_rows, motion_us as f64),
+            };
+            let per_agent = us / rows.max(1) as f64;
+            self.model_us_per_agent = 0.8 * self.model_us_per_agent + 0.2 * per_agent;
         }
         match outcome {
             Wait::Done(job) => {

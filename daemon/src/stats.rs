@@ -33,6 +33,8 @@ pub struct Stats {
     pub model_late: u64,
     /// Controlled agent-steps the planner had no time to assess (they braked).
     pub unassessed: u64,
+    /// Steps whose model run was not started: predicted not to end before the deadline.
+    pub model_skipped: u64,
     /// Requests refused whole.
     pub refused: u64,
     /// Controlled agent-steps by source.
@@ -67,6 +69,7 @@ impl Stats {
             late: 0,
             model_late: 0,
             unassessed: 0,
+            model_skipped: 0,
             refused: 0,
             from_model: 0,
             from_shifted: 0,
@@ -135,10 +138,11 @@ impl Stats {
     /// One-line status for the status reply.
     pub fn summary(&self, sessions: usize) -> String {
         format!(
-            "sessions={sessions} steps={} late={} model_late={} unassessed={} refused={} multi_session_batches={} max_batch_sessions={} p50_ms={:.3} p99_ms={:.3} max_ms={:.3} fallback={:.4} shielded={:.4} swaps={} swaps_refused={}",
+            "sessions={sessions} steps={} late={} model_late={} model_skipped={} unassessed={} refused={} multi_session_batches={} max_batch_sessions={} p50_ms={:.3} p99_ms={:.3} max_ms={:.3} fallback={:.4} shielded={:.4} swaps={} swaps_refused={}",
             self.steps,
             self.late,
             self.model_late,
+            self.model_skipped,
             self.unassessed,
             self.refused,
             self.multi_session_batches,

@@ -247,11 +247,11 @@ pub fn assess(scene: &Scene<'_>, i: usize, scratch: &mut Scratch) -> Situation {
         let rear = front - Vector2::new(o.heading.cos(), o.heading.sin()) * o.length;
         let corridor = 0.5 * (me.width + o.width) + 0.2;
         let on_front = mine
-            .locate(front)
-            .filter(|&(s, lat)| lat.abs() <= corridor && s >= 0.5);
+            .locate_within(front, corridor)
+            .filter(|&(s, _)| s >= 0.5);
         let on_rear = mine
-            .locate(rear)
-            .filter(|&(s, lat)| lat.abs() <= corridor && s >= 0.0);
+            .locate_within(rear, corridor)
+            .filter(|&(s, _)| s >= 0.0);
         let gap = match (on_front, on_rear) {
             (_, Some((sr, _))) => Some(sr),
             (Some((sf, _)), None) => Some((sf - o.length).max(0.0)),
@@ -269,19 +269,17 @@ pub fn assess(scene: &Scene<'_>, i: usize, scratch: &mut Scratch) -> Situation {
             }
             continue;
         }
-        if mine
-            .locate(front)
-            .is_some_and(|(_, lat)| lat.abs() <= corridor)
-        {
+        if mine.locate_within(front, corridor).is_some() {
             continue; // behind us on our path: a follower
         }
         if !near_junction || dist > CONFLICT_HORIZON {
             continue;
         }
         // Followers on our own path are not conflicts.
+        let beside = 0.5 * (me.width + o.width);
         if tracks.samples[j as usize]
-            .locate(p)
-            .is_some_and(|(_, lat)| lat.abs() < 0.5 * (me.width + o.width))
+            .locate_within(p, beside)
+            .is_some_and(|(_, lat)| lat.abs() < beside)
         {
             continue;
         }

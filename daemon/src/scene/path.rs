@@ -140,6 +140,9 @@ pub const MAX_SAMPLES: usize = 48;
 pub struct Samples {
     pts: [Vector2<f32>; MAX_SAMPLES],
     n: usize,
+    /// Bounding box of the points: (min, max).
+    lo: Vector2<f32>,
+    hi: Vector2<f32>,
 }
 
 impl Samples {
@@ -148,10 +151,14 @@ impl Samples {
         let mut pts = [Vector2::zeros(); MAX_SAMPLES];
         let total = path.length(map).min(horizon).max(0.0);
         let n = ((total / SAMPLE_STEP).floor() as usize + 1).min(MAX_SAMPLES);
+        let mut lo = Vector2::repeat(f32::INFINITY);
+        let mut hi = Vector2::repeat(f32::NEG_INFINITY);
         for (k, p) in pts.iter_mut().enumerate().take(n) {
             *p = path.at(map, k as f32 * SAMPLE_STEP).0;
+            lo = lo.inf(p);
+            hi = hi.sup(p);
         }
-        Self { pts, n }
+        Self { pts, n, lo, hi }
     }
 
     /// The sample points, every [`SAMPLE_STEP`] metres.
@@ -162,8 +169,24 @@ impl Samples {
     /// Longitudinal position and lateral offset (+ = left) of `p` relative to the path; `None`
     /// when `p` is nearest to the start and behind it, or the path has a single sample.
     pub fn locate(&self, p: Vector2<f32>) -> Option<(f32, f32)> {
+        self.locate_within(p, f32::INFINITY)
+    }
+
+    /// [`Samples::locate`] for a point at most `max_lat` from the path: `None` when it is
+    /// farther (or behind the start). The same answer as `locate` filtered on `|lat| <= max_lat`,
+    /// but a point outside the path's bounding box widened by `max_lat` is refused at once, and
+    /// distances are compared squared (the leader and crossing search ask this for every
+    /// neighbour, and most are nowhere near the path).
+    pub fn locate_within(&self, p: Vector2<f32>, max_lat: f32) -> Option<(f32, f32)> {
+        if p.x < self.lo.x - max_lat
+            || p.y < self.lo.y - max_lat
+            || p.x > self.hi.x + max_lat
+            || p.y > self.hi.y + max_lat
+        {
+            return None;
+        }
         let pts = self.points();
-        let mut best: Option<(f32, f32, f32)> = None;
+        let mut best: Option<(f32, usize, f32)> = None; // (squared distance, segment, t)
         for (k, w) in pts.windows(2).enumerate() {
             let seg = w[1] - w[0];
             let len2 = seg.norm_squared();
@@ -171,21 +194,23 @@ impl Samples {
                 continue;
             }
             let t = ((p - w[0]).dot(&seg) / len2).clamp(0.0, 1.0);
-            let d = (p - (w[0] + seg * t)).norm();
-            if best.is_none_or(|b| d < b.0) {
-                let cross = seg.x * (p - w[0]).y - seg.y * (p - w[0]).x;
-                best = Some((
-                    d,
-                    k as f32 * SAMPLE_STEP + t * len2.sqrt(),
-                    if cross >= 0.0 { d } else { -d },
-                ));
+            let d2 = (p - (w[0] + seg * t)).norm_squared();
+            if best.is_none_or(|b| d2 < b.0) {
+                best = Some((d2, k, t));
             }
         }
-        let (_, along, lat) = best?;
+        let (d2, k, t) = best?;
+        let d = d2.sqrt();
+        if d > max_lat {
+            return None;
+        }
+        let (a, seg) = (pts[k], pts[k + 1] - pts[k]);
+        let cross = seg.x * (p - a).y - seg.y * (p - a).x;
+        let along = k as f32 * SAMPLE_STEP + t * seg.norm();
         if along < 1e-3 && pts.len() >= 2 && (p - pts[0]).dot(&(pts[1] - pts[0])) < 0.0 {
             return None;
         }
-        Some((along, lat))
+        Some((along, if cross >= 0.0 { d } else { -d }))
     }
 
     /// The highest speed at which the agent can follow the path's curves ahead: at each sample
@@ -230,6 +255,24 @@ impl Samples {
 mod tests {
     use super::*;
     use crate::scene::map::tests::two_lane_road;
+
+    #[test]
+    fn locate_within_is_locate_filtered_on_the_lateral_offset() {
+        let map = MapIndex::build(&two_lane_road(), 1).unwrap();
+        let path = Path::follow(&map, 0, 60.0, &[2], 80.0);
+        let samples = Samples::of(&map, &path, 80.0);
+        for k in 0..400 {
+            let p = Vector2::new(40.0 + (k % 20) as f32 * 7.3, -9.0 + (k / 20) as f32 * 0.93);
+            for max_lat in [0.5f32, 1.2, 2.0, 5.0] {
+                let want = samples.locate(p).filter(|&(_, lat)| lat.abs() <= max_lat);
+                assert_eq!(
+                    samples.locate_within(p, max_lat),
+                    want,
+                    "{p:?} within {max_lat}"
+                );
+            }
+        }
+    }
 
     #[test]
     fn follows_the_route_across_lanes() {
