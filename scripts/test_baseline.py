@@ -42,9 +42,13 @@ BIN = Path(os.environ.get("HILO_BIN_DIR", ROOT / "target/release"))
 MODEL = ROOT / "models/onnx/wayformer-command.onnx"
 TOL = 1e-3  # m for positions; the same absolute tolerance for directions, speeds and 0/1 flags
 
-pytestmark = pytest.mark.skipif(
-    not (Path(os.environ.get("SUMO_HOME", "")) / "bin/sumo").exists() or not SCENARIO.exists(),
-    reason="needs SUMO_HOME with the sumo binary and the default scenario (make scenario)")
+@pytest.fixture(autouse=True)
+def _real_sumo_and_scenario():
+    """These tests run the real SUMO: without it they fail and say what to do (no silent skip)."""
+    if not (Path(os.environ.get("SUMO_HOME", "")) / "bin/sumo").exists():
+        pytest.fail("SUMO_HOME does not name an eclipse-sumo install with bin/sumo: run `make pytest`")
+    if not SCENARIO.exists():
+        pytest.fail(f"{SCENARIO} missing: run `make scenario`")
 
 
 # ---- the recording ---------------------------------------------------------------------------

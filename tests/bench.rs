@@ -133,8 +133,8 @@ fn hilo_bench_writes_the_documented_json_and_counts_the_fallbacks() {
         t["agents_300"]["iceoryx2"]["payload_bytes"], t["agents_300"]["uds"]["payload_bytes"],
         "the same payload over every transport"
     );
-    // The swap run: to the passive model and back, both done; the first took over during the
-    // run (the second may finish after this short run's last step).
+    // The swap run: to the passive model and back, both done, each taking over after it was sent
+    // (a lone session steps on, untimed, until its swaps serve).
     let swaps = runs[4]["swaps"].as_array().unwrap();
     assert_eq!(swaps.len(), 2, "{swaps:?}");
     for w in swaps {
@@ -143,10 +143,12 @@ fn hilo_bench_writes_the_documented_json_and_counts_the_fallbacks() {
             "{w}"
         );
     }
-    assert!(
-        swaps[0]["serving_from_step"].as_u64().unwrap()
-            > swaps[0]["sent_after_step"].as_u64().unwrap()
-    );
+    for w in swaps {
+        assert!(
+            w["serving_from_step"].as_u64().unwrap() > w["sent_after_step"].as_u64().unwrap(),
+            "{w}"
+        );
+    }
     assert_eq!(runs[4]["models_seen"].as_array().unwrap().len(), 2);
     let b = &report["baseline"];
     for k in ["python_step_ms", "hilo_step_ms"] {

@@ -9,27 +9,14 @@ use serde::Serialize;
 use std::path::PathBuf;
 use std::process::Command;
 
-/// What to compare.
+/// What to compare: the Python loop runs `hilo`'s scenario, model and steps; its output goes to
+/// `hilo.out/python`, hilo-sumo's to `hilo.out/hilo`.
 #[derive(Debug, Clone)]
 pub struct Baseline {
     /// The venv's Python.
     pub python: PathBuf,
-    /// The hilo-sumo binary.
-    pub hilo_sumo: PathBuf,
-    /// The hilod binary.
-    pub hilod: PathBuf,
-    /// The scenario.
-    pub scenario: PathBuf,
-    /// The model both use.
-    pub model: PathBuf,
-    /// Steps of each.
-    pub steps: u64,
-    /// hilod's budget, ms.
-    pub budget_ms: u64,
-    /// Output folder.
-    pub out: PathBuf,
-    /// Service prefix of hilo-sumo's private daemon.
-    pub prefix: String,
+    /// The hilo-sumo run beside it.
+    pub hilo: SumoRun,
 }
 
 /// p50 and p99 of a step, ms.
@@ -60,20 +47,21 @@ pub struct BaselineReport {
 
 /// Runs both and compares.
 pub fn compare(b: &Baseline) -> Result<BaselineReport> {
-    std::fs::create_dir_all(&b.out)?;
-    let json = b.out.join("python.json");
+    let run = &b.hilo;
+    std::fs::create_dir_all(&run.out)?;
+    let json = run.out.join("python.json");
     let status = Command::new(&b.python)
         .arg("scripts/baseline_traci.py")
         .arg("--scenario")
-        .arg(&b.scenario)
+        .arg(&run.scenario)
         .arg("--steps")
-        .arg(b.steps.to_string())
+        .arg(run.steps.to_string())
         .arg("--model")
-        .arg(&b.model)
+        .arg(&run.model)
         .arg("--seed")
         .arg("42")
         .arg("--out")
-        .arg(b.out.join("python"))
+        .arg(run.out.join("python"))
         .arg("--json")
         .arg(&json)
         .status()
@@ -90,22 +78,16 @@ pub fn compare(b: &Baseline) -> Result<BaselineReport> {
         p99: p["p99"].as_f64().context("python_step_ms.p99")?,
     };
     let hilo = sumo_run::run(&SumoRun {
-        hilo_sumo: b.hilo_sumo.clone(),
-        hilod: b.hilod.clone(),
-        scenario: b.scenario.clone(),
-        model: b.model.clone(),
-        steps: b.steps,
-        budget_ms: b.budget_ms,
-        out: b.out.join("hilo"),
-        prefix: b.prefix.clone(),
+        out: run.out.join("hilo"),
+        ..run.clone()
     })?;
     let hilo_step = P50P99 {
         p50: hilo.bridge_step_ms.p50,
         p99: hilo.bridge_step_ms.p99,
     };
     Ok(BaselineReport {
-        scenario: b.scenario.display().to_string(),
-        steps: b.steps,
+        scenario: run.scenario.display().to_string(),
+        steps: run.steps,
         python_step_ms: python_step,
         hilo_step_ms: hilo_step,
         speedup: python_step.p50 / hilo_step.p50.max(1e-9),

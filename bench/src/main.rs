@@ -273,14 +273,16 @@ fn main() -> Result<()> {
         Some(serde_json::to_value(baseline::compare(
             &baseline::Baseline {
                 python: args.python.clone(),
-                hilo_sumo,
-                hilod: daemon.hilod.clone(),
-                scenario: args.scenario.clone(),
-                model: args.model.clone(),
-                steps: args.baseline_steps,
-                budget_ms: args.budget_ms,
-                out: args.out.join("baseline"),
-                prefix: format!("hilo-bench-{}-baseline", std::process::id()),
+                hilo: sumo_run::SumoRun {
+                    hilo_sumo,
+                    hilod: daemon.hilod.clone(),
+                    scenario: args.scenario.clone(),
+                    model: args.model.clone(),
+                    steps: args.baseline_steps,
+                    budget_ms: args.budget_ms,
+                    out: args.out.join("baseline"),
+                    prefix: format!("hilo-bench-{}-baseline", std::process::id()),
+                },
             },
         )?)?)
     } else {

@@ -446,7 +446,19 @@ fn session(
     let mut next_swap = 0;
     let mut last_model: Option<String> = None;
     let mut in_flight: Option<(hilo_wire::client::PendingControl, usize)> = None;
-    for step in 0..(spec.warmup + spec.steps) as u64 {
+    // A lone session goes on stepping, untimed, until its swaps are sent, answered and serving
+    // (a short run may end before a model has loaded); sessions in lockstep stop together.
+    let total = (spec.warmup + spec.steps) as u64;
+    let drain_until = Instant::now() + Duration::from_secs(60);
+    for step in 0.. {
+        let swaps_done = next_swap == schedule.len()
+            && in_flight.is_none()
+            && s.swaps
+                .iter()
+                .all(|w| w.serving_from_step.is_some() || !w.reply.starts_with("ok"));
+        if step >= total && (spec.sessions > 1 || swaps_done || Instant::now() > drain_until) {
+            break;
+        }
         if let Some((pending, i)) = &in_flight {
             let answer = match pending.try_take() {
                 Ok(None) => None,
@@ -494,7 +506,7 @@ fn session(
             .map_err(|e| anyhow::anyhow!("step {step}: {e}"))?;
         let written = pending.sent() - t0;
         let outcome = pending.wait_response(pending.sent() + budget + MISSING_AFTER);
-        let timed = step >= spec.warmup as u64;
+        let timed = step >= spec.warmup as u64 && step < total;
         match outcome {
             Ok(r) => {
                 let rtt = pending.sent().elapsed();
@@ -541,20 +553,21 @@ fn session(
                             _ => s.none += 1,
                         }
                     }
-                    let id = read_str(&h.motion_model);
                     if s.model_id.is_empty() {
-                        s.model_id = id.clone();
+                        s.model_id = read_str(&h.motion_model);
                     }
-                    if last_model.as_ref().is_some_and(|m| *m != id)
-                        && let Some(w) = s.swaps.iter_mut().find(|w| w.serving_from_step.is_none())
-                    {
-                        w.serving_from_step = Some(step);
-                    }
-                    if !s.models_seen.contains(&id) {
-                        s.models_seen.push(id.clone());
-                    }
-                    last_model = Some(id);
                 }
+                // Which model answered, timed step or not (a swap may take over while draining).
+                let id = read_str(&h.motion_model);
+                if last_model.as_ref().is_some_and(|m| *m != id)
+                    && let Some(w) = s.swaps.iter_mut().find(|w| w.serving_from_step.is_none())
+                {
+                    w.serving_from_step = Some(step);
+                }
+                if !s.models_seen.contains(&id) {
+                    s.models_seen.push(id.clone());
+                }
+                last_model = Some(id);
             }
             Err(_) => {
                 if timed {
@@ -565,7 +578,7 @@ fn session(
         }
         scene.advance();
     }
-    // A swap sent late in the run: its answer still counts (the step it took over does not).
+    // A swap still unanswered (sessions in lockstep do not drain): its answer still counts.
     if let Some((pending, i)) = in_flight {
         s.swaps[i].reply = match pending.wait(Instant::now() + Duration::from_secs(30)) {
             Ok(h) => format!("ok: {}", read_str(&h.message)),

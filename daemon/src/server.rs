@@ -119,23 +119,12 @@ pub struct Server {
     /// Featurizing and a model run per agent lately, µs (moving averages).
     featurize_us_per_agent: f64,
     model_us_per_agent: f64,
-    /// Rows of the model run in flight.
-    last_rows: usize,
     /// Steps in a row whose model run was predicted not to fit.
     skipped_in_a_row: u64,
 }
 
 /// Every this many predicted-hopeless steps in a row, the model is tried anyway.
 const PROBE_EVERY: u64 = 50;
-
-/// Rows of a finished or late run, for the cost estimate (0 when none ran).
-fn job_rows_for_estimate(w: &Wait) -> usize {
-    match w {
-        Wait::Done(job) => job.batch.rows,
-        Wait::Late => usize::MAX,
-        Wait::Idle => 0,
-    }
-}
 
 /// Acceleration of a controlled agent the planner had no time to assess, m/s²: a firm, not an
 /// emergency, brake (the expert's IDM brakes comfortably at -3).
@@ -284,7 +273,6 @@ impl Server {
             post_us_per_agent: 5.0,
             featurize_us_per_agent: 3.0,
             model_us_per_agent: 15.0,
-            last_rows: 0,
             skipped_in_a_row: 0,
         })
     }
@@ -892,7 +880,7 @@ impl Server {
         }
 
         // Motion: one batched model run for every session in the batch, within the deadline.
-        self.run_motion(model_deadline);
+        self.run_motion(model_deadline, batch_agents as usize);
 
         // Responses.
         for idx in 0..self.batch_order.len() {
@@ -947,7 +935,7 @@ impl Server {
         }
     }
 
-    fn run_motion(&mut self, deadline: Instant) {
+    fn run_motion(&mut self, deadline: Instant, agents: usize) {
         let Some(worker) = self.worker.as_mut() else {
             return;
         };
@@ -962,10 +950,6 @@ impl Server {
         // before the deadline, they are not started (the ladder answers at once, and no doomed
         // run takes a core). Every `PROBE_EVERY`-th skip tries anyway, so that the estimate
         // follows a machine that got faster.
-        let agents: usize = order
-            .iter()
-            .map(|&k| self.slots[k].session.agents.len())
-            .sum();
         let predicted = Duration::from_secs_f64(
             1e-6 * (self.featurize_us_per_agent + self.model_us_per_agent) * agents as f64,
         );
@@ -1000,7 +984,7 @@ impl Server {
             return;
         }
         let t1 = Instant::now();
-        self.last_rows = job.batch.rows;
+        let rows = job.batch.rows;
         if let Err(job) = worker.submit(job) {
             self.spare = Some(job);
             self.fallback_shifted();
@@ -1016,13 +1000,16 @@ impl Server {
         for &k in order {
             self.slots[k].times.motion_us = motion_us;
         }
-        if job_rows_for_estimate(&outcome) >= 50 {
-            // A late run counts as at least the time it was given.
-            let (rows, us) = match &outcome {
-                Wait::Done(job) => (job.batch.rows, job.elapsed.as_secs_f64() * 1e6),
-                _ => (self.last_rows, motion_us as f64),
-            };
-            let per_agent = us / rows.max(1) as f64;
+        // A late run counts as at least the time it was given.
+        let took_us = match &outcome {
+            Wait::Done(job) => Some(job.elapsed.as_secs_f64() * 1e6),
+            Wait::Late => Some(motion_us as f64),
+            Wait::Idle => None,
+        };
+        if let Some(us) = took_us
+            && rows >= 50
+        {
+            let per_agent = us / rows as f64;
             self.model_us_per_agent = 0.8 * self.model_us_per_agent + 0.2 * per_agent;
         }
         match outcome {

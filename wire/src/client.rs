@@ -342,14 +342,7 @@ impl Client {
         n: usize,
         fill: impl FnOnce(&mut StepHeader, &mut [AgentState]),
     ) -> Result<PendingStep, ClientError> {
-        if n > self.cfg.max_agents {
-            return Err(ClientError::Capacity(n, self.cfg.max_agents));
-        }
-        let mut req = self
-            .ports
-            .step
-            .loan_slice_uninit(n)
-            .map_err(ipc("step loan"))?;
+        let mut req = self.loan_step(n)?;
         {
             let h = req.user_header_mut();
             h.layout_version = LAYOUT_VERSION;
@@ -365,12 +358,46 @@ impl Client {
         // SAFETY: `header` points into the shared-memory sample owned by `req`, disjoint from the
         // payload, and both borrows end before `req` is used again.
         fill(unsafe { &mut *header }, req.payload_mut());
+        self.send_loaned(req)
+    }
+
+    /// Loans a step request of `n` agents in shared memory, within the client's capacity.
+    fn loan_step(&self, n: usize) -> Result<StepLoan, ClientError> {
+        if n > self.cfg.max_agents {
+            return Err(ClientError::Capacity(n, self.cfg.max_agents));
+        }
+        self.ports
+            .step
+            .loan_slice_uninit(n)
+            .map_err(ipc("step loan"))
+    }
+
+    /// Sends a written step request and wakes the daemon.
+    fn send_loaned(&self, req: StepRequestMut) -> Result<PendingStep, ClientError> {
         let sent = Instant::now();
         let pending = req.send().map_err(ipc("step send"))?;
         let _ = self.ports.wake.notify();
         Ok(PendingStep { pending, sent })
     }
 }
+
+/// A step request loaned in shared memory, its agents not yet written.
+type StepLoan = iceoryx2::request_mut_uninit::RequestMutUninit<
+    Ipc,
+    [core::mem::MaybeUninit<AgentState>],
+    StepHeader,
+    [AgentControl],
+    StepReplyHeader,
+>;
+
+/// A step request written in shared memory, ready to send.
+type StepRequestMut = iceoryx2::request_mut::RequestMut<
+    Ipc,
+    [AgentState],
+    StepHeader,
+    [AgentControl],
+    StepReplyHeader,
+>;
 
 impl Client {
     /// Sends one step of `n` agents, writing each agent once, in place in shared memory:
@@ -383,14 +410,7 @@ impl Client {
         header: impl FnOnce(&mut StepHeader),
         mut agent: impl FnMut(usize) -> AgentState,
     ) -> Result<PendingStep, ClientError> {
-        if n > self.cfg.max_agents {
-            return Err(ClientError::Capacity(n, self.cfg.max_agents));
-        }
-        let mut req = self
-            .ports
-            .step
-            .loan_slice_uninit(n)
-            .map_err(ipc("step loan"))?;
+        let mut req = self.loan_step(n)?;
         {
             let h = req.user_header_mut();
             *h = StepHeader::default();
@@ -402,11 +422,7 @@ impl Client {
             a.write(agent(i));
         }
         // SAFETY: every agent was written just above.
-        let req = unsafe { req.assume_init() };
-        let sent = Instant::now();
-        let pending = req.send().map_err(ipc("step send"))?;
-        let _ = self.ports.wake.notify();
-        Ok(PendingStep { pending, sent })
+        self.send_loaned(unsafe { req.assume_init() })
     }
 }
 
