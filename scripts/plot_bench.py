@@ -105,13 +105,24 @@ def markdown(report: dict) -> str:
                        f"step {w['serving_from_step']}; {w['reply']}")
     t = report.get("transport")
     if t:
-        out.append("\n| payload | transport | request bytes | round trip p50 / p99 (µs) |")
-        out.append("|---|---|---:|---|")
-        for n in sorted(k for k in t if k.startswith("agents_")):
+        out.append("\n| payload | transport | request bytes | bare p50 / p99 (µs) | bare + writing the controls p50 | "
+                   "whole exchange p50 / p99 (µs) | exchange waits |")
+        out.append("|---|---|---:|---|---:|---|---|")
+        for n in sorted((k for k in t if k.startswith("agents_")), key=lambda k: int(k.split("_")[1])):
             for name in ("iceoryx2", "uds", "tcp"):
                 e = t[n][name]
-                out.append(f"| {n.split('_')[1]} agents | {name} | {e['payload_bytes']} | "
-                           f"{e['rtt_us']['p50']:.1f} / {e['rtt_us']['p99']:.1f} |")
+                x = e.get("exchange", {})
+                fill = e.get("rtt_with_fill_us", {}).get("p50", float("nan"))
+                slept = ", ".join(f"{k} {v['rtt_us']['p50']:.1f}" for k, v in e.get("variants", {}).items())
+                bare = f"{e['rtt_us']['p50']:.1f} / {e['rtt_us']['p99']:.1f}" + (f" ({slept})" if slept else "")
+                whole = f"{x['rtt_us']['p50']:.1f} / {x['rtt_us']['p99']:.1f}" if x else "—"
+                out.append(f"| {n.split('_')[1]} agents | {name} | {e['payload_bytes']} | {bare} | {fill:.1f} | "
+                           f"{whole} | {x.get('wait', '—')} |")
+            i = t[n]["iceoryx2"]
+            if "p50_speedup_vs_uds" in i:
+                out.append(f"| | iceoryx2 / UDS at the median | | {i['p50_speedup_vs_uds']:.1f}× | "
+                           f"{i.get('p50_speedup_vs_uds_with_fill', float('nan')):.1f}× | "
+                           f"{i.get('exchange', {}).get('p50_speedup_vs_uds', float('nan')):.1f}× | |")
     b = report.get("baseline")
     if b:
         out.append(f"\nBaseline ({b['scenario']}, {b.get('steps', '?')} steps): Python TraCI + numpy + "

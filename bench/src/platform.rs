@@ -51,6 +51,25 @@ pub fn wake_jitter(duration: Duration, sleep: Duration) -> WakeJitter {
     .expect("the probe thread does not panic")
 }
 
+/// Time the host took from this virtual machine's vCPUs ("steal", summed over every CPU) since
+/// boot, in clock ticks; `None` where `/proc/stat` does not tell.
+pub fn steal_ticks() -> Option<u64> {
+    let stat = std::fs::read_to_string("/proc/stat").ok()?;
+    parse_steal(stat.lines().next()?)
+}
+
+/// The steal field (the 8th number) of `/proc/stat`'s `cpu` line.
+fn parse_steal(cpu_line: &str) -> Option<u64> {
+    let mut fields = cpu_line.split_whitespace();
+    (fields.next()? == "cpu").then_some(())?;
+    fields.nth(7)?.parse().ok()
+}
+
+/// Milliseconds of `ticks` clock ticks (`USER_HZ`, 100 on Linux: one tick is 10 ms).
+pub fn ticks_ms(ticks: u64) -> f64 {
+    ticks as f64 * 10.0
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -65,5 +84,14 @@ mod tests {
         );
         assert!(j.late_ms.p50 >= 0.0 && j.late_ms.max >= j.late_ms.p50);
         assert!(!j.policy.is_empty());
+    }
+
+    #[test]
+    fn steal_is_the_eighth_number_of_the_cpu_line() {
+        let line = "cpu  3960236 144918 306552 1452072 14926 0 8056 12472 0 0";
+        assert_eq!(parse_steal(line), Some(12472));
+        assert_eq!(parse_steal("cpu0 1 2 3 4 5 6 7 8 9 10"), None);
+        assert_eq!(parse_steal("cpu  1 2 3"), None);
+        assert!(steal_ticks().is_some(), "this Linux has /proc/stat");
     }
 }

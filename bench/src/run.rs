@@ -118,6 +118,33 @@ pub struct RunResult {
     pub swaps: Vec<SwapOutcome>,
     /// Distinct model ids the reply headers named over the run.
     pub models_seen: Vec<String>,
+    /// Time the host took from this machine's vCPUs over the run (all vCPUs together, 10 ms
+    /// ticks: `/proc/stat`'s steal); absent where the kernel does not tell.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub steal_ms: Option<f64>,
+    /// The late replies (the first [`LATE_STEPS_KEPT`]): which step, how long, and how much
+    /// the host stole from the vCPUs meanwhile.
+    pub late_steps: Vec<LateStep>,
+}
+
+/// Late replies kept per run in [`RunResult::late_steps`].
+pub const LATE_STEPS_KEPT: usize = 100;
+
+/// One late reply.
+#[derive(Debug, Clone, Serialize)]
+pub struct LateStep {
+    /// Session (0-based).
+    pub session: usize,
+    /// Step of that session (warm-up included).
+    pub step: u64,
+    /// The daemon's step, ms (request received to response sent); absent for a missing reply.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub daemon_ms: Option<f64>,
+    /// The client's round trip, ms.
+    pub round_trip_ms: f64,
+    /// Steal over the machine's vCPUs from the request to the reply (10 ms ticks), ms.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub steal_ms: Option<f64>,
 }
 
 /// Per-session samples, merged after the run.
@@ -146,6 +173,7 @@ struct Samples {
     slowest: Option<StageTimes>,
     swaps: Vec<SwapOutcome>,
     models_seen: Vec<String>,
+    late_steps: Vec<LateStep>,
 }
 
 impl Samples {
@@ -177,6 +205,7 @@ impl Samples {
         }
         self.client_rt = self.client_rt.max(o.client_rt);
         self.swaps.extend(o.swaps);
+        self.late_steps.extend(o.late_steps);
         for m in o.models_seen {
             if !self.models_seen.contains(&m) {
                 self.models_seen.push(m);
@@ -290,6 +319,7 @@ fn drive(
     drop(probe);
     let barrier = Arc::new(Barrier::new(spec.sessions));
     let load = Load::start(spec.load_threads);
+    let steal0 = crate::platform::steal_ticks();
     let threads: Vec<_> = scenes
         .into_iter()
         .enumerate()
@@ -316,7 +346,12 @@ fn drive(
             }
         }
     }
+    let steal_ms = crate::platform::steal_ticks()
+        .zip(steal0)
+        .map(|(b, a)| crate::platform::ticks_ms(b.saturating_sub(a)));
     drop(load);
+    all.late_steps.sort_by_key(|l| (l.step, l.session));
+    all.late_steps.truncate(LATE_STEPS_KEPT);
     if let Some(e) = first_error {
         return Err(e);
     }
@@ -374,6 +409,8 @@ fn drive(
         slowest_step_ms: all.slowest.map(stage_map).unwrap_or_default(),
         swaps: all.swaps,
         models_seen: all.models_seen,
+        steal_ms,
+        late_steps: all.late_steps,
     })
 }
 
@@ -505,6 +542,12 @@ fn session(
             )
             .map_err(|e| anyhow::anyhow!("step {step}: {e}"))?;
         let written = pending.sent() - t0;
+        let steal_before = crate::platform::steal_ticks();
+        let stolen = || {
+            crate::platform::steal_ticks()
+                .zip(steal_before)
+                .map(|(b, a)| crate::platform::ticks_ms(b.saturating_sub(a)))
+        };
         let outcome = pending.wait_response(pending.sent() + budget + MISSING_AFTER);
         let timed = step >= spec.warmup as u64 && step < total;
         match outcome {
@@ -537,6 +580,13 @@ fn session(
                     s.motion.push(t.motion_us as f64 / 1e3);
                     if rtt > late_after {
                         s.late += 1;
+                        s.late_steps.push(LateStep {
+                            session: k,
+                            step,
+                            daemon_ms: Some(total),
+                            round_trip_ms: ms(rtt),
+                            steal_ms: stolen(),
+                        });
                     }
                     if s.slowest.is_none_or(|w| t.total_us > w.total_us) {
                         s.slowest = Some(*t);
@@ -573,6 +623,13 @@ fn session(
                 if timed {
                     s.late += 1;
                     s.missing += 1;
+                    s.late_steps.push(LateStep {
+                        session: k,
+                        step,
+                        daemon_ms: None,
+                        round_trip_ms: ms(pending.sent().elapsed()),
+                        steal_ms: stolen(),
+                    });
                 }
             }
         }

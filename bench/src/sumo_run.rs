@@ -40,6 +40,7 @@ pub struct SumoFigures {
 
 /// Runs hilo-sumo and reads its outputs back.
 pub fn run(r: &SumoRun) -> Result<SumoFigures> {
+    let steal0 = crate::platform::steal_ticks();
     let status = Command::new(&r.hilo_sumo)
         .arg("run")
         .arg("--scenario")
@@ -66,7 +67,12 @@ pub fn run(r: &SumoRun) -> Result<SumoFigures> {
     if !status.success() {
         bail!("hilo-sumo failed ({status}); see {}", r.out.display());
     }
-    read(&r.out, r.budget_ms, &r.scenario)
+    let steal = crate::platform::steal_ticks()
+        .zip(steal0)
+        .map(|(b, a)| crate::platform::ticks_ms(b.saturating_sub(a)));
+    let mut figures = read(&r.out, r.budget_ms, &r.scenario)?;
+    figures.run.steal_ms = steal;
+    Ok(figures)
 }
 
 fn column(header: &[&str], name: &str) -> Result<usize> {
@@ -155,6 +161,8 @@ pub fn read(out: &Path, budget_ms: u64, scenario: &Path) -> Result<SumoFigures> 
         slowest_step_ms: BTreeMap::new(),
         swaps: Vec::new(),
         models_seen: vec![d["motion_model"].as_str().unwrap_or_default().to_string()],
+        steal_ms: None,
+        late_steps: Vec::new(),
     };
     Ok(SumoFigures {
         run,

@@ -147,10 +147,44 @@ pub enum Transport {
         /// How the client waits for replies.
         client: ClientWait,
     },
-    /// A Unix domain stream socket, blocking reads on both sides.
-    Uds,
-    /// TCP over loopback with `TCP_NODELAY`, blocking reads on both sides.
-    Tcp,
+    /// A Unix domain stream socket.
+    Uds(SocketWait),
+    /// TCP over loopback with `TCP_NODELAY`.
+    Tcp(SocketWait),
+}
+
+/// How both ends of a socket wait for the peer's bytes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SocketWait {
+    /// Blocking reads (the thread sleeps in the kernel until the bytes come).
+    Blocking,
+    /// Non-blocking reads and writes retried at once on `EAGAIN`: the socket's busy-poll.
+    Spin,
+}
+
+impl SocketWait {
+    /// A description for reports.
+    pub fn describe(self) -> String {
+        match self {
+            SocketWait::Blocking => "blocking read".into(),
+            SocketWait::Spin => "busy-poll (non-blocking, retried at once on EAGAIN)".into(),
+        }
+    }
+}
+
+/// What the two ends do with the payload inside the timed round trip.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Work {
+    /// The whole step exchange: the client fills the request (every agent), the server reads
+    /// every agent and writes each control from it ([`control_for`]), the client reads every
+    /// control. What a step costs end to end, reading the data included.
+    Exchange,
+    /// The transport alone: the request is filled before the clock starts, the server checks
+    /// the header and writes the `N` controls without reading the agents ([`bare_control`]),
+    /// the client takes the reply without reading its controls (they are checked after the
+    /// clock stops). What carrying the bytes costs: the copies through the kernel for the
+    /// sockets, handing over a chunk of shared memory for iceoryx2.
+    Bare,
 }
 
 impl Transport {
@@ -158,6 +192,12 @@ impl Transport {
     pub const ICEORYX2: Transport = Transport::Iceoryx2 {
         server: ServerWait::Events,
         client: ClientWait::Bridge,
+    };
+    /// iceoryx2 with both ends spinning and the request written once in place: the bare
+    /// transport's way.
+    pub const ICEORYX2_BUSY_POLL: Transport = Transport::Iceoryx2 {
+        server: ServerWait::BusyPoll,
+        client: ClientWait::SpinRaw,
     };
 }
 
@@ -233,7 +273,9 @@ pub struct Quantiles {
 pub struct TransportResult {
     /// Bytes of one request (`StepHeader` + `N` × `AgentState`), the same on every transport.
     pub payload_bytes: u64,
-    /// Round trip, client side: from filling the request to having read every control, µs.
+    /// Round trip, client side, µs. The whole exchange: from the start of the request's fill to
+    /// having read every control. Bare: from sending the filled request to holding the reply,
+    /// less the server's writing of the controls (`fill_us`): what the transport itself costs.
     pub rtt_us: Quantiles,
     /// 99.9th percentile of the round trip, µs.
     pub p999: f64,
@@ -249,6 +291,12 @@ pub struct TransportResult {
     /// Server side: from holding the request to the reply sent (reading every agent, writing
     /// every control, sending; the sockets' receive copy is not in it), µs.
     pub server_us: Quantiles,
+    /// Server side: writing the reply's controls (in place in shared memory, or into the socket
+    /// server's buffer before its copy into the kernel), µs.
+    pub fill_us: Quantiles,
+    /// Bare only: the round trip with the server's writing of the controls left in, µs.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub rtt_with_fill_us: Option<Quantiles>,
     /// CPU time of the server thread over its wall time, waiting included (1 = a whole core);
     /// absent where the kernel does not tell.
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -261,26 +309,46 @@ pub struct TransportResult {
     pub client_wait: String,
     /// Timed round trips.
     pub round_trips: usize,
-    /// UDS p50 / this p50 at the same agent count (iceoryx2 entries only).
+    /// iceoryx2 entries only: the Unix socket's p50 over this one, at the same agent count and
+    /// work; for the bare transport against the faster of the socket's two ways of waiting
+    /// (busy-poll, blocking), for the exchange against its blocking reads.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub p50_speedup_vs_uds: Option<f64>,
+    /// Bare iceoryx2 only: the same ratio of the round trips with the server's writing of the
+    /// controls left in (`rtt_with_fill_us`), which for iceoryx2 is a write into shared memory
+    /// that the client read last (cross-core traffic) and for the sockets into a private buffer.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub p50_speedup_vs_uds_with_fill: Option<f64>,
     /// The other ways of waiting, by name (iceoryx2 only, with
     /// [`TransportOptions::iceoryx2_variants`]).
     #[serde(skip_serializing_if = "BTreeMap::is_empty")]
     pub variants: BTreeMap<String, TransportResult>,
 }
 
+/// One transport at one agent count, measured two ways.
+#[derive(Debug, Clone, Serialize)]
+pub struct TransportEntry {
+    /// The bare transport ([`Work::Bare`]), both ends busy-polling: the entry's own `rtt_us`.
+    /// Its `variants` hold the same with sleeping waits (`events` for iceoryx2, `blocking` for
+    /// the sockets).
+    #[serde(flatten)]
+    pub bare: TransportResult,
+    /// The whole step exchange ([`Work::Exchange`]), waiting the way a deployment would: iceoryx2
+    /// as [`TransportOptions::server_wait`] and [`TransportOptions::client_wait`] say (default:
+    /// as hilod and the bridge do; the other ways in its `variants`), the sockets by blocking
+    /// reads.
+    pub exchange: TransportResult,
+}
+
 /// The three transports at one agent count.
 #[derive(Debug, Clone, Serialize)]
 pub struct AgentsResult {
-    /// iceoryx2, waiting as [`TransportOptions::server_wait`] and
-    /// [`TransportOptions::client_wait`] say (default: as hilod and the bridge do; the other
-    /// ways in `variants`).
-    pub iceoryx2: TransportResult,
+    /// iceoryx2.
+    pub iceoryx2: TransportEntry,
     /// Unix domain stream socket.
-    pub uds: TransportResult,
+    pub uds: TransportEntry,
     /// TCP loopback.
-    pub tcp: TransportResult,
+    pub tcp: TransportEntry,
 }
 
 /// The whole comparison. Serializes as `{"agents_<N>": {"iceoryx2": …, "uds": …, "tcp": …}, …,
@@ -315,6 +383,8 @@ pub struct RunSamples {
     pub send: Vec<Duration>,
     /// Server-side handling times, in order.
     pub server: Vec<Duration>,
+    /// Time the server spent writing each reply's controls (part of `server`), in order.
+    pub server_fill: Vec<Duration>,
     /// CPU time the server thread used (its waiting included), where the kernel tells it.
     pub server_cpu: Option<Duration>,
     /// Wall time of the server loop.
@@ -339,6 +409,7 @@ impl RunSamples {
         self.rtt.extend(other.rtt);
         self.send.extend(other.send);
         self.server.extend(other.server);
+        self.server_fill.extend(other.server_fill);
     }
 }
 
@@ -452,6 +523,20 @@ pub fn control_for(a: &AgentState) -> AgentControl {
     }
 }
 
+/// The control the bench server answers for agent `i` when it does not read the request
+/// ([`Work::Bare`]): written, never computed from the agent.
+pub fn bare_control(i: usize) -> AgentControl {
+    AgentControl {
+        id: i as u64,
+        accel: 0.0,
+        steer: 0.0,
+        maneuver: 0,
+        source: Source::Expert as u32,
+        error: ErrorCode::None as u32,
+        target_speed: 0.0,
+    }
+}
+
 /// The reply header the bench server writes for request `h` of `agents` agents.
 pub fn reply_header(h: &StepHeader, agents: usize) -> StepReplyHeader {
     StepReplyHeader {
@@ -467,11 +552,12 @@ pub fn reply_header(h: &StepHeader, agents: usize) -> StepReplyHeader {
     }
 }
 
-/// Checks a reply to bench step `step` of the scene `base` (see [`scene`]): header fields and
-/// every control.
+/// Checks a reply to bench step `step` of the scene `base` (see [`scene`]) done with `work`:
+/// header fields and every control.
 pub fn verify_reply(
     step: u64,
     base: &[AgentState],
+    work: Work,
     h: &StepReplyHeader,
     controls: &[AgentControl],
 ) -> Result<()> {
@@ -490,7 +576,10 @@ pub fn verify_reply(
     );
     let m = StepMotion::at(step);
     for (i, (c, b)) in controls.iter().zip(base).enumerate() {
-        let want = control_for(&m.apply(b));
+        let want = match work {
+            Work::Exchange => control_for(&m.apply(b)),
+            Work::Bare => bare_control(i),
+        };
         ensure!(
             *c == want,
             "step {step}: control {i} is {c:?}, expected {want:?}"
@@ -519,12 +608,13 @@ trait Incoming {
     /// The request's agents.
     fn agents(&self) -> &[AgentState];
     /// Sends `header` and one control per agent, `control(agent)`, written straight into the
-    /// reply (in place in shared memory, or into the send buffer of a socket).
+    /// reply (in place in shared memory, or into the send buffer of a socket). Returns the time
+    /// the controls took to write (the server's own work, the same on every transport).
     fn reply(
         self,
         header: &StepReplyHeader,
         control: impl FnMut(&AgentState) -> AgentControl,
-    ) -> Result<()>;
+    ) -> Result<Duration>;
 }
 
 /// The server side of a transport.
@@ -558,12 +648,13 @@ struct Timing {
     send: Duration,
 }
 
-/// The server loop, the same for every transport: receive, read every agent, write the controls,
-/// reply. Returns the handling time of each request.
-fn serve<E: ServerEnd>(end: &mut E, stop: &AtomicBool) -> Result<Served> {
+/// The server loop, the same for every transport: receive, read every agent (unless `work` is
+/// [`Work::Bare`]), write the controls, reply. Returns the handling time of each request.
+fn serve<E: ServerEnd>(end: &mut E, stop: &AtomicBool, work: Work) -> Result<Served> {
     let cpu0 = thread_cpu_time();
     let wall0 = Instant::now();
     let mut times = Vec::with_capacity(4096);
+    let mut fills = Vec::with_capacity(4096);
     while let Some(req) = end.receive(stop)? {
         let t0 = Instant::now();
         let h = req.header();
@@ -575,8 +666,19 @@ fn serve<E: ServerEnd>(end: &mut E, stop: &AtomicBool) -> Result<Served> {
             h.agents
         );
         let reply = reply_header(h, n);
-        req.reply(&reply, control_for)?;
+        let fill = match work {
+            Work::Exchange => req.reply(&reply, control_for)?,
+            Work::Bare => {
+                // The agents are not read: the reference is never dereferenced.
+                let mut i = 0;
+                req.reply(&reply, |_| {
+                    i += 1;
+                    bare_control(i - 1)
+                })?
+            }
+        };
         times.push(t0.elapsed());
+        fills.push(fill);
     }
     let wall = wall0.elapsed();
     let cpu = thread_cpu_time()
@@ -584,6 +686,7 @@ fn serve<E: ServerEnd>(end: &mut E, stop: &AtomicBool) -> Result<Served> {
         .map(|(b, a)| b.saturating_sub(a));
     Ok(Served {
         times,
+        fills,
         cpu,
         wall,
         policy: Serving::Normal,
@@ -594,6 +697,8 @@ fn serve<E: ServerEnd>(end: &mut E, stop: &AtomicBool) -> Result<Served> {
 struct Served {
     /// Handling time of each request.
     times: Vec<Duration>,
+    /// Time the server took to write each reply's controls.
+    fills: Vec<Duration>,
     /// CPU time of the server thread over the loop.
     cpu: Option<Duration>,
     /// Wall time of the loop.
@@ -628,6 +733,8 @@ struct RunSpec {
     prefix: String,
     /// `SCHED_FIFO` priority of the server thread (0: normal scheduling).
     server_rt_priority: i32,
+    /// What the ends do with the payload.
+    work: Work,
 }
 
 static RUNS: AtomicU64 = AtomicU64::new(0);
@@ -642,6 +749,7 @@ impl RunSpec {
             timeout: opts.timeout,
             prefix: format!("{}-{run}", opts.service_prefix),
             server_rt_priority: 0,
+            work: Work::Exchange,
         }
     }
 }
@@ -662,6 +770,7 @@ where
     let (ready_tx, ready_rx) = mpsc::channel::<std::result::Result<(), String>>();
     let server_stop = Arc::clone(&stop);
     let rt = spec.server_rt_priority;
+    let work = spec.work;
     let server = std::thread::Builder::new()
         .name(format!("{name}-server"))
         .spawn(move || -> Result<Served> {
@@ -674,7 +783,7 @@ where
                 }
             };
             let _ = ready_tx.send(Ok(()));
-            let mut served = serve(&mut end, &server_stop)?;
+            let mut served = serve(&mut end, &server_stop, work)?;
             served.policy = policy;
             Ok(served)
         })
@@ -697,6 +806,7 @@ where
         rtt: timings.iter().map(|t| t.rtt).collect(),
         send: timings.iter().map(|t| t.send).collect(),
         server: served.times,
+        server_fill: served.fills,
         server_cpu: served.cpu,
         server_wall: served.wall,
         server_policy: describe_policy(&served.policy),
@@ -747,8 +857,8 @@ fn run_transport(
 ) -> Result<RunSamples> {
     match transport {
         Transport::Iceoryx2 { server, client } => iox::run(server, client, spec, check),
-        Transport::Uds => socket::run_uds(spec, check),
-        Transport::Tcp => socket::run_tcp(spec, check),
+        Transport::Uds(wait) => socket::run_uds(spec, wait, check),
+        Transport::Tcp(wait) => socket::run_tcp(spec, wait, check),
     }
 }
 
@@ -760,23 +870,34 @@ fn rt_priority_for(transport: Transport, opts: &TransportOptions) -> i32 {
             server: ServerWait::Events,
             ..
         }
-        | Transport::Uds
-        | Transport::Tcp => opts.server_rt_priority,
-        Transport::Iceoryx2 { .. } => 0,
+        | Transport::Uds(SocketWait::Blocking)
+        | Transport::Tcp(SocketWait::Blocking) => opts.server_rt_priority,
+        Transport::Iceoryx2 { .. } | Transport::Uds(_) | Transport::Tcp(_) => 0,
     }
 }
 
-/// Runs `count` round trips of `agents` agents over `transport` with `opts`' pacing and prefix;
-/// `check(step, header, controls)` sees every reply (outside the timed part).
+/// Runs `count` round trips of `agents` agents over `transport`, doing `work`, with `opts`'
+/// pacing and prefix; `check(step, header, controls)` sees every reply (outside the timed part).
 pub fn round_trips(
     transport: Transport,
+    work: Work,
     agents: usize,
     count: usize,
     opts: &TransportOptions,
     mut check: impl FnMut(u64, &StepReplyHeader, &[AgentControl]) -> Result<()>,
 ) -> Result<RunSamples> {
+    if work == Work::Bare
+        && let Transport::Iceoryx2 { client, .. } = transport
+    {
+        ensure!(
+            client == ClientWait::SpinRaw,
+            "the bare iceoryx2 round trip needs the raw client (it fills the request before the \
+             clock starts)"
+        );
+    }
     let spec = RunSpec {
         server_rt_priority: rt_priority_for(transport, opts),
+        work,
         ..RunSpec::new(opts, agents, Length::Count(count))
     };
     run_transport(transport, &spec, &mut check)
@@ -817,14 +938,15 @@ fn quantiles(d: &[Duration]) -> Quantiles {
 /// then `count` timed ones, every reply verified. Returns the timed samples.
 fn segment(
     transport: Transport,
+    work: Work,
     agents: usize,
     count: usize,
     opts: &TransportOptions,
 ) -> Result<RunSamples> {
     let total = opts.warmup + count;
     let base = scene(agents);
-    let mut s = round_trips(transport, agents, total, opts, |step, h, c| {
-        verify_reply(step, &base, h, c)
+    let mut s = round_trips(transport, work, agents, total, opts, |step, h, c| {
+        verify_reply(step, &base, work, h, c)
     })?;
     ensure!(
         s.rtt.len() == total && s.send.len() == total && s.server.len() == total,
@@ -835,15 +957,32 @@ fn segment(
     s.rtt.drain(..opts.warmup);
     s.send.drain(..opts.warmup);
     s.server.drain(..opts.warmup);
+    s.server_fill.drain(..opts.warmup);
     Ok(s)
 }
 
 /// The figures of `transport` at `agents` from its pooled timed samples.
-fn result(transport: Transport, agents: usize, samples: &RunSamples) -> TransportResult {
-    let us = sorted_us(&samples.rtt);
+fn result(
+    transport: Transport,
+    work: Work,
+    agents: usize,
+    samples: &RunSamples,
+) -> TransportResult {
+    // The bare round trip leaves out the server's writing of the controls (the same work on
+    // every transport, measured on the server within the client's interval).
+    let carried: Vec<Duration> = match work {
+        Work::Exchange => samples.rtt.clone(),
+        Work::Bare => samples
+            .rtt
+            .iter()
+            .zip(&samples.server_fill)
+            .map(|(r, f)| r.saturating_sub(*f))
+            .collect(),
+    };
+    let us = sorted_us(&carried);
     let (wait, client_wait) = match transport {
         Transport::Iceoryx2 { server, client } => (server.describe(), client.describe()),
-        Transport::Uds | Transport::Tcp => ("blocking read".into(), "blocking read".into()),
+        Transport::Uds(w) | Transport::Tcp(w) => (w.describe(), w.describe()),
     };
     TransportResult {
         payload_bytes: request_bytes(agents),
@@ -857,17 +996,20 @@ fn result(transport: Transport, agents: usize, samples: &RunSamples) -> Transpor
         response_bytes: response_bytes(agents),
         send_us: quantiles(&samples.send),
         server_us: quantiles(&samples.server),
+        fill_us: quantiles(&samples.server_fill),
+        rtt_with_fill_us: (work == Work::Bare).then(|| quantiles(&samples.rtt)),
         server_cpu_share: cpu_share(samples),
         server_policy: samples.server_policy.clone(),
         wait,
         client_wait,
         round_trips: us.len(),
         p50_speedup_vs_uds: None,
+        p50_speedup_vs_uds_with_fill: None,
         variants: BTreeMap::new(),
     }
 }
 
-/// The iceoryx2 ways of waiting measured besides the headline one, by name.
+/// The iceoryx2 ways of waiting measured in the exchange besides the headline one, by name.
 fn variants(opts: &TransportOptions) -> Vec<(&'static str, Transport)> {
     let hybrid = ServerWait::Hybrid(opts.hybrid_spin);
     [
@@ -888,24 +1030,88 @@ fn variants(opts: &TransportOptions) -> Vec<(&'static str, Transport)> {
     .collect()
 }
 
-/// Runs the whole comparison: for each agent count UDS, TCP and iceoryx2 (and its variants),
-/// taking turns for [`TransportOptions::rounds`] rounds, then the cost of waiting.
+/// One measured way: which entry it fills, whether it is the entry's headline or a variant.
+struct Way {
+    /// 0: iceoryx2, 1: UDS, 2: TCP.
+    entry: usize,
+    work: Work,
+    /// `None`: the headline figure of its entry and work; else the variant's name.
+    variant: Option<&'static str>,
+    transport: Transport,
+}
+
+/// Every way the comparison measures, in the order of one round.
+fn ways(opts: &TransportOptions) -> Vec<Way> {
+    let way = |entry, work, variant, transport| Way {
+        entry,
+        work,
+        variant,
+        transport,
+    };
+    let mut all = vec![
+        way(1, Work::Bare, None, Transport::Uds(SocketWait::Spin)),
+        way(2, Work::Bare, None, Transport::Tcp(SocketWait::Spin)),
+        way(0, Work::Bare, None, Transport::ICEORYX2_BUSY_POLL),
+        way(
+            1,
+            Work::Bare,
+            Some("blocking"),
+            Transport::Uds(SocketWait::Blocking),
+        ),
+        way(
+            2,
+            Work::Bare,
+            Some("blocking"),
+            Transport::Tcp(SocketWait::Blocking),
+        ),
+        way(
+            0,
+            Work::Bare,
+            Some("events"),
+            Transport::Iceoryx2 {
+                server: ServerWait::Events,
+                client: ClientWait::SpinRaw,
+            },
+        ),
+        way(
+            1,
+            Work::Exchange,
+            None,
+            Transport::Uds(SocketWait::Blocking),
+        ),
+        way(
+            2,
+            Work::Exchange,
+            None,
+            Transport::Tcp(SocketWait::Blocking),
+        ),
+        way(
+            0,
+            Work::Exchange,
+            None,
+            Transport::Iceoryx2 {
+                server: opts.server_wait,
+                client: opts.client_wait,
+            },
+        ),
+    ];
+    if opts.iceoryx2_variants {
+        all.extend(
+            variants(opts)
+                .into_iter()
+                .map(|(name, t)| way(0, Work::Exchange, Some(name), t)),
+        );
+    }
+    all
+}
+
+/// Runs the whole comparison: for each agent count every way of [`ways`] (the bare transports,
+/// then the whole exchange, iceoryx2's variants included), taking turns for
+/// [`TransportOptions::rounds`] rounds, then the cost of waiting.
 pub fn compare(opts: &TransportOptions) -> Result<TransportReport> {
     ensure!(opts.round_trips > 0, "round_trips must be at least 1");
     ensure!(!opts.agents.is_empty(), "no agent counts to measure");
-    let headline = Transport::Iceoryx2 {
-        server: opts.server_wait,
-        client: opts.client_wait,
-    };
-    // Index 0: UDS, 1: TCP, 2: the headline iceoryx2, then the variants.
-    let mut ways: Vec<(&str, Transport)> = vec![
-        ("uds", Transport::Uds),
-        ("tcp", Transport::Tcp),
-        ("iceoryx2", headline),
-    ];
-    if opts.iceoryx2_variants {
-        ways.extend(variants(opts));
-    }
+    let ways = ways(opts);
     let rounds = opts.rounds.clamp(1, opts.round_trips);
     let mut agents = Vec::with_capacity(opts.agents.len());
     for &n in &opts.agents {
@@ -914,36 +1120,72 @@ pub fn compare(opts: &TransportOptions) -> Result<TransportReport> {
         for round in 0..rounds {
             // Split the round trips over the rounds; the first rounds take the remainder.
             let count = opts.round_trips / rounds + usize::from(round < opts.round_trips % rounds);
-            for ((name, t), pool) in ways.iter().zip(&mut pooled) {
-                let s = segment(*t, n, count, opts)
-                    .with_context(|| format!("{name}, {n} agents, round {}", round + 1))?;
+            for (w, pool) in ways.iter().zip(&mut pooled) {
+                let s = segment(w.transport, w.work, n, count, opts).with_context(|| {
+                    format!(
+                        "{:?} ({:?}), {n} agents, round {}",
+                        w.transport,
+                        w.work,
+                        round + 1
+                    )
+                })?;
                 pool.append(s);
             }
         }
-        let mut results: Vec<TransportResult> = ways
-            .iter()
-            .zip(&pooled)
-            .map(|((_, t), s)| result(*t, n, s))
-            .collect();
-        let uds_p50 = results[0].rtt_us.p50;
-        for r in &mut results[2..] {
-            r.p50_speedup_vs_uds = Some(uds_p50 / r.rtt_us.p50);
+        // [entry][bare, exchange]: the headline figures, then the variants.
+        let mut heads: [[Option<TransportResult>; 2]; 3] = Default::default();
+        let mut extra: [[BTreeMap<String, TransportResult>; 2]; 3] = Default::default();
+        for (w, s) in ways.iter().zip(&pooled) {
+            let k = usize::from(w.work == Work::Exchange);
+            let r = result(w.transport, w.work, n, s);
+            match w.variant {
+                None => heads[w.entry][k] = Some(r),
+                Some(name) => {
+                    extra[w.entry][k].insert(name.to_string(), r);
+                }
+            }
         }
-        let mut rest = results.into_iter();
-        let (Some(uds), Some(tcp), Some(mut iox)) = (rest.next(), rest.next(), rest.next()) else {
+        let mut entries = Vec::with_capacity(3);
+        for (head, extra) in heads.into_iter().zip(extra) {
+            let [Some(mut bare), Some(mut exchange)] = head else {
+                return Err(anyhow!("a transport was not measured"));
+            };
+            let [bare_variants, exchange_variants] = extra;
+            bare.variants = bare_variants;
+            exchange.variants = exchange_variants;
+            entries.push(TransportEntry { bare, exchange });
+        }
+        let uds = &entries[1];
+        let uds_p50 = [
+            uds.bare
+                .variants
+                .values()
+                .map(|v| v.rtt_us.p50)
+                .fold(uds.bare.rtt_us.p50, f64::min),
+            uds.exchange.rtt_us.p50,
+        ];
+        let speedup = |r: &mut TransportResult, uds: f64| {
+            r.p50_speedup_vs_uds = Some(uds / r.rtt_us.p50);
+            for v in r.variants.values_mut() {
+                v.p50_speedup_vs_uds = Some(uds / v.rtt_us.p50);
+            }
+        };
+        let with_fill = |r: &TransportResult| r.rtt_with_fill_us.map_or(f64::NAN, |q| q.p50);
+        let uds_with_fill = uds
+            .bare
+            .variants
+            .values()
+            .map(with_fill)
+            .fold(with_fill(&uds.bare), f64::min);
+        speedup(&mut entries[0].bare, uds_p50[0]);
+        entries[0].bare.p50_speedup_vs_uds_with_fill =
+            Some(uds_with_fill / with_fill(&entries[0].bare));
+        speedup(&mut entries[0].exchange, uds_p50[1]);
+        let mut it = entries.into_iter();
+        let (Some(iceoryx2), Some(uds), Some(tcp)) = (it.next(), it.next(), it.next()) else {
             return Err(anyhow!("a transport was not measured"));
         };
-        for ((name, _), r) in ways[3..].iter().zip(rest) {
-            iox.variants.insert((*name).to_string(), r);
-        }
-        agents.push((
-            n,
-            AgentsResult {
-                iceoryx2: iox,
-                uds,
-                tcp,
-            },
-        ));
+        agents.push((n, AgentsResult { iceoryx2, uds, tcp }));
     }
     let waiting = match &opts.waiting {
         Some(w) => Some(waiting::measure(opts, w).context("cost of waiting")?),

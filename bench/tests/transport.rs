@@ -2,8 +2,8 @@
 //! required keys with finite numbers. Behaviour only: nothing here asserts a speed.
 
 use hilo_bench::transport::{
-    ClientWait, ServerWait, Transport, TransportOptions, WaitingOptions, compare, control_for,
-    round_trips, scene_agent,
+    ClientWait, ServerWait, SocketWait, Transport, TransportOptions, WaitingOptions, Work,
+    bare_control, compare, control_for, round_trips, scene_agent,
 };
 use std::time::Duration;
 
@@ -21,7 +21,11 @@ fn options(test: &str) -> TransportOptions {
 }
 
 fn every_transport() -> Vec<Transport> {
-    let mut all = vec![Transport::Uds, Transport::Tcp];
+    let mut all = Vec::new();
+    for wait in [SocketWait::Blocking, SocketWait::Spin] {
+        all.push(Transport::Uds(wait));
+        all.push(Transport::Tcp(wait));
+    }
     for server in [
         ServerWait::Events,
         ServerWait::BusyPoll,
@@ -40,7 +44,7 @@ fn every_transport_answers_each_agent_with_the_control_computed_from_it() {
     for t in every_transport() {
         let n = 7;
         let mut seen = Vec::new();
-        let samples = round_trips(t, n, 5, &opts, |step, h, controls| {
+        let samples = round_trips(t, Work::Exchange, n, 5, &opts, |step, h, controls| {
             seen.push(step);
             assert_eq!(h.step, step, "{t:?}: reply to the wrong step");
             assert_eq!(h.session, hilo_bench::transport::BENCH_SESSION);
@@ -65,6 +69,44 @@ fn every_transport_answers_each_agent_with_the_control_computed_from_it() {
 }
 
 #[test]
+fn the_bare_round_trip_carries_every_control_without_reading_the_request() {
+    let opts = options("bare");
+    let bare = [
+        Transport::Uds(SocketWait::Spin),
+        Transport::Tcp(SocketWait::Spin),
+        Transport::Uds(SocketWait::Blocking),
+        Transport::ICEORYX2_BUSY_POLL,
+        Transport::Iceoryx2 {
+            server: ServerWait::Events,
+            client: ClientWait::SpinRaw,
+        },
+    ];
+    for t in bare {
+        let n = 9;
+        let mut seen = Vec::new();
+        let samples = round_trips(t, Work::Bare, n, 4, &opts, |step, h, controls| {
+            seen.push(step);
+            assert_eq!(h.step, step, "{t:?}: reply to the wrong step");
+            assert_eq!(controls.len(), n, "{t:?}: one control per agent");
+            for (i, c) in controls.iter().enumerate() {
+                assert_eq!(*c, bare_control(i), "{t:?}: step {step} control {i}");
+            }
+            Ok(())
+        })
+        .unwrap_or_else(|e| panic!("{t:?}: {e:#}"));
+        assert_eq!(seen, vec![1, 2, 3, 4], "{t:?}");
+        assert_eq!(samples.rtt.len(), 4, "{t:?}");
+    }
+    // The bare iceoryx2 round trip fills the request before the clock starts: only the raw
+    // client can.
+    let e = round_trips(Transport::ICEORYX2, Work::Bare, 3, 2, &opts, |_, _, _| {
+        Ok(())
+    })
+    .expect_err("the project's client fills inside its send");
+    assert!(format!("{e:#}").contains("raw client"), "{e:#}");
+}
+
+#[test]
 fn controls_depend_on_the_request_so_a_stale_or_wrong_reply_would_show() {
     let a = scene_agent(5, 1);
     let b = scene_agent(5, 2);
@@ -75,10 +117,17 @@ fn controls_depend_on_the_request_so_a_stale_or_wrong_reply_would_show() {
 #[test]
 fn a_wrong_reply_fails_the_run() {
     let opts = options("wrong");
-    let r = round_trips(Transport::Uds, 4, 3, &opts, |step, _, _| {
-        anyhow::ensure!(step < 2, "rejected step {step}");
-        Ok(())
-    });
+    let r = round_trips(
+        Transport::Uds(SocketWait::Blocking),
+        Work::Exchange,
+        4,
+        3,
+        &opts,
+        |step, _, _| {
+            anyhow::ensure!(step < 2, "rejected step {step}");
+            Ok(())
+        },
+    );
     let e = r.expect_err("the check's error ends the run");
     assert!(format!("{e:#}").contains("rejected step 2"), "{e:#}");
 }
@@ -131,13 +180,29 @@ fn the_report_has_the_required_keys_and_finite_numbers() {
                 "{t} at {n}: every round counted"
             );
             assert!(r["server_policy"].is_string(), "{t} at {n}");
-            let rtt = r["rtt_us"].as_object().unwrap();
-            assert!(rtt.contains_key("p50") && rtt.contains_key("p99"));
-            let p50 = finite(&r["rtt_us"]["p50"], "p50");
-            let p99 = finite(&r["rtt_us"]["p99"], "p99");
-            assert!(p50 > 0.0 && p99 >= p50, "{t} at {n}: p50 {p50}, p99 {p99}");
+            for (what, r) in [("bare", r), ("exchange", &r["exchange"])] {
+                let rtt = r["rtt_us"].as_object().unwrap();
+                assert!(rtt.contains_key("p50") && rtt.contains_key("p99"));
+                let p50 = finite(&r["rtt_us"]["p50"], "p50");
+                let p99 = finite(&r["rtt_us"]["p99"], "p99");
+                assert!(
+                    p50 > 0.0 && p99 >= p50,
+                    "{t} {what} at {n}: p50 {p50}, p99 {p99}"
+                );
+            }
+            let sleeping = if t == "iceoryx2" {
+                "events"
+            } else {
+                "blocking"
+            };
+            finite(&r["variants"][sleeping]["rtt_us"]["p50"], sleeping);
         }
-        let variants = entry["iceoryx2"]["variants"].as_object().unwrap();
+        let what = "p50_speedup_vs_uds";
+        finite(&entry["iceoryx2"][what], what);
+        finite(&entry["iceoryx2"]["exchange"][what], what);
+        let variants = entry["iceoryx2"]["exchange"]["variants"]
+            .as_object()
+            .unwrap();
         assert!(variants.contains_key("busy-poll") && variants.contains_key("hybrid"));
         for (name, r) in variants {
             finite(&r["rtt_us"]["p50"], name);

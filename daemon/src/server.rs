@@ -108,6 +108,9 @@ pub struct Server {
     dataset_batch: FeatureBatch,
     shield: Option<Idm>,
     swap: Option<PendingSwap>,
+    /// When the responses of the batch being served must go out (budget less a quarter of the
+    /// margin after its first request): taking the model's output stops there.
+    respond_by: Instant,
     active: Option<(PathBuf, Option<SystemTime>)>,
     /// Niceness of model threads (see [`crate::priority`]).
     model_nice: i32,
@@ -133,6 +136,9 @@ const UNASSESSED_BRAKE: f32 = -2.0;
 /// How often the serving thread looks for the model's result, and takes in new requests, while it
 /// waits for the model.
 const STASH_EVERY: Duration = Duration::from_micros(200);
+
+/// `apply_model` looks at the response deadline every this many rows.
+const APPLY_DEADLINE_EVERY: usize = 32;
 
 /// A model being loaded off the serving path, and the request waiting for the outcome (none when
 /// the watcher reloads the active file).
@@ -267,6 +273,7 @@ impl Server {
             dataset,
             dataset_batch: FeatureBatch::default(),
             swap: None,
+            respond_by: Instant::now(),
             active,
             model_nice,
             incoming: Vec::new(),
@@ -746,6 +753,7 @@ impl Server {
             .min()
             .expect("serve_batch is called with at least one pending step: this is a bug");
         let model_deadline = first_arrival + self.cfg.budget.saturating_sub(self.cfg.margin);
+        self.respond_by = first_arrival + self.cfg.budget.saturating_sub(self.cfg.margin / 4);
         let batch_agents: u32 = self
             .batch_order
             .iter()
@@ -966,13 +974,21 @@ impl Server {
         if !hopeless {
             self.skipped_in_a_row = 0;
         }
-        {
+        let whole = {
             let views: Vec<SessionView<'_>> = order.iter().map(|&k| self.slots[k].view()).collect();
-            self.featurizer.build(&views, &mut job.batch);
-        }
+            self.featurizer
+                .build_until(&views, &mut job.batch, Some(deadline))
+        };
         let featurize_us = t0.elapsed().as_micros() as u32;
         for &k in order {
             self.slots[k].times.featurize_us = featurize_us;
+        }
+        if !whole {
+            // The deadline came first (a starved CPU): no run on a part-built batch.
+            self.stats.featurize_cut += 1;
+            self.spare = Some(job);
+            self.fallback_shifted();
+            return;
         }
         if job.batch.rows >= 50 {
             let per_agent = featurize_us as f64 / job.batch.rows as f64;
@@ -1036,6 +1052,12 @@ impl Server {
         let per = T_F * 2;
         let batch = &job.batch;
         for (row, &(v, i)) in batch.owner.iter().enumerate() {
+            // Past this the responses must go out: the agents not reached keep the expert's
+            // control (a CPU slowed enough to get here has no time for their shields).
+            if row.is_multiple_of(APPLY_DEADLINE_EVERY) && Instant::now() >= self.respond_by {
+                self.stats.apply_cut += 1;
+                break;
+            }
             let k = self.batch_order[v as usize];
             let slot = &mut self.slots[k];
             let agent = slot.session.agents[i as usize];

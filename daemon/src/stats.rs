@@ -35,6 +35,11 @@ pub struct Stats {
     pub unassessed: u64,
     /// Steps whose model run was not started: predicted not to end before the deadline.
     pub model_skipped: u64,
+    /// Steps whose featurizing was still going at the model deadline (stopped there; no run).
+    pub featurize_cut: u64,
+    /// Steps whose model output was taken for only part of the agents: the rest kept the
+    /// fallback's control when the deadline for responding came.
+    pub apply_cut: u64,
     /// Requests refused whole.
     pub refused: u64,
     /// Controlled agent-steps by source.
@@ -70,6 +75,8 @@ impl Stats {
             model_late: 0,
             unassessed: 0,
             model_skipped: 0,
+            featurize_cut: 0,
+            apply_cut: 0,
             refused: 0,
             from_model: 0,
             from_shifted: 0,
@@ -138,11 +145,13 @@ impl Stats {
     /// One-line status for the status reply.
     pub fn summary(&self, sessions: usize) -> String {
         format!(
-            "sessions={sessions} steps={} late={} model_late={} model_skipped={} unassessed={} refused={} multi_session_batches={} max_batch_sessions={} p50_ms={:.3} p99_ms={:.3} max_ms={:.3} fallback={:.4} shielded={:.4} swaps={} swaps_refused={}",
+            "sessions={sessions} steps={} late={} model_late={} model_skipped={} featurize_cut={} apply_cut={} unassessed={} refused={} multi_session_batches={} max_batch_sessions={} p50_ms={:.3} p99_ms={:.3} max_ms={:.3} fallback={:.4} shielded={:.4} swaps={} swaps_refused={}",
             self.steps,
             self.late,
             self.model_late,
             self.model_skipped,
+            self.featurize_cut,
+            self.apply_cut,
             self.unassessed,
             self.refused,
             self.multi_session_batches,

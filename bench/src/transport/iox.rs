@@ -3,7 +3,7 @@
 
 use super::{
     ClientEnd, ClientWait, EVENT_TIMEOUT, Incoming, ReplyCheck, RunSamples, RunSpec, ServerEnd,
-    ServerWait, StepCheck, StepMotion, Timing, fill_header, run_pair, scene, touch,
+    ServerWait, StepCheck, StepMotion, Timing, Work, fill_header, run_pair, scene, touch,
 };
 use anyhow::{Context, Result, anyhow, bail};
 use hilo_wire::client::{Client, ClientConfig, StepResponse};
@@ -83,15 +83,18 @@ impl Incoming for IoxRequest {
         self,
         header: &StepReplyHeader,
         mut control: impl FnMut(&AgentState) -> AgentControl,
-    ) -> Result<()> {
+    ) -> Result<Duration> {
         let agents = self.0.payload();
         let mut resp = self
             .0
             .loan_slice_uninit(agents.len())
             .map_err(|e| anyhow!("cannot loan a reply of {} controls: {e:?}", agents.len()))?;
         *resp.user_header_mut() = *header;
+        let t0 = Instant::now();
         let resp = resp.write_from_fn(|i| control(&agents[i]));
-        resp.send().map_err(|e| anyhow!("reply not sent: {e:?}"))
+        let fill = t0.elapsed();
+        resp.send().map_err(|e| anyhow!("reply not sent: {e:?}"))?;
+        Ok(fill)
     }
 }
 
@@ -173,6 +176,9 @@ struct IoxClient {
     base: Vec<AgentState>,
     wait: ClientWait,
     timeout: Duration,
+    work: Work,
+    /// Whether the raw sender notifies the wake event (not for a busy-polling server).
+    notify: bool,
 }
 
 /// Spins on `receive` until it gives a reply or `deadline` passes.
@@ -192,8 +198,10 @@ fn spin_for<T>(
 }
 
 impl IoxClient {
-    /// Sends step `step` and waits for its reply; also returns when the request was sent.
-    fn exchange(&self, step: u64, agents: usize) -> Result<(StepResponse, Instant)> {
+    /// Sends step `step` and waits for its reply; also returns when the clock started (before
+    /// the fill, or after it for [`Work::Bare`]) and when the request was sent.
+    fn exchange(&self, step: u64, agents: usize) -> Result<(StepResponse, Instant, Instant)> {
+        let start = Instant::now();
         let m = StepMotion::at(step);
         let base = &self.base[..agents];
         let no_reply = || anyhow!("no reply within {:?}", self.timeout);
@@ -220,7 +228,7 @@ impl IoxClient {
                 if reply.is_err() && !pending.reached_a_server() {
                     bail!("the request reached no iceoryx2 server");
                 }
-                Ok((reply?, sent))
+                Ok((reply?, start, sent))
             }
             Sender::Raw { port, wake, .. } => {
                 let mut req = port
@@ -229,8 +237,14 @@ impl IoxClient {
                 // As `hilo_wire::client::Client::send_step`: the header is written in place.
                 fill_header(req.user_header_mut(), step, agents);
                 let req = req.write_from_fn(|i| m.apply(&base[i]));
+                let start = match self.work {
+                    Work::Exchange => start,
+                    Work::Bare => Instant::now(),
+                };
                 let pending = req.send().map_err(|e| anyhow!("step send: {e:?}"))?;
-                let _ = wake.notify();
+                if self.notify {
+                    let _ = wake.notify();
+                }
                 let sent = Instant::now();
                 let deadline = sent + self.timeout;
                 let reply = spin_for(deadline, || {
@@ -241,7 +255,7 @@ impl IoxClient {
                 if reply.is_none() && pending.number_of_server_connections() == 0 {
                     bail!("the request reached no iceoryx2 server");
                 }
-                Ok((reply.ok_or_else(no_reply)?, sent))
+                Ok((reply.ok_or_else(no_reply)?, start, sent))
             }
         }
     }
@@ -254,11 +268,11 @@ impl ClientEnd for IoxClient {
         agents: usize,
         check: &mut ReplyCheck<'_>,
     ) -> Result<Timing> {
-        let t0 = Instant::now();
-        let (reply, sent) = self.exchange(step, agents)?;
-        let touched = touch(reply.payload());
+        let (reply, t0, sent) = self.exchange(step, agents)?;
+        if self.work == Work::Exchange {
+            std::hint::black_box(touch(reply.payload()));
+        }
         let rtt = t0.elapsed();
-        std::hint::black_box(touched);
         check(reply.user_header(), reply.payload())?;
         Ok(Timing {
             rtt,
@@ -278,6 +292,7 @@ pub(super) fn run(
     let agents = spec.agents;
     let cfg = ClientConfig::new(&spec.prefix, "hilo-bench-client", agents);
     let timeout = spec.timeout;
+    let work = spec.work;
     let name = format!("iceoryx2 {}", server.name());
     run_pair(
         &name,
@@ -289,6 +304,8 @@ pub(super) fn run(
                 base: scene(agents),
                 wait: client,
                 timeout,
+                work,
+                notify: server != ServerWait::BusyPoll,
             })
         },
         check,

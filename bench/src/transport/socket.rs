@@ -1,11 +1,12 @@
-//! The socket ends (Unix domain stream socket, TCP loopback): blocking reads, length-prefixed
-//! frames carrying the bytes of the same `#[repr(C)]` structs, no serialization beyond the copy.
+//! The socket ends (Unix domain stream socket, TCP loopback): blocking or busy-polled reads,
+//! length-prefixed frames carrying the bytes of the same `#[repr(C)]` structs, no serialization
+//! beyond the copy.
 //!
 //! Frame: a little-endian `u32` byte count, then the header's bytes, then the slice's bytes.
 
 use super::{
-    ClientEnd, Incoming, ReplyCheck, RunSamples, RunSpec, ServerEnd, StepCheck, StepMotion, Timing,
-    fill_header, run_pair, scene, touch,
+    ClientEnd, Incoming, ReplyCheck, RunSamples, RunSpec, ServerEnd, SocketWait, StepCheck,
+    StepMotion, Timing, Work, fill_header, run_pair, scene, touch,
 };
 use anyhow::{Context, Result, anyhow, ensure};
 use hilo_wire::types::{AgentControl, AgentState, MAX_SIGNAL_SLOTS, StepHeader, StepReplyHeader};
@@ -63,6 +64,115 @@ fn write_all_vectored(w: &mut impl Write, mut bufs: &mut [IoSlice<'_>]) -> io::R
         }
     }
     Ok(())
+}
+
+/// A non-blocking stream busy-polled: reads and writes that would block are retried at once.
+struct Spinning<S>(S);
+
+/// Retries `op` while it would block or is interrupted.
+fn spin_on<T>(mut op: impl FnMut() -> io::Result<T>) -> io::Result<T> {
+    loop {
+        match op() {
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    io::ErrorKind::WouldBlock | io::ErrorKind::Interrupted
+                ) =>
+            {
+                core::hint::spin_loop();
+            }
+            r => return r,
+        }
+    }
+}
+
+impl<S: Read> Read for Spinning<S> {
+    fn read(&mut self, buf: &mut [u8]) -> io::Result<usize> {
+        spin_on(|| self.0.read(buf))
+    }
+}
+
+impl<S: Write> Write for Spinning<S> {
+    fn write(&mut self, buf: &[u8]) -> io::Result<usize> {
+        spin_on(|| self.0.write(buf))
+    }
+
+    fn write_vectored(&mut self, bufs: &[IoSlice<'_>]) -> io::Result<usize> {
+        spin_on(|| self.0.write_vectored(bufs))
+    }
+
+    fn flush(&mut self) -> io::Result<()> {
+        spin_on(|| self.0.flush())
+    }
+}
+
+/// A connected stream, blocking or busy-polled.
+enum Stream<S> {
+    Blocking(S),
+    Spinning(Spinning<S>),
+}
+
+impl<S: Read> Read for Stream<S> {
+    fn read(&mut self, buf: &mut [u8]) -> io::Result<usize> {
+        match self {
+            Stream::Blocking(s) => s.read(buf),
+            Stream::Spinning(s) => s.read(buf),
+        }
+    }
+}
+
+impl<S: Write> Write for Stream<S> {
+    fn write(&mut self, buf: &[u8]) -> io::Result<usize> {
+        match self {
+            Stream::Blocking(s) => s.write(buf),
+            Stream::Spinning(s) => s.write(buf),
+        }
+    }
+
+    fn write_vectored(&mut self, bufs: &[IoSlice<'_>]) -> io::Result<usize> {
+        match self {
+            Stream::Blocking(s) => s.write_vectored(bufs),
+            Stream::Spinning(s) => s.write_vectored(bufs),
+        }
+    }
+
+    fn flush(&mut self) -> io::Result<()> {
+        match self {
+            Stream::Blocking(s) => s.flush(),
+            Stream::Spinning(s) => s.flush(),
+        }
+    }
+}
+
+/// A socket that can be made (non-)blocking.
+trait SetNonblocking {
+    fn set_nonblocking(&self, on: bool) -> io::Result<()>;
+}
+
+impl SetNonblocking for UnixStream {
+    fn set_nonblocking(&self, on: bool) -> io::Result<()> {
+        UnixStream::set_nonblocking(self, on)
+    }
+}
+
+impl SetNonblocking for TcpStream {
+    fn set_nonblocking(&self, on: bool) -> io::Result<()> {
+        TcpStream::set_nonblocking(self, on)
+    }
+}
+
+/// `s` set up to wait `wait`'s way.
+fn stream<S: SetNonblocking>(s: S, wait: SocketWait) -> Result<Stream<S>> {
+    match wait {
+        SocketWait::Blocking => {
+            s.set_nonblocking(false).context("blocking stream")?;
+            Ok(Stream::Blocking(s))
+        }
+        SocketWait::Spin => {
+            s.set_nonblocking(true).context("non-blocking stream")?;
+            Ok(Stream::Spinning(Spinning(s)))
+        }
+    }
 }
 
 /// Reads a frame's length; `None` at a clean end of stream.
@@ -135,17 +245,20 @@ impl<S: Read + Write> Incoming for StreamRequest<'_, S> {
         self,
         header: &StepReplyHeader,
         control: impl FnMut(&AgentState) -> AgentControl,
-    ) -> Result<()> {
+    ) -> Result<Duration> {
         let end = self.end;
+        let t0 = Instant::now();
         end.controls.clear();
         end.controls.extend(end.agents[..end.n].iter().map(control));
+        let fill = t0.elapsed();
         let len = frame_len(size_of::<StepReplyHeader>() + size_of_val(&end.controls[..]))?;
         let mut bufs = [
             IoSlice::new(&len),
             IoSlice::new(bytes_of(std::slice::from_ref(header))),
             IoSlice::new(bytes_of(&end.controls)),
         ];
-        write_all_vectored(&mut end.stream, &mut bufs).context("write reply")
+        write_all_vectored(&mut end.stream, &mut bufs).context("write reply")?;
+        Ok(fill)
     }
 }
 
@@ -180,6 +293,7 @@ impl<S: Read + Write> ServerEnd for StreamServer<S> {
 /// The client end of a stream.
 struct StreamClient<S> {
     stream: S,
+    work: Work,
     base: Vec<AgentState>,
     header: Box<StepHeader>,
     agents: Vec<AgentState>,
@@ -188,9 +302,10 @@ struct StreamClient<S> {
 }
 
 impl<S> StreamClient<S> {
-    fn new(stream: S, max_agents: usize) -> Self {
+    fn new(stream: S, max_agents: usize, work: Work) -> Self {
         Self {
             stream,
+            work,
             base: scene(max_agents),
             header: Box::default(),
             agents: Vec::with_capacity(max_agents),
@@ -207,12 +322,15 @@ impl<S: Read + Write> ClientEnd for StreamClient<S> {
         agents: usize,
         check: &mut ReplyCheck<'_>,
     ) -> Result<Timing> {
-        let t0 = Instant::now();
+        let mut t0 = Instant::now();
         fill_header(&mut self.header, step, agents);
         self.agents.clear();
         let m = StepMotion::at(step);
         self.agents
             .extend(self.base[..agents].iter().map(|b| m.apply(b)));
+        if self.work == Work::Bare {
+            t0 = Instant::now();
+        }
         let len = frame_len(size_of::<StepHeader>() + size_of_val(&self.agents[..]))?;
         let mut bufs = [
             IoSlice::new(&len),
@@ -234,9 +352,10 @@ impl<S: Read + Write> ClientEnd for StreamClient<S> {
         self.stream
             .read_exact(bytes_of_mut(&mut self.controls[..m]))
             .context("read reply controls")?;
-        let touched = touch(&self.controls[..m]);
+        if self.work == Work::Exchange {
+            std::hint::black_box(touch(&self.controls[..m]));
+        }
         let rtt = t0.elapsed();
-        std::hint::black_box(touched);
         check(&self.reply, &self.controls[..m])?;
         Ok(Timing { rtt, send: sent })
     }
@@ -263,7 +382,11 @@ fn accept_one<S>(stop: &AtomicBool, mut accept: impl FnMut() -> io::Result<S>) -
 }
 
 /// Runs `spec` over a Unix domain stream socket.
-pub(super) fn run_uds(spec: &RunSpec, check: &mut StepCheck<'_>) -> Result<RunSamples> {
+pub(super) fn run_uds(
+    spec: &RunSpec,
+    wait: SocketWait,
+    check: &mut StepCheck<'_>,
+) -> Result<RunSamples> {
     let path: PathBuf =
         std::env::temp_dir().join(format!("{}.sock", spec.prefix.replace('/', "_")));
     let _ = std::fs::remove_file(&path);
@@ -272,20 +395,19 @@ pub(super) fn run_uds(spec: &RunSpec, check: &mut StepCheck<'_>) -> Result<RunSa
     listener
         .set_nonblocking(true)
         .context("non-blocking listener")?;
-    let agents = spec.agents;
+    let (agents, work) = (spec.agents, spec.work);
     let client_path = path.clone();
     let result = run_pair(
         "uds",
         spec,
         move |stop: &AtomicBool| {
-            let stream = accept_one(stop, || listener.accept().map(|(s, _)| s))?;
-            stream.set_nonblocking(false).context("blocking stream")?;
-            Ok(StreamServer::new(stream, agents))
+            let s = accept_one(stop, || listener.accept().map(|(s, _)| s))?;
+            Ok(StreamServer::new(stream(s, wait)?, agents))
         },
         || {
             let s = UnixStream::connect(&client_path)
                 .with_context(|| format!("connect to {}", client_path.display()))?;
-            Ok(StreamClient::new(s, agents))
+            Ok(StreamClient::new(stream(s, wait)?, agents, work))
         },
         check,
     );
@@ -294,26 +416,29 @@ pub(super) fn run_uds(spec: &RunSpec, check: &mut StepCheck<'_>) -> Result<RunSa
 }
 
 /// Runs `spec` over TCP loopback with `TCP_NODELAY` on both ends.
-pub(super) fn run_tcp(spec: &RunSpec, check: &mut StepCheck<'_>) -> Result<RunSamples> {
+pub(super) fn run_tcp(
+    spec: &RunSpec,
+    wait: SocketWait,
+    check: &mut StepCheck<'_>,
+) -> Result<RunSamples> {
     let listener = TcpListener::bind("127.0.0.1:0").context("bind TCP on loopback")?;
     let addr = listener.local_addr().context("TCP listener address")?;
     listener
         .set_nonblocking(true)
         .context("non-blocking listener")?;
-    let agents = spec.agents;
+    let (agents, work) = (spec.agents, spec.work);
     run_pair(
         "tcp",
         spec,
         move |stop: &AtomicBool| {
-            let stream = accept_one(stop, || listener.accept().map(|(s, _)| s))?;
-            stream.set_nonblocking(false).context("blocking stream")?;
-            stream.set_nodelay(true).context("TCP_NODELAY")?;
-            Ok(StreamServer::new(stream, agents))
+            let s = accept_one(stop, || listener.accept().map(|(s, _)| s))?;
+            s.set_nodelay(true).context("TCP_NODELAY")?;
+            Ok(StreamServer::new(stream(s, wait)?, agents))
         },
         || {
             let s = TcpStream::connect(addr).with_context(|| format!("connect to {addr}"))?;
             s.set_nodelay(true).context("TCP_NODELAY")?;
-            Ok(StreamClient::new(s, agents))
+            Ok(StreamClient::new(stream(s, wait)?, agents, work))
         },
         check,
     )

@@ -6,7 +6,7 @@
 
 use super::{
     ClientWait, Length, Quantiles, RunSamples, RunSpec, ServerWait, Transport, TransportOptions,
-    cpu_share, iox, quantiles, rt_priority_for, scene, verify_reply,
+    Work, cpu_share, iox, quantiles, rt_priority_for, scene, verify_reply,
 };
 use anyhow::{Context, Result, anyhow};
 use serde::Serialize;
@@ -185,7 +185,7 @@ fn window(
             };
             let base = scene(w.agents);
             iox::run(server, ClientWait::Bridge, &spec, &mut |step, h, c| {
-                verify_reply(step, &base, h, c)
+                verify_reply(step, &base, Work::Exchange, h, c)
             })
         }
     };

@@ -11,6 +11,11 @@ use hilo_wire::types::{
     ErrorCode, NONE_U32, SIGNAL_GREEN, SIGNAL_GREEN_MINOR, SIGNAL_RED, SIGNAL_YELLOW,
 };
 use nalgebra::Vector2;
+use std::time::Instant;
+
+/// [`Featurizer::build_until`] looks at its deadline every this many rows (a row costs a few
+/// microseconds).
+pub const DEADLINE_EVERY: usize = 16;
 
 /// Input tensors of one batched model run, flat in C order, plus which agent each row is.
 #[derive(Debug, Default)]
@@ -171,6 +176,19 @@ impl Featurizer {
     /// Fills `out` with one row per valid agent of every session (controlled or not: neighbours
     /// need their rows), sessions in order.
     pub fn build(&mut self, views: &[SessionView<'_>], out: &mut FeatureBatch) {
+        let whole = self.build_until(views, out, None);
+        debug_assert!(whole, "no deadline, so every row is built");
+    }
+
+    /// As [`Featurizer::build`], but stops once `deadline` has passed (looked at every
+    /// [`DEADLINE_EVERY`] rows) and returns `false`: the batch is then incomplete and must not
+    /// be run. Returns `true` when every row was built.
+    pub fn build_until(
+        &mut self,
+        views: &[SessionView<'_>],
+        out: &mut FeatureBatch,
+        deadline: Option<Instant>,
+    ) -> bool {
         let total: usize = views
             .iter()
             .map(|v| {
@@ -209,10 +227,17 @@ impl Featurizer {
                 if row == NONE_U32 {
                     continue;
                 }
+                if let Some(d) = deadline
+                    && (row as usize).is_multiple_of(DEADLINE_EVERY)
+                    && Instant::now() >= d
+                {
+                    return false;
+                }
                 self.fill_row(view, i, row as usize, out);
             }
             base = r as usize;
         }
+        true
     }
 
     fn fill_row(&mut self, view: &SessionView<'_>, i: usize, row: usize, out: &mut FeatureBatch) {
