@@ -14,7 +14,7 @@ use crate::motion::worker::{Job, MotionWorker, Wait};
 use crate::planner::rules::RulePolicy;
 use crate::planner::situation::{self, Situation};
 use crate::planner::{Command, CommandPolicy, Planner};
-use crate::priority::{self, Serving};
+use crate::priority::{self, RtBudget, RtChange, Serving};
 use crate::record;
 use crate::scene::featurizer::{FeatureBatch, Featurizer, SessionView};
 use crate::scene::map::MapIndex;
@@ -67,9 +67,61 @@ struct Slot {
     pending: Option<(StepRequest, Instant)>,
     refusal: Option<Refusal>,
     times: StageTimes,
+    /// Where the planner's time went this step (for the warning on a late step).
+    planner_split: PlannerSplit,
     /// Agents whose situation was not assessed this step: the planner ran out of budget before
     /// it reached them (they brake, see [`Server::serve_batch`]).
     unassessed: Vec<bool>,
+}
+
+/// The planner's stage of one step, split, µs.
+#[derive(Debug, Clone, Copy, Default)]
+struct PlannerSplit {
+    /// Neighbour grid, every agent's path and samples.
+    paths_us: u32,
+    /// Situation assessment (up to the cutoff).
+    assess_us: u32,
+    /// Ordering, levels and the command policy.
+    commands_us: u32,
+    /// Every agent's control from the expert.
+    controls_us: u32,
+}
+
+/// Warns of late steps with where their time went, at most once a second (the others counted).
+#[derive(Debug, Default)]
+struct LateLog {
+    last: Option<Instant>,
+    unlogged: u64,
+}
+
+impl LateLog {
+    fn late(&mut self, total: Duration, t: &StageTimes, p: &PlannerSplit) {
+        if self
+            .last
+            .is_some_and(|l| l.elapsed() < Duration::from_secs(1))
+        {
+            self.unlogged += 1;
+            return;
+        }
+        let ms = |us: u32| f64::from(us) / 1e3;
+        warn!(
+            total_ms = total.as_secs_f64() * 1e3,
+            agents = t.batch_agents,
+            sessions = t.batch_sessions,
+            queue_ms = ms(t.queue_us),
+            ingest_ms = ms(t.ingest_us),
+            paths_ms = ms(p.paths_us),
+            assess_ms = ms(p.assess_us),
+            commands_ms = ms(p.commands_us),
+            controls_ms = ms(p.controls_us),
+            featurize_ms = ms(t.featurize_us),
+            motion_ms = ms(t.motion_us),
+            late_since_last_warning = self.unlogged,
+            "a response went out after the budget"
+        );
+        self.last = Some(Instant::now());
+        self.unlogged = 0;
+    }
 }
 
 impl Slot {
@@ -108,6 +160,10 @@ pub struct Server {
     dataset_batch: FeatureBatch,
     shield: Option<Idm>,
     swap: Option<PendingSwap>,
+    late_log: LateLog,
+    /// Keeps the real-time serving thread clear of the kernel's throttle (`None`: not real
+    /// time, or no throttle).
+    rt_budget: Option<RtBudget>,
     /// When the responses of the batch being served must go out (budget less a quarter of the
     /// margin after its first request): taking the model's output stops there.
     respond_by: Instant,
@@ -168,6 +224,18 @@ impl Server {
             ),
         }
         let model_nice = serving.model_nice();
+        let rt_budget = match (&serving, priority::rt_throttle()) {
+            (Serving::Realtime(_), Some((runtime, period))) => {
+                info!(
+                    runtime_ms = runtime.as_secs_f64() * 1e3,
+                    period_ms = period.as_secs_f64() * 1e3,
+                    "the kernel throttles real-time threads: the serving thread steps down to \
+                     normal scheduling before it reaches the throttle"
+                );
+                Some(RtBudget::new(runtime, period))
+            }
+            _ => None,
+        };
         if cfg.lock_memory {
             match priority::lock_memory() {
                 Ok(()) => info!("memory locked in RAM (mlockall)"),
@@ -273,6 +341,8 @@ impl Server {
             dataset,
             dataset_batch: FeatureBatch::default(),
             swap: None,
+            late_log: LateLog::default(),
+            rt_budget,
             respond_by: Instant::now(),
             active,
             model_nice,
@@ -299,6 +369,7 @@ impl Server {
             if self.slots.iter().any(|s| s.pending.is_some()) {
                 self.wait_for_the_rest_of_the_batch();
                 self.serve_batch();
+                self.keep_clear_of_the_rt_throttle();
             }
             if let Some(w) = self.worker.as_mut()
                 && let Some(job) = w.collect()
@@ -311,6 +382,44 @@ impl Server {
                 self.housekeeping();
                 last_housekeeping = Instant::now();
             }
+        }
+    }
+
+    /// Between two steps: steps the serving thread down to normal scheduling when it has used
+    /// most of the real-time runtime the kernel allows per period, and back up when it can
+    /// (see [`RtBudget`]).
+    fn keep_clear_of_the_rt_throttle(&mut self) {
+        let Some(budget) = self.rt_budget.as_mut() else {
+            return;
+        };
+        let Some(change) = budget.observe(Instant::now(), priority::thread_cpu_time()) else {
+            return;
+        };
+        let done = match change {
+            RtChange::Demote => priority::make_current_thread_normal().map_err(|e| e.to_string()),
+            RtChange::Promote => {
+                match priority::make_current_thread_realtime(self.cfg.rt_priority) {
+                    Serving::Realtime(_) => Ok(()),
+                    Serving::Normal => Err("real time not asked for".into()),
+                    Serving::Refused(why) => Err(why),
+                }
+            }
+        };
+        match done {
+            Ok(()) => {
+                budget.changed(change);
+                if change == RtChange::Demote {
+                    if self.stats.rt_demotions == 0 {
+                        warn!(
+                            "the serving thread was busy most of the last second: normal \
+                             scheduling until it is less so (the kernel's real-time throttle \
+                             would stop it mid-step); counted as rt_demotions"
+                        );
+                    }
+                    self.stats.rt_demotions += 1;
+                }
+            }
+            Err(e) => warn!("cannot change the serving thread's policy ({change:?}): {e}"),
         }
     }
 
@@ -636,6 +745,7 @@ impl Server {
             pending: None,
             refusal: None,
             times: StageTimes::default(),
+            planner_split: PlannerSplit::default(),
             unassessed: Vec::with_capacity(n),
         });
         Ok((id, c.max_agents))
@@ -800,6 +910,7 @@ impl Server {
                 (a.error == ErrorCode::None).then(|| nalgebra::Vector2::new(a.state.x, a.state.y))
             }));
             slot.tracks.build(&sess.map, &sess.agents);
+            let t_paths = Instant::now();
             let n = sess.agents.len();
             slot.situations.clear();
             slot.situations.resize(n, Situation::none());
@@ -842,6 +953,7 @@ impl Server {
             let cut = slot.unassessed.iter().filter(|&&u| u).count() as u64;
             self.stats.unassessed += cut;
             let t_post = Instant::now();
+            let us = |a: Instant, b: Instant| b.duration_since(a).as_micros() as u32;
             slot.commands.resize(sess.agents.len(), Command::none());
             if let Err(e) = self.planner.plan(
                 &sess.map,
@@ -856,6 +968,7 @@ impl Server {
                     "command policy failed, the expert plans alone: {e}"
                 );
             }
+            let t_commands = Instant::now();
             slot.controls.clear();
             for (i, a) in sess.agents.iter().enumerate() {
                 let cmd = &slot.commands[i];
@@ -881,6 +994,12 @@ impl Server {
                 slot.controls.push(c);
             }
             slot.times.planner_us = t1.elapsed().as_micros() as u32;
+            slot.planner_split = PlannerSplit {
+                paths_us: us(t1, t_paths),
+                assess_us: us(t_paths, t_post),
+                commands_us: us(t_post, t_commands),
+                controls_us: us(t_commands, Instant::now()),
+            };
             if n >= 50 {
                 let per_agent = t_post.elapsed().as_secs_f64() * 1e6 / n as f64;
                 self.post_us_per_agent = 0.8 * self.post_us_per_agent + 0.2 * per_agent;
@@ -1195,6 +1314,9 @@ impl Server {
                 }
                 let sent = arrival.elapsed();
                 self.stats.record_step(sent, &tally, self.worker.is_some());
+                if sent > self.cfg.budget {
+                    self.late_log.late(sent, &slot.times, &slot.planner_split);
+                }
             }
             Err(e) => warn!(session = slot.session.id, "cannot loan a response: {e:?}"),
         }

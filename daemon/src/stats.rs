@@ -40,6 +40,9 @@ pub struct Stats {
     /// Steps whose model output was taken for only part of the agents: the rest kept the
     /// fallback's control when the deadline for responding came.
     pub apply_cut: u64,
+    /// Times the serving thread stepped down from real time to stay clear of the kernel's
+    /// real-time throttle (it was busy most of a second).
+    pub rt_demotions: u64,
     /// Requests refused whole.
     pub refused: u64,
     /// Controlled agent-steps by source.
@@ -77,6 +80,7 @@ impl Stats {
             model_skipped: 0,
             featurize_cut: 0,
             apply_cut: 0,
+            rt_demotions: 0,
             refused: 0,
             from_model: 0,
             from_shifted: 0,
@@ -145,13 +149,14 @@ impl Stats {
     /// One-line status for the status reply.
     pub fn summary(&self, sessions: usize) -> String {
         format!(
-            "sessions={sessions} steps={} late={} model_late={} model_skipped={} featurize_cut={} apply_cut={} unassessed={} refused={} multi_session_batches={} max_batch_sessions={} p50_ms={:.3} p99_ms={:.3} max_ms={:.3} fallback={:.4} shielded={:.4} swaps={} swaps_refused={}",
+            "sessions={sessions} steps={} late={} model_late={} model_skipped={} featurize_cut={} apply_cut={} rt_demotions={} unassessed={} refused={} multi_session_batches={} max_batch_sessions={} p50_ms={:.3} p99_ms={:.3} max_ms={:.3} fallback={:.4} shielded={:.4} swaps={} swaps_refused={}",
             self.steps,
             self.late,
             self.model_late,
             self.model_skipped,
             self.featurize_cut,
             self.apply_cut,
+            self.rt_demotions,
             self.unassessed,
             self.refused,
             self.multi_session_batches,
