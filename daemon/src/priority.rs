@@ -99,6 +99,10 @@ pub fn current_thread() -> (&'static str, i32) {
     (name, nice)
 }
 
+/// Niceness of a real-time serving thread stepped down to the normal policy (see [`RtBudget`]):
+/// under it the thread still outweighs normal threads ten to one.
+pub const DEMOTED_NICE: i32 = -10;
+
 /// Puts the calling thread back under the normal policy (`SCHED_OTHER`, niceness unchanged).
 pub fn make_current_thread_normal() -> io::Result<()> {
     let param = libc::sched_param { sched_priority: 0 };

@@ -396,8 +396,14 @@ impl Server {
             return;
         };
         let done = match change {
-            RtChange::Demote => priority::make_current_thread_normal().map_err(|e| e.to_string()),
+            RtChange::Demote => priority::make_current_thread_normal()
+                .map(|()| {
+                    // Best effort: a thread that was granted real time may raise its weight.
+                    let _ = priority::set_current_thread_nice(priority::DEMOTED_NICE);
+                })
+                .map_err(|e| e.to_string()),
             RtChange::Promote => {
+                let _ = priority::set_current_thread_nice(0);
                 match priority::make_current_thread_realtime(self.cfg.rt_priority) {
                     Serving::Realtime(_) => Ok(()),
                     Serving::Normal => Err("real time not asked for".into()),
@@ -412,8 +418,8 @@ impl Server {
                     if self.stats.rt_demotions == 0 {
                         warn!(
                             "the serving thread was busy most of the last second: normal \
-                             scheduling until it is less so (the kernel's real-time throttle \
-                             would stop it mid-step); counted as rt_demotions"
+                             scheduling at nice -10 until it is less so (the kernel's real-time \
+                             throttle would stop it mid-step); counted as rt_demotions"
                         );
                     }
                     self.stats.rt_demotions += 1;

@@ -51,10 +51,26 @@ def output_prefix(out: Path) -> str:
     return p if p.endswith("/") else p + "/"
 
 
+def sumo_binary() -> str:
+    """The `sumo` binary: `$SUMO_HOME/bin/sumo`, else the eclipse-sumo wheel's. (`import libsumo`
+    sets an unset SUMO_HOME to the sumo-data package, which has no binaries.)"""
+    homes = [os.environ.get("SUMO_HOME", "")]
+    try:
+        import sumo  # the eclipse-sumo wheel
+
+        homes.append(str(sumo.SUMO_HOME))
+    except (ImportError, AttributeError):
+        pass
+    for home in homes:
+        binary = os.path.join(home, "bin", "sumo")
+        if home and os.path.isfile(binary):
+            return binary
+    raise FileNotFoundError(f"no sumo binary under {homes}: install eclipse-sumo (make venv) or set SUMO_HOME")
+
+
 def sumo_args(config: Path, dt: float, seed: int, out: Path) -> list[str]:
     """`SumoOptions::args` with the TraCI binary of the eclipse-sumo wheel."""
-    binary = os.path.join(os.environ.get("SUMO_HOME", ""), "bin", "sumo")
-    return [binary, "-c", str(Path(config).absolute()), "--step-length", f"{dt}", "--seed", str(seed),
+    return [sumo_binary(), "-c", str(Path(config).absolute()), "--step-length", f"{dt}", "--seed", str(seed),
             "--collision.action", "warn", "--collision.check-junctions", "--collision.mingap-factor", "0",
             "--no-step-log", "--log", "sumo.log", "--output-prefix", output_prefix(Path(out).absolute())]
 

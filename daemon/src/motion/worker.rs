@@ -8,6 +8,9 @@ use std::sync::mpsc::{Receiver, Sender, TryRecvError, channel};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
+/// How long before its deadline [`MotionWorker::wait_until_with`] stops sleeping and spins.
+pub const SPIN_BEFORE_DEADLINE: Duration = Duration::from_millis(1);
+
 /// A batch and its output buffer travelling to and from the worker.
 pub struct Job {
     /// Input tensors.
@@ -141,7 +144,9 @@ impl MotionWorker {
     /// It polls (`try_recv`, then sleeps `every`) rather than blocking on the channel: a blocked
     /// receiver registers with the channel's waker, whose lock the model thread then takes to
     /// wake it, and a model thread preempted while holding it (a busy machine) would hold up the
-    /// real-time serving thread with it: a priority inversion. Polling takes no lock.
+    /// real-time serving thread with it: a priority inversion. Polling takes no lock. The last
+    /// [`SPIN_BEFORE_DEADLINE`] it spins instead of sleeping: a sleeping vCPU halts, and waking it
+    /// again can take milliseconds on a virtual machine whose host is busy.
     pub fn wait_until_with(
         &mut self,
         deadline: Instant,
@@ -170,7 +175,12 @@ impl MotionWorker {
                 }
                 return Wait::Late;
             }
-            std::thread::sleep((deadline - now).min(every));
+            let left = deadline - now;
+            if left > SPIN_BEFORE_DEADLINE {
+                std::thread::sleep((left - SPIN_BEFORE_DEADLINE).min(every));
+            } else {
+                std::hint::spin_loop();
+            }
             between();
         }
     }
