@@ -88,6 +88,17 @@ fn hilo_bench_writes_the_documented_json_and_counts_the_fallbacks() {
             );
         }
         assert_eq!(r["missing_responses"], 0, "a step went unanswered: {r}");
+        // Every late reply is listed (up to 100), with its times.
+        let late = r["late_steps"].as_array().expect("runs[].late_steps");
+        assert_eq!(
+            late.len() as u64,
+            r["late_responses"].as_u64().unwrap().min(100),
+            "{r}"
+        );
+        let budget = r["budget_ms"].as_f64().unwrap();
+        for l in late {
+            assert!(l["round_trip_ms"].as_f64().unwrap() > budget + 1.0, "{l}");
+        }
     }
     let synthetic = &runs[..7];
     for r in synthetic {
@@ -123,11 +134,20 @@ fn hilo_bench_writes_the_documented_json_and_counts_the_fallbacks() {
         for tr in ["iceoryx2", "uds", "tcp"] {
             let e = &t[n][tr];
             assert!(e["payload_bytes"].as_u64().unwrap() > 0, "{n}.{tr}");
-            for k in ["p50", "p99"] {
-                let v = e["rtt_us"][k].as_f64().unwrap();
-                assert!(v > 0.0 && v.is_finite(), "{n}.{tr}.rtt_us.{k} = {v}");
+            // The bare transport and the whole exchange, each with its round trip.
+            for (what, x) in [("bare", e), ("exchange", &e["exchange"])] {
+                for k in ["p50", "p99"] {
+                    let v = x["rtt_us"][k].as_f64().unwrap();
+                    assert!(v > 0.0 && v.is_finite(), "{n}.{tr} {what} rtt_us.{k} = {v}");
+                }
             }
+            let with_fill = e["rtt_with_fill_us"]["p50"].as_f64().unwrap();
+            assert!(
+                with_fill >= e["rtt_us"]["p50"].as_f64().unwrap(),
+                "{n}.{tr}"
+            );
         }
+        assert!(t[n]["iceoryx2"]["p50_speedup_vs_uds"].as_f64().unwrap() > 0.0);
     }
     assert_eq!(
         t["agents_300"]["iceoryx2"]["payload_bytes"], t["agents_300"]["uds"]["payload_bytes"],

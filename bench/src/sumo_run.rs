@@ -1,7 +1,7 @@
 //! The real scenario: `hilo-sumo run --control all` with the model, its figures read back from
 //! the run's `summary.json` and `steps.csv` into a [`RunResult`] like the synthetic runs'.
 
-use crate::run::RunResult;
+use crate::run::{LateStep, RunResult};
 use anyhow::{Context, Result, bail};
 use hilo_bridge::summary::Percentiles;
 use std::collections::BTreeMap;
@@ -105,7 +105,8 @@ pub fn read(out: &Path, budget_ms: u64, scenario: &Path) -> Result<SumoFigures> 
     let (mut rtt, mut total, mut bridge, mut agents) = (vec![], vec![], vec![], vec![]);
     let mut late = 0u64;
     let mut missing = 0u64;
-    for line in lines {
+    let mut late_steps = Vec::new();
+    for (step, line) in lines.enumerate() {
         let f: Vec<&str> = line.split(',').collect();
         let num = |c: usize| f.get(c).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
         bridge.push(num(c_step));
@@ -114,15 +115,24 @@ pub fn read(out: &Path, budget_ms: u64, scenario: &Path) -> Result<SumoFigures> 
             continue;
         }
         agents.push(controlled);
+        let late_step = |daemon_ms| LateStep {
+            session: 0,
+            step: step as u64,
+            daemon_ms,
+            round_trip_ms: num(c_rtt),
+            steal_ms: None,
+        };
         if num(c_total) == 0.0 {
             missing += 1;
             late += 1;
+            late_steps.push(late_step(None));
             continue;
         }
         rtt.push(num(c_rtt));
         total.push(num(c_total) / 1e3);
         if num(c_rtt) > budget_ms as f64 + 1.0 {
             late += 1;
+            late_steps.push(late_step(Some(num(c_total) / 1e3)));
         }
     }
     let d = &summary["daemon"];
@@ -162,7 +172,10 @@ pub fn read(out: &Path, budget_ms: u64, scenario: &Path) -> Result<SumoFigures> 
         swaps: Vec::new(),
         models_seen: vec![d["motion_model"].as_str().unwrap_or_default().to_string()],
         steal_ms: None,
-        late_steps: Vec::new(),
+        late_steps: {
+            late_steps.truncate(crate::run::LATE_STEPS_KEPT);
+            late_steps
+        },
     };
     Ok(SumoFigures {
         run,
