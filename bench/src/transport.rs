@@ -8,14 +8,21 @@
 //!   of its agent, so the server really reads each one).
 //!   `payload_bytes` is the request's size, the same on every transport.
 //! - **Server loop**: one function (`serve`) generic over the transport: receive a request, read
-//!   every agent, write the `N` controls, reply. iceoryx2 reads the request and writes the reply in
-//!   place in shared memory; the sockets copy the bytes of the same structs in and out of the
-//!   kernel (length-prefixed frames, no serialization beyond that copy, `TCP_NODELAY`).
+//!   every agent (not for [`Work::Bare`]), write the `N` controls, reply. iceoryx2 reads the
+//!   request and writes the reply in place in shared memory; the sockets copy the bytes of the
+//!   same structs in and out of the kernel (length-prefixed frames, no serialization beyond that
+//!   copy, `TCP_NODELAY`).
+//! - **Two measures per transport** ([`TransportEntry`]): the bare transport ([`Work::Bare`], both
+//!   ends busy-polling; sleeping waits as variants), whose round trip leaves out the server's
+//!   writing of the controls (measured on the server, reported beside as `rtt_with_fill_us`), and
+//!   the whole step exchange ([`Work::Exchange`]) waiting as a deployment does.
 //! - **iceoryx2** uses the project's real services (`hilo_wire::service::step_service` and
 //!   `wake_service` under a unique prefix) and the real client (`hilo_wire::client::Client`, which
-//!   notifies the wake event after each request). The headline entry waits the way hilod and the
-//!   bridge do ([`ServerWait::Events`], [`ClientWait::Bridge`]) unless the options say otherwise;
-//!   the entry's `variants` hold the other ways (busy-poll, hybrid, a spinning client).
+//!   notifies the wake event after each request; the bare round trip uses the step service's
+//!   client port directly, so that the request is filled before the clock starts). The exchange
+//!   waits the way hilod and the bridge do ([`ServerWait::Events`], [`ClientWait::Bridge`]) unless
+//!   the options say otherwise; its `variants` hold the other ways (busy-poll, hybrid, a spinning
+//!   client).
 //! - **Cost of waiting** (`waiting`): CPU-bound threads (a stand-in for inference) run beside a
 //!   server that waits by events, by spinning or by a hybrid, while a client sends steps at a
 //!   steady pace; their throughput against the same threads alone is the price of each way, and
@@ -285,11 +292,12 @@ pub struct TransportResult {
     pub mean: f64,
     /// Bytes of one reply (`StepReplyHeader` + `N` × `AgentControl`).
     pub response_bytes: u64,
-    /// Client side: from the start of the fill to the request sent and the server notified
-    /// (fill in place and send for iceoryx2; fill, then the copy into the kernel for sockets), µs.
+    /// Client side: from the start of the clock to the request sent and the server notified
+    /// (the fill in place, unless bare, and the send for iceoryx2; the fill, unless bare, then
+    /// the copy into the kernel for sockets), µs.
     pub send_us: Quantiles,
-    /// Server side: from holding the request to the reply sent (reading every agent, writing
-    /// every control, sending; the sockets' receive copy is not in it), µs.
+    /// Server side: from holding the request to the reply sent (reading every agent unless bare,
+    /// writing every control, sending; the sockets' receive copy is not in it), µs.
     pub server_us: Quantiles,
     /// Server side: writing the reply's controls (in place in shared memory, or into the socket
     /// server's buffer before its copy into the kernel), µs.
