@@ -1113,7 +1113,7 @@ fn ways(opts: &TransportOptions) -> Vec<Way> {
     all
 }
 
-/// Runs the whole comparison: for each agent count every way of [`ways`] (the bare transports,
+/// Runs the whole comparison: for each agent count every way of `ways` (the bare transports,
 /// then the whole exchange, iceoryx2's variants included), taking turns for
 /// [`TransportOptions::rounds`] rounds, then the cost of waiting.
 pub fn compare(opts: &TransportOptions) -> Result<TransportReport> {
