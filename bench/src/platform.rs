@@ -70,6 +70,13 @@ pub fn ticks_ms(ticks: u64) -> f64 {
     ticks as f64 * 10.0
 }
 
+/// Steal since `before` (a [`steal_ticks`] reading), ms; `None` where either is unknown.
+pub fn steal_ms_since(before: Option<u64>) -> Option<f64> {
+    steal_ticks()
+        .zip(before)
+        .map(|(now, then)| ticks_ms(now.saturating_sub(then)))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

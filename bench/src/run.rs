@@ -346,9 +346,7 @@ fn drive(
             }
         }
     }
-    let steal_ms = crate::platform::steal_ticks()
-        .zip(steal0)
-        .map(|(b, a)| crate::platform::ticks_ms(b.saturating_sub(a)));
+    let steal_ms = crate::platform::steal_ms_since(steal0);
     drop(load);
     all.late_steps.sort_by_key(|l| (l.step, l.session));
     all.late_steps.truncate(LATE_STEPS_KEPT);
@@ -523,6 +521,8 @@ fn session(
             in_flight = Some((pending, s.swaps.len() - 1));
             next_swap += 1;
         }
+        // Read before the sessions start together: /proc/stat is not free.
+        let steal_before = crate::platform::steal_ticks();
         barrier.wait();
         scene.signals(&mut signals);
         let t0 = Instant::now();
@@ -542,12 +542,6 @@ fn session(
             )
             .map_err(|e| anyhow::anyhow!("step {step}: {e}"))?;
         let written = pending.sent() - t0;
-        let steal_before = crate::platform::steal_ticks();
-        let stolen = || {
-            crate::platform::steal_ticks()
-                .zip(steal_before)
-                .map(|(b, a)| crate::platform::ticks_ms(b.saturating_sub(a)))
-        };
         let outcome = pending.wait_response(pending.sent() + budget + MISSING_AFTER);
         let timed = step >= spec.warmup as u64 && step < total;
         match outcome {
@@ -585,7 +579,7 @@ fn session(
                             step,
                             daemon_ms: Some(total),
                             round_trip_ms: ms(rtt),
-                            steal_ms: stolen(),
+                            steal_ms: crate::platform::steal_ms_since(steal_before),
                         });
                     }
                     if s.slowest.is_none_or(|w| t.total_us > w.total_us) {
@@ -628,7 +622,7 @@ fn session(
                         step,
                         daemon_ms: None,
                         round_trip_ms: ms(pending.sent().elapsed()),
-                        steal_ms: stolen(),
+                        steal_ms: crate::platform::steal_ms_since(steal_before),
                     });
                 }
             }

@@ -67,9 +67,7 @@ pub fn run(r: &SumoRun) -> Result<SumoFigures> {
     if !status.success() {
         bail!("hilo-sumo failed ({status}); see {}", r.out.display());
     }
-    let steal = crate::platform::steal_ticks()
-        .zip(steal0)
-        .map(|(b, a)| crate::platform::ticks_ms(b.saturating_sub(a)));
+    let steal = crate::platform::steal_ms_since(steal0);
     let mut figures = read(&r.out, r.budget_ms, &r.scenario)?;
     figures.run.steal_ms = steal;
     Ok(figures)

@@ -978,16 +978,17 @@ fn result(
 ) -> TransportResult {
     // The bare round trip leaves out the server's writing of the controls (the same work on
     // every transport, measured on the server within the client's interval).
-    let carried: Vec<Duration> = match work {
-        Work::Exchange => samples.rtt.clone(),
-        Work::Bare => samples
-            .rtt
-            .iter()
-            .zip(&samples.server_fill)
-            .map(|(r, f)| r.saturating_sub(*f))
-            .collect(),
+    let us = match work {
+        Work::Exchange => sorted_us(&samples.rtt),
+        Work::Bare => sorted_us(
+            &samples
+                .rtt
+                .iter()
+                .zip(&samples.server_fill)
+                .map(|(r, f)| r.saturating_sub(*f))
+                .collect::<Vec<_>>(),
+        ),
     };
-    let us = sorted_us(&carried);
     let (wait, client_wait) = match transport {
         Transport::Iceoryx2 { server, client } => (server.describe(), client.describe()),
         Transport::Uds(w) | Transport::Tcp(w) => (w.describe(), w.describe()),
@@ -1036,6 +1037,11 @@ fn variants(opts: &TransportOptions) -> Vec<(&'static str, Transport)> {
     .filter(|&(_, server, client)| (server, client) != (opts.server_wait, opts.client_wait))
     .map(|(name, server, client)| (name, Transport::Iceoryx2 { server, client }))
     .collect()
+}
+
+/// The smallest `p50(…)` of `r` and its variants.
+fn fastest(r: &TransportResult, p50: impl Fn(&TransportResult) -> f64) -> f64 {
+    r.variants.values().map(&p50).fold(p50(r), f64::min)
 }
 
 /// One measured way: which entry it fills, whether it is the entry's headline or a variant.
@@ -1165,11 +1171,7 @@ pub fn compare(opts: &TransportOptions) -> Result<TransportReport> {
         }
         let uds = &entries[1];
         let uds_p50 = [
-            uds.bare
-                .variants
-                .values()
-                .map(|v| v.rtt_us.p50)
-                .fold(uds.bare.rtt_us.p50, f64::min),
+            fastest(&uds.bare, |r| r.rtt_us.p50),
             uds.exchange.rtt_us.p50,
         ];
         let speedup = |r: &mut TransportResult, uds: f64| {
@@ -1179,12 +1181,7 @@ pub fn compare(opts: &TransportOptions) -> Result<TransportReport> {
             }
         };
         let with_fill = |r: &TransportResult| r.rtt_with_fill_us.map_or(f64::NAN, |q| q.p50);
-        let uds_with_fill = uds
-            .bare
-            .variants
-            .values()
-            .map(with_fill)
-            .fold(with_fill(&uds.bare), f64::min);
+        let uds_with_fill = fastest(&uds.bare, with_fill);
         speedup(&mut entries[0].bare, uds_p50[0]);
         entries[0].bare.p50_speedup_vs_uds_with_fill =
             Some(uds_with_fill / with_fill(&entries[0].bare));

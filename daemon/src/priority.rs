@@ -41,17 +41,24 @@ pub fn make_current_thread_realtime(priority: i32) -> Serving {
     if priority <= 0 {
         return Serving::Normal;
     }
+    let priority = priority.min(99);
+    match set_policy(libc::SCHED_FIFO, priority) {
+        Ok(()) => Serving::Realtime(priority),
+        Err(e) => Serving::Refused(e.to_string()),
+    }
+}
+
+/// Sets the calling thread's policy and priority, with `SCHED_RESET_ON_FORK`.
+fn set_policy(policy: libc::c_int, priority: i32) -> io::Result<()> {
     let param = libc::sched_param {
-        sched_priority: priority.min(99),
+        sched_priority: priority,
     };
     // SAFETY: pid 0 is the calling thread; `param` outlives the call.
-    let r = unsafe {
-        libc::sched_setscheduler(0, libc::SCHED_FIFO | libc::SCHED_RESET_ON_FORK, &param)
-    };
+    let r = unsafe { libc::sched_setscheduler(0, policy | libc::SCHED_RESET_ON_FORK, &param) };
     if r == 0 {
-        Serving::Realtime(param.sched_priority)
+        Ok(())
     } else {
-        Serving::Refused(io::Error::last_os_error().to_string())
+        Err(io::Error::last_os_error())
     }
 }
 
@@ -105,16 +112,7 @@ pub const DEMOTED_NICE: i32 = -10;
 
 /// Puts the calling thread back under the normal policy (`SCHED_OTHER`, niceness unchanged).
 pub fn make_current_thread_normal() -> io::Result<()> {
-    let param = libc::sched_param { sched_priority: 0 };
-    // SAFETY: pid 0 is the calling thread; `param` outlives the call.
-    let r = unsafe {
-        libc::sched_setscheduler(0, libc::SCHED_OTHER | libc::SCHED_RESET_ON_FORK, &param)
-    };
-    if r == 0 {
-        Ok(())
-    } else {
-        Err(io::Error::last_os_error())
-    }
+    set_policy(libc::SCHED_OTHER, 0)
 }
 
 /// CPU time the calling thread has used (`CLOCK_THREAD_CPUTIME_ID`).

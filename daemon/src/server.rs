@@ -164,9 +164,6 @@ pub struct Server {
     /// Keeps the real-time serving thread clear of the kernel's throttle (`None`: not real
     /// time, or no throttle).
     rt_budget: Option<RtBudget>,
-    /// When the responses of the batch being served must go out (budget less a quarter of the
-    /// margin after its first request): taking the model's output stops there.
-    respond_by: Instant,
     active: Option<(PathBuf, Option<SystemTime>)>,
     /// Niceness of model threads (see [`crate::priority`]).
     model_nice: i32,
@@ -343,7 +340,6 @@ impl Server {
             swap: None,
             late_log: LateLog::default(),
             rt_budget,
-            respond_by: Instant::now(),
             active,
             model_nice,
             incoming: Vec::new(),
@@ -869,7 +865,8 @@ impl Server {
             .min()
             .expect("serve_batch is called with at least one pending step: this is a bug");
         let model_deadline = first_arrival + self.cfg.budget.saturating_sub(self.cfg.margin);
-        self.respond_by = first_arrival + self.cfg.budget.saturating_sub(self.cfg.margin / 4);
+        // The responses must go out by then: taking the model's output stops there.
+        let respond_by = first_arrival + self.cfg.budget.saturating_sub(self.cfg.margin / 4);
         let batch_agents: u32 = self
             .batch_order
             .iter()
@@ -1013,7 +1010,7 @@ impl Server {
         }
 
         // Motion: one batched model run for every session in the batch, within the deadline.
-        self.run_motion(model_deadline, batch_agents as usize);
+        self.run_motion(model_deadline, respond_by, batch_agents as usize);
 
         // Responses.
         for idx in 0..self.batch_order.len() {
@@ -1068,7 +1065,7 @@ impl Server {
         }
     }
 
-    fn run_motion(&mut self, deadline: Instant, agents: usize) {
+    fn run_motion(&mut self, deadline: Instant, respond_by: Instant, agents: usize) {
         let Some(worker) = self.worker.as_mut() else {
             return;
         };
@@ -1161,7 +1158,7 @@ impl Server {
                     self.fallback_shifted();
                     return;
                 }
-                self.apply_model(&job);
+                self.apply_model(&job, respond_by);
                 self.spare = Some(job);
             }
             Wait::Late => {
@@ -1173,13 +1170,13 @@ impl Server {
     }
 
     /// Takes the model's rollouts: U[t] is applied, the whole rollout kept for the shifted rung.
-    fn apply_model(&mut self, job: &Job) {
+    fn apply_model(&mut self, job: &Job, respond_by: Instant) {
         let per = T_F * 2;
         let batch = &job.batch;
         for (row, &(v, i)) in batch.owner.iter().enumerate() {
             // Past this the responses must go out: the agents not reached keep the expert's
             // control (a CPU slowed enough to get here has no time for their shields).
-            if row.is_multiple_of(APPLY_DEADLINE_EVERY) && Instant::now() >= self.respond_by {
+            if row.is_multiple_of(APPLY_DEADLINE_EVERY) && Instant::now() >= respond_by {
                 self.stats.apply_cut += 1;
                 break;
             }

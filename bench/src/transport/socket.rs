@@ -66,8 +66,10 @@ fn write_all_vectored(w: &mut impl Write, mut bufs: &mut [IoSlice<'_>]) -> io::R
     Ok(())
 }
 
-/// A non-blocking stream busy-polled: reads and writes that would block are retried at once.
-struct Spinning<S>(S);
+/// A connected stream whose reads and writes are retried at once when they would block: set
+/// non-blocking, that is the socket's busy-poll; left blocking, they never would, and it is a
+/// plain stream.
+struct Retrying<S>(S);
 
 /// Retries `op` while it would block or is interrupted.
 fn spin_on<T>(mut op: impl FnMut() -> io::Result<T>) -> io::Result<T> {
@@ -86,13 +88,13 @@ fn spin_on<T>(mut op: impl FnMut() -> io::Result<T>) -> io::Result<T> {
     }
 }
 
-impl<S: Read> Read for Spinning<S> {
+impl<S: Read> Read for Retrying<S> {
     fn read(&mut self, buf: &mut [u8]) -> io::Result<usize> {
         spin_on(|| self.0.read(buf))
     }
 }
 
-impl<S: Write> Write for Spinning<S> {
+impl<S: Write> Write for Retrying<S> {
     fn write(&mut self, buf: &[u8]) -> io::Result<usize> {
         spin_on(|| self.0.write(buf))
     }
@@ -103,75 +105,6 @@ impl<S: Write> Write for Spinning<S> {
 
     fn flush(&mut self) -> io::Result<()> {
         spin_on(|| self.0.flush())
-    }
-}
-
-/// A connected stream, blocking or busy-polled.
-enum Stream<S> {
-    Blocking(S),
-    Spinning(Spinning<S>),
-}
-
-impl<S: Read> Read for Stream<S> {
-    fn read(&mut self, buf: &mut [u8]) -> io::Result<usize> {
-        match self {
-            Stream::Blocking(s) => s.read(buf),
-            Stream::Spinning(s) => s.read(buf),
-        }
-    }
-}
-
-impl<S: Write> Write for Stream<S> {
-    fn write(&mut self, buf: &[u8]) -> io::Result<usize> {
-        match self {
-            Stream::Blocking(s) => s.write(buf),
-            Stream::Spinning(s) => s.write(buf),
-        }
-    }
-
-    fn write_vectored(&mut self, bufs: &[IoSlice<'_>]) -> io::Result<usize> {
-        match self {
-            Stream::Blocking(s) => s.write_vectored(bufs),
-            Stream::Spinning(s) => s.write_vectored(bufs),
-        }
-    }
-
-    fn flush(&mut self) -> io::Result<()> {
-        match self {
-            Stream::Blocking(s) => s.flush(),
-            Stream::Spinning(s) => s.flush(),
-        }
-    }
-}
-
-/// A socket that can be made (non-)blocking.
-trait SetNonblocking {
-    fn set_nonblocking(&self, on: bool) -> io::Result<()>;
-}
-
-impl SetNonblocking for UnixStream {
-    fn set_nonblocking(&self, on: bool) -> io::Result<()> {
-        UnixStream::set_nonblocking(self, on)
-    }
-}
-
-impl SetNonblocking for TcpStream {
-    fn set_nonblocking(&self, on: bool) -> io::Result<()> {
-        TcpStream::set_nonblocking(self, on)
-    }
-}
-
-/// `s` set up to wait `wait`'s way.
-fn stream<S: SetNonblocking>(s: S, wait: SocketWait) -> Result<Stream<S>> {
-    match wait {
-        SocketWait::Blocking => {
-            s.set_nonblocking(false).context("blocking stream")?;
-            Ok(Stream::Blocking(s))
-        }
-        SocketWait::Spin => {
-            s.set_nonblocking(true).context("non-blocking stream")?;
-            Ok(Stream::Spinning(Spinning(s)))
-        }
     }
 }
 
@@ -396,18 +329,21 @@ pub(super) fn run_uds(
         .set_nonblocking(true)
         .context("non-blocking listener")?;
     let (agents, work) = (spec.agents, spec.work);
+    let spin = wait == SocketWait::Spin;
     let client_path = path.clone();
     let result = run_pair(
         "uds",
         spec,
         move |stop: &AtomicBool| {
             let s = accept_one(stop, || listener.accept().map(|(s, _)| s))?;
-            Ok(StreamServer::new(stream(s, wait)?, agents))
+            s.set_nonblocking(spin).context("stream mode")?;
+            Ok(StreamServer::new(Retrying(s), agents))
         },
         || {
             let s = UnixStream::connect(&client_path)
                 .with_context(|| format!("connect to {}", client_path.display()))?;
-            Ok(StreamClient::new(stream(s, wait)?, agents, work))
+            s.set_nonblocking(spin).context("stream mode")?;
+            Ok(StreamClient::new(Retrying(s), agents, work))
         },
         check,
     );
@@ -427,18 +363,21 @@ pub(super) fn run_tcp(
         .set_nonblocking(true)
         .context("non-blocking listener")?;
     let (agents, work) = (spec.agents, spec.work);
+    let spin = wait == SocketWait::Spin;
     run_pair(
         "tcp",
         spec,
         move |stop: &AtomicBool| {
             let s = accept_one(stop, || listener.accept().map(|(s, _)| s))?;
             s.set_nodelay(true).context("TCP_NODELAY")?;
-            Ok(StreamServer::new(stream(s, wait)?, agents))
+            s.set_nonblocking(spin).context("stream mode")?;
+            Ok(StreamServer::new(Retrying(s), agents))
         },
         || {
             let s = TcpStream::connect(addr).with_context(|| format!("connect to {addr}"))?;
             s.set_nodelay(true).context("TCP_NODELAY")?;
-            Ok(StreamClient::new(stream(s, wait)?, agents, work))
+            s.set_nonblocking(spin).context("stream mode")?;
+            Ok(StreamClient::new(Retrying(s), agents, work))
         },
         check,
     )
