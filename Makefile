@@ -23,8 +23,9 @@ DATA := data
 TRAIN_DATA := $(DATA)/grid-s1 $(DATA)/grid-s2 $(DATA)/ingolstadt7-s1
 HELDOUT := $(DATA)/bologna_acosta-s1
 TRAIN_OUT := build/train
-INGOLSTADT := ../shared/scenarios/ingolstadt7/ingolstadt7.sumocfg
-ACOSTA := ../shared/scenarios/bologna_acosta/run.sumocfg
+# Scenarios by name (README "Scenarios"): RESCO networks from the sumo-rl package, vendored ones.
+INGOLSTADT := resco:ingolstadt7
+ACOSTA := scenarios/third_party/bologna_acosta/run.sumocfg
 RECORD := $(BIN)/hilo-sumo record --no-progress
 
 .PHONY: demo test build scenario models lint unit integration pytest clean help data train export-models eval bench benches
@@ -37,9 +38,10 @@ help:
 	@echo "make eval   closed- and open-loop evaluation table (out/eval/table.{md,json,png})"
 	@echo "make bench  latency benchmark (out/bench/bench.{json,png}); BENCH_ARGS=... passes flags"
 
-$(VENV)/.runtime: requirements/runtime.txt
+$(VENV)/.runtime: requirements/runtime.txt requirements/scenarios.txt
 	test -x $(PY) || $(PY_BOOT) -m venv $(VENV)
 	$(PY) -m pip install --disable-pip-version-check -q -r requirements/runtime.txt
+	$(PY) -m pip install --disable-pip-version-check -q --no-deps -r requirements/scenarios.txt
 	touch $@
 
 $(VENV)/.train: requirements/train.txt requirements/runtime.txt $(VENV)/.runtime

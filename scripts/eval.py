@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Evaluation harness: the closed-loop metrics of DESIGN.md's Table 1 plus held-out open-loop ADE.
+"""Evaluation harness: the closed-loop metrics of Table 1 (docs/architecture.md) plus held-out open-loop ADE.
 
 Usage, from the repository root with the project's venv::
 
@@ -8,7 +8,7 @@ Usage, from the repository root with the project's venv::
         [--passive-model models/onnx/wayformer-passive.onnx]
         [--heldout-data data/bologna_acosta-s1]
         [--scenarios grid=build/scenarios/grid/grid.sumocfg,
-                     bologna_acosta=../shared/scenarios/bologna_acosta/run.sumocfg]
+                     bologna_acosta=scenarios/third_party/bologna_acosta/run.sumocfg]
         [--bin-dir target/release] [--skip-closed-loop] [--skip-open-loop]
 
 1. **Closed loop.** Every scenario runs once per controller, one run at a time:
@@ -49,7 +49,7 @@ REPO = Path(__file__).resolve().parent.parent  # repository root (models/ lives 
 DASH = "—"  # a value that does not apply or was not measured
 RUN_RECORD = "eval_run.json"  # written into each run's folder: the command line and its wall time
 
-# The paper's row ("ours"), as quoted in DESIGN.md, "Closed-loop metrics (Table 1)".
+# The paper's row ("ours"), quoted from Table 1 of "Beyond Self-Play" (metrics: docs/architecture.md).
 PAPER_REFERENCE = {
     "avg_speed_mps": 5.45,
     "hard_accel_per_km": 0.169,
@@ -322,13 +322,13 @@ def format_markdown(table: dict[str, Any]) -> str:
         f"# hilo evaluation (commit `{table['commit']}`{dirty})",
         "",
         f"Closed loop: every scenario for {steps} steps of 0.1 s ({steps / 600:.1f} simulated min), "
-        "`--control all`, seed 42; the metrics of DESIGN.md Table 1 over the controlled vehicles "
+        "`--control all`, seed 42; the metrics of Table 1 (`docs/architecture.md`) over the controlled vehicles "
         "(events per km driven by them). Rows: **SUMO drivers** — SUMO's own car-following and "
         "lane-change models (no daemon); **rule-based expert** — hilod without a motion model "
         "(IDM + steering along the route, stops at red); **passive Wayformer** — hilod with the "
         f"passive model {model_line('passive')}; **command Wayformer** — hilod with the "
         f"command-conditioned model {model_line('command')}, fed the run-time rule-based commands. "
-        "The last row is the paper's (\"ours\", as quoted in DESIGN.md; its scenarios differ).",
+        "The last row is the paper's (\"ours\", quoted from Table 1 of \"Beyond Self-Play\"; its scenarios differ).",
         "",
         "ADE: open loop on the held-out recording "
         f"`{table['heldout_data'] or DASH}` (SUMO's drivers, 2 s horizon, rows with a complete "
@@ -561,7 +561,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--heldout-data", type=Path, default=Path("data/bologna_acosta-s1"),
                    help="recorded hilo.dataset.v1 folder for the open-loop ADE (not trained on)")
     p.add_argument("--scenarios", default="grid=build/scenarios/grid/grid.sumocfg,"
-                   "bologna_acosta=../shared/scenarios/bologna_acosta/run.sumocfg",
+                   "bologna_acosta=scenarios/third_party/bologna_acosta/run.sumocfg",
                    help="NAME=SUMOCFG[,NAME=SUMOCFG...]")
     p.add_argument("--bin-dir", type=Path, default=Path("target/release"), help="hilo-sumo and hilod")
     p.add_argument("--run-timeout-s", type=float, default=3600.0, help="most seconds one run may take")

@@ -270,12 +270,9 @@ def test_the_figure_is_written_with_zeros_on_log_axes(tmp_path):
     assert (tmp_path / "t.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def test_the_paper_row_is_the_one_design_md_quotes():
-    design = Path(__file__).resolve().parents[2] / "shared" / "DESIGN.md"
-    if not design.is_file():
-        pytest.skip(f"{design} not here")
-    text = design.read_text()
-    quote = re.search(r"The paper's numbers: ours (.*?)\n\n", text, re.S)
-    assert quote, "DESIGN.md no longer quotes the paper's numbers"
+def test_the_paper_row_is_the_one_the_architecture_doc_quotes():
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "architecture.md").read_text()
+    quote = re.search(r'The paper\'s own row \("ours".*?: (.*?)\n\n', doc, re.S)
+    assert quote, "docs/architecture.md no longer quotes the paper's numbers"
     numbers = [float(x) for x in re.findall(r"\d+(?:\.\d+)?(?:e-?\d+)?", quote.group(1))]
     assert sorted(numbers) == sorted(ev.PAPER_REFERENCE.values())

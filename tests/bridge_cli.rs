@@ -1,4 +1,4 @@
-//! `hilo-sumo run` on its own: SUMO drivers (no daemon), a shared scenario's declared outputs, a
+//! `hilo-sumo run` on its own: SUMO drivers (no daemon), a third-party scenario's declared outputs, a
 //! clear failure without a daemon, and the daemon the bridge starts and stops itself. The closed
 //! loop through a daemon is in `closed_loop.rs`.
 
@@ -49,8 +49,8 @@ fn sumo_drivers_run_writes_the_results_and_nothing_next_to_the_scenario() {
 }
 
 #[test]
-fn a_shared_scenario_with_declared_outputs_writes_them_into_the_run_folder() {
-    let sc = shared_scenario("bologna_acosta/run.sumocfg");
+fn a_third_party_scenario_with_declared_outputs_writes_them_into_the_run_folder() {
+    let sc = vendored_scenario("bologna_acosta/run.sumocfg");
     let (_, out) = run_sumo_drivers("bridge-bologna-outputs", &sc, 100);
     for f in ["tripinfos.xml", "e1_output.xml", "sumo.log"] {
         assert!(
@@ -97,4 +97,69 @@ fn the_bridge_starts_hilod_when_none_answers_and_stops_it_at_the_end() {
         Duration::from_secs(60),
     );
     assert!(!again.status.success(), "a daemon still answers");
+}
+
+/// `hilo-sumo run --controller sumo` on a scenario SUMO must refuse; returns its stderr after
+/// checking that it failed.
+fn refused_run(test: &str, scenario: &Path, extra: &[&str]) -> String {
+    let out = out_dir(test);
+    let o = run_with_watchdog(
+        quiet_bridge(test, scenario, 5, &out.join("run"))
+            .args(["--controller", "sumo"])
+            .args(extra),
+        Duration::from_secs(60),
+    );
+    let stderr = String::from_utf8_lossy(&o.stderr).into_owned();
+    assert!(!o.status.success(), "SUMO accepted it: {stderr}");
+    stderr
+}
+
+/// Asserts that `stderr` gives SUMO's own reason `reason` exactly once, not libsumo's bare
+/// exception.
+fn says_once(stderr: &str, reason: &str) {
+    assert_eq!(stderr.matches(reason).count(), 1, "{stderr}");
+    assert!(!stderr.contains("TraCIException"), "{stderr}");
+    assert!(!stderr.contains("Process Error"), "{stderr}");
+}
+
+#[test]
+fn a_malformed_configuration_fails_with_sumo_s_own_reason_once() {
+    let dir = out_dir("bridge-malformed-cfg");
+    let cfg = dir.join("broken.sumocfg");
+    std::fs::write(
+        &cfg,
+        "<configuration>\n<input><net-file value=\"x.net.xml\"/>\n",
+    )
+    .unwrap();
+    let stderr = refused_run("bridge-malformed", &cfg, &[]);
+    says_once(&stderr, "last tag started is 'input' (At line/column 4/1)");
+}
+
+#[test]
+fn a_missing_net_file_fails_with_sumo_s_own_reason_once() {
+    let dir = out_dir("bridge-missing-net-cfg");
+    let cfg = dir.join("missing.sumocfg");
+    std::fs::write(
+        &cfg,
+        "<configuration><input><net-file value=\"nowhere.net.xml\"/></input></configuration>\n",
+    )
+    .unwrap();
+    let stderr = refused_run("bridge-missing-net", &cfg, &[]);
+    says_once(&stderr, "nowhere.net.xml' is not accessible");
+}
+
+#[test]
+fn a_zero_step_length_fails_with_sumo_s_own_reason_once() {
+    let stderr = refused_run("bridge-dt-zero", &default_scenario(), &["--dt", "0"]);
+    says_once(&stderr, "the minimum step-length is 0.001");
+}
+
+#[test]
+fn an_unknown_resco_name_is_refused_with_the_names_there_are() {
+    let stderr = refused_run("bridge-resco-unknown", &resco("atlantis"), &[]);
+    assert!(stderr.contains("no RESCO network \"atlantis\""), "{stderr}");
+    assert!(
+        stderr.contains("cologne8") && stderr.contains("ingolstadt21"),
+        "{stderr}"
+    );
 }

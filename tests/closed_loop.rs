@@ -55,7 +55,7 @@ fn column(header: &[String], name: &str) -> usize {
 #[test]
 fn bologna_runs_closed_loop_through_a_daemon_the_bridge_starts_itself() {
     let out = out_dir("closed-loop-bologna");
-    let scenario = shared_scenario("bologna_acosta/run.sumocfg");
+    let scenario = vendored_scenario("bologna_acosta/run.sumocfg");
     let folder = scenario.parent().unwrap().to_path_buf();
     let before = files_in(&folder);
     let p = prefix("bologna");
@@ -114,7 +114,7 @@ fn bologna_runs_closed_loop_through_a_daemon_the_bridge_starts_itself() {
 fn ingolstadt_runs_closed_loop() {
     let out = out_dir("closed-loop-ingolstadt");
     let p = prefix("ingolstadt");
-    let scenario = shared_scenario("ingolstadt7/ingolstadt7.sumocfg");
+    let scenario = resco("ingolstadt7");
     let run = run_with_watchdog(
         &mut bridge(&p, &scenario, 300, &out),
         Duration::from_secs(600),
@@ -143,7 +143,7 @@ fn two_bridges_are_served_by_one_daemon_at_once() {
     let mut a = bridge(&p, &default_scenario(), 400, &a_out);
     let mut b = bridge(
         &p,
-        &shared_scenario("bologna_acosta/run.sumocfg"),
+        &vendored_scenario("bologna_acosta/run.sumocfg"),
         400,
         &b_out,
     );
@@ -244,7 +244,7 @@ fn bad_requests_from_one_client_get_errors_while_a_real_bridge_goes_on() {
     let run_dir = out.join("run");
     let mut child = bridge(
         &p,
-        &shared_scenario("bologna_acosta/run.sumocfg"),
+        &vendored_scenario("bologna_acosta/run.sumocfg"),
         600,
         &run_dir,
     )
@@ -265,6 +265,7 @@ fn bad_requests_from_one_client_get_errors_while_a_real_bridge_goes_on() {
         signal_slots: 0,
         dt: 0.1,
         seed: 3,
+        ..SessionConfig::default()
     };
     let session = bad.open(cfg, &map, Duration::from_secs(5)).unwrap().session;
     let car = |id: u64, x: f32, lane: u32| AgentState {

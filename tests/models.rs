@@ -46,6 +46,7 @@ fn an_exported_model_answers_every_controlled_agent_and_records_its_inputs() {
                 signal_slots: 0,
                 dt: 0.1,
                 seed: 1,
+                ..SessionConfig::default()
             },
             &road(),
             Duration::from_secs(5),

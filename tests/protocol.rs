@@ -32,6 +32,7 @@ fn config(max_agents: u32) -> SessionConfig {
         signal_slots: 1,
         dt: 0.1,
         seed: 1,
+        ..SessionConfig::default()
     }
 }
 

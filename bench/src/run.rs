@@ -454,6 +454,7 @@ fn session(
                 signal_slots: scene.signal_slots(),
                 dt: 0.1,
                 seed: k as u32,
+                ..SessionConfig::default()
             },
             elements,
             Duration::from_secs(30),

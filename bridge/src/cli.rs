@@ -1,5 +1,6 @@
 //! The command line: one documented configuration struct per subcommand.
 
+use crate::scenario::Scenario;
 use crate::selection::ControlSpec;
 use crate::sumo::ReadPath;
 use clap::{Args, Parser, Subcommand, ValueEnum};
@@ -31,13 +32,15 @@ pub enum Command {
 /// `hilo-sumo record`.
 #[derive(Debug, Clone, Args)]
 pub struct RecordArgs {
-    /// The SUMO configuration to record.
+    /// The scenario to record: a .sumocfg, a folder with one, or `resco:NAME` (a RESCO network
+    /// of the sumo-rl package, e.g. `resco:cologne8`).
     #[arg(
         long,
         env = "HILO_SCENARIO",
-        default_value = "build/scenarios/grid/grid.sumocfg"
+        default_value = "build/scenarios/grid/grid.sumocfg",
+        value_parser = parse_scenario
     )]
-    pub scenario: PathBuf,
+    pub scenario: Scenario,
     /// Steps to run.
     #[arg(long, default_value_t = 3000)]
     pub steps: u64,
@@ -139,13 +142,16 @@ pub enum ControllerArg {
 /// `hilo-sumo run`.
 #[derive(Debug, Clone, Args)]
 pub struct RunArgs {
-    /// The SUMO configuration to run (any .sumocfg runs unchanged; nothing is written next to it).
+    /// The scenario to run: a .sumocfg (any runs unchanged; nothing is written next to it), a
+    /// folder with one, or `resco:NAME` (a RESCO network of the sumo-rl package, e.g.
+    /// `resco:cologne8`).
     #[arg(
         long,
         env = "HILO_SCENARIO",
-        default_value = "build/scenarios/grid/grid.sumocfg"
+        default_value = "build/scenarios/grid/grid.sumocfg",
+        value_parser = parse_scenario
     )]
-    pub scenario: PathBuf,
+    pub scenario: Scenario,
     /// Steps to run.
     #[arg(long, default_value_t = 3000)]
     pub steps: u64,
@@ -211,6 +217,10 @@ pub struct RunArgs {
     pub record: Option<RecordSpec>,
 }
 
+fn parse_scenario(s: &str) -> Result<Scenario, String> {
+    s.parse()
+}
+
 fn parse_control(s: &str) -> Result<ControlSpec, String> {
     s.parse()
         .map_err(|e: crate::selection::SelectionError| e.to_string())
@@ -222,13 +232,7 @@ impl RunArgs {
         if let Some(o) = &self.out {
             return o.clone();
         }
-        let name = self
-            .scenario
-            .parent()
-            .and_then(|p| p.file_name())
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_else(|| "run".into());
-        PathBuf::from("out").join(name)
+        PathBuf::from("out").join(self.scenario.name())
     }
 }
 
@@ -242,7 +246,7 @@ mod tests {
             "hilo-sumo",
             "run",
             "--scenario",
-            "../shared/scenarios/bologna_acosta/run.sumocfg",
+            "scenarios/third_party/bologna_acosta/run.sumocfg",
             "--steps",
             "3000",
             "--out",

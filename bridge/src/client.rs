@@ -35,6 +35,8 @@ pub struct ClientConfig {
     pub dt: f32,
     /// Seed of the session.
     pub seed: u32,
+    /// World coordinates of the session's origin, m: every position sent is relative to it.
+    pub origin: (f64, f64),
     /// Budget to use when the daemon does not state one.
     pub budget: Duration,
     /// Extra wait past the budget before falling back.
@@ -227,6 +229,8 @@ impl DaemonClient {
             signal_slots: self.cfg.signal_slots,
             dt: self.cfg.dt,
             seed: self.cfg.seed,
+            origin_x: self.cfg.origin.0,
+            origin_y: self.cfg.origin.1,
         }
     }
 

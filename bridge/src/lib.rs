@@ -7,7 +7,7 @@
 //! (the map upload and signal slots), [`scene`] (agent states), [`selection`] (which vehicles hilo
 //! controls), [`client`] (the daemon connection), [`control`] (applying controls), [`footprint`]
 //! and [`metrics`] (the closed-loop metrics), [`summary`] (result files), [`spawn`] (starting the
-//! daemon), [`run`] (the stepping loop), [`record`] (the dataset manifest) and [`cli`] (the command
+//! daemon), [`scenario`] (what `--scenario` names), [`run`] (the stepping loop), [`record`] (the dataset manifest) and [`cli`] (the command
 //! line).
 //!
 //! ```
@@ -34,6 +34,7 @@ pub mod metrics;
 pub mod python;
 pub mod record;
 pub mod run;
+pub mod scenario;
 pub mod scene;
 pub mod selection;
 pub mod spawn;

@@ -35,7 +35,7 @@ fn execute(command: Command) -> anyhow::Result<()> {
     match command {
         Command::Run(args) => {
             let report = hilo_bridge::run::run(&args)
-                .with_context(|| format!("run of {}", args.scenario.display()))?;
+                .with_context(|| format!("run of {}", args.scenario))?;
             let s = &report.summary;
             println!("{}", s.table());
             if let Some(why) = &s.stopped_early {
@@ -48,7 +48,7 @@ fn execute(command: Command) -> anyhow::Result<()> {
         }
         Command::Record(args) => {
             let report = hilo_bridge::run::run(&args.run_args())
-                .with_context(|| format!("recording {}", args.scenario.display()))?;
+                .with_context(|| format!("recording {}", args.scenario))?;
             if let Some(why) = &report.summary.stopped_early {
                 println!("  stopped early: {why}");
             }

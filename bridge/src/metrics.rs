@@ -1,4 +1,4 @@
-//! The closed-loop metrics of Table 1, over the vehicles hilo controls (DESIGN.md).
+//! The closed-loop metrics of Table 1, over the vehicles hilo controls (docs/architecture.md).
 //!
 //! - average speed: mean speed over controlled vehicle-steps;
 //! - hard accel: events with |longitudinal acceleration| > 2.5 m/s²;

@@ -84,17 +84,12 @@ pub fn write_manifest(args: &RecordArgs, steps: u64) -> Result<ManifestTotals, M
         rows += r;
         shards.push(json!({"path": format!("shards/{n}"), "scenes": s, "rows": r}));
     }
-    let scenario_name = args
-        .scenario
-        .parent()
-        .and_then(|p| p.file_name())
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
+    let scenario_name = args.scenario.name();
     let manifest = json!({
         "format": FORMAT,
         "schema": schema,
         "scenario": scenario_name,
-        "scenario_path": args.scenario.to_string_lossy(),
+        "scenario_path": args.scenario.to_string(),
         "seed": args.seed,
         "steps": steps,
         "record_every": args.every,

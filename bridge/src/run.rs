@@ -11,6 +11,7 @@ use crate::control::{self, Actuation, SourceCounts};
 use crate::map::{MapError, RoadMap};
 use crate::metrics::{Metrics, Sample};
 use crate::python::{self, PythonError};
+use crate::scenario::ScenarioError;
 use crate::scene::{Scene, sumo_angle};
 use crate::selection::{SelectionError, Selector};
 use crate::spawn::{DaemonProcess, SpawnConfig, SpawnError, default_hilod};
@@ -43,9 +44,9 @@ pub enum RunError {
         /// Why.
         source: std::io::Error,
     },
-    /// The scenario file does not exist.
-    #[error("no scenario at {0} (the default one is made by `make scenario`)")]
-    NoScenario(PathBuf),
+    /// The scenario could not be found.
+    #[error(transparent)]
+    Scenario(#[from] ScenarioError),
     /// The embedded interpreter could not be prepared.
     #[error(transparent)]
     Python(#[from] PythonError),
@@ -102,8 +103,9 @@ fn interrupted(node: &Node<Ipc>) -> bool {
 
 /// Runs the scenario as configured by `args`.
 pub fn run(args: &RunArgs) -> Result<RunReport, RunError> {
-    if !args.scenario.is_file() {
-        return Err(RunError::NoScenario(args.scenario.clone()));
+    // A missing file is refused before anything is written.
+    if let Some(path) = args.scenario.resolve_path() {
+        path?;
     }
     let out_dir = args.out_dir();
     std::fs::create_dir_all(out_dir.join("sumo")).map_err(|source| RunError::Output {
@@ -149,8 +151,9 @@ impl Loop {
         let venv = python::find_venv(args.python_venv.as_deref());
         let site = python::prepare(py, venv.as_deref())?;
         tracing::debug!("python site-packages: {site:?}");
+        let config = args.scenario.resolve(py)?;
         let opts = SumoOptions {
-            config: args.scenario.clone(),
+            config,
             dt: args.dt,
             seed: args.seed,
             output_dir: out_dir.join("sumo"),
@@ -178,19 +181,13 @@ impl Loop {
         let mut controller = "sumo".to_string();
         if args.controller == ControllerArg::Daemon {
             let cfg = ClientConfig {
-                name: format!(
-                    "hilo-sumo {} pid {}",
-                    args.scenario
-                        .file_name()
-                        .map(|n| n.to_string_lossy())
-                        .unwrap_or_default(),
-                    std::process::id()
-                ),
+                name: format!("hilo-sumo {} pid {}", args.scenario, std::process::id()),
                 max_agents: args.max_agents,
                 signal_slots: map.slots.total(),
                 map_len: map.elements.len(),
                 dt: args.dt as f32,
                 seed: args.seed as u32,
+                origin: (sumo.origin().x, sumo.origin().y),
                 budget: Duration::from_millis(args.budget_ms),
                 grace: Duration::from_millis(args.grace_ms),
                 probe_interval: Duration::from_millis(500),
@@ -260,6 +257,9 @@ impl Loop {
                 );
             }
             let s = c.open(&map.elements)?;
+            if s.message != "session open" {
+                tracing::warn!("hilod: {}", s.message);
+            }
             tracing::info!(
                 "session {} open: motion model {:?}, budget {} µs, max agents {}",
                 s.session,
@@ -503,8 +503,8 @@ impl Loop {
                     if let Some(t) = scene.track(a) {
                         let s = &t.state;
                         p.controlled = t.controlled;
-                        (p.x, p.y, p.heading, p.speed, p.length) =
-                            (s.x, s.y, s.heading, s.speed, s.length);
+                        (p.x, p.y) = sumo.origin().world(s.x as f64, s.y as f64);
+                        (p.heading, p.speed, p.length) = (s.heading, s.speed, s.length);
                         p.lane = map.names.get(s.lane as usize).cloned().unwrap_or_default();
                     }
                     p.sumo_id = sumo.info(a).map(|i| i.sumo_id.clone()).unwrap_or_default();
@@ -643,7 +643,7 @@ impl Loop {
         let totals = metrics.totals();
         let n = steps_done.max(1) as f64;
         let summary = Summary {
-            scenario: args.scenario.to_string_lossy().into_owned(),
+            scenario: args.scenario.to_string(),
             steps: steps_done,
             dt: args.dt,
             controller,

@@ -429,10 +429,10 @@ pub struct CollisionParty {
     pub lane: String,
     /// Whether hilo controls it.
     pub controlled: bool,
-    /// Front bumper x, m.
-    pub x: f32,
-    /// Front bumper y, m.
-    pub y: f32,
+    /// Front bumper x, m (world coordinates, as in the network file).
+    pub x: f64,
+    /// Front bumper y, m (world coordinates).
+    pub y: f64,
     /// Heading, rad.
     pub heading: f32,
     /// Speed, m/s.

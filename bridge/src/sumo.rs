@@ -5,9 +5,13 @@
 //! value, no Python-level loop); Python objects are converted to Rust numbers at once. Vehicle
 //! ids are Python strings that are kept (one per vehicle) and passed back on every call, so no
 //! string is built on the way back. libsumo allows one simulation per process.
+//!
+//! Positions leave and enter this module in the session's local frame: world coordinates minus
+//! the network's [`Origin`] (the centre of its bounding box), taken in f64, so that nothing
+//! downstream loses precision on a georeferenced network far from (0, 0).
 
 use crate::map::{LaneLink, LaneRaw, TlsRaw};
-use hilo_wire::{NONE_U32, ROUTE_LANES};
+use hilo_wire::{NONE_U32, Origin, ROUTE_LANES};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyString, PyTuple};
 use std::collections::HashMap;
@@ -36,13 +40,20 @@ pub enum SumoError {
         "cannot import libsumo (is the venv with eclipse-sumo/libsumo found? see --python-venv): {0}"
     )]
     Import(PyErr),
-    /// `libsumo.start` refused the configuration.
-    #[error("SUMO did not start with {config}: {source}")]
+    /// SUMO refused to start: its own reason (the `Error:` lines it printed), else libsumo's
+    /// exception.
+    #[error("SUMO could not start: {reason}")]
     Start {
-        /// The configuration file.
-        config: PathBuf,
-        /// What libsumo said.
-        source: PyErr,
+        /// Why, in SUMO's words.
+        reason: String,
+    },
+    /// A simulation step failed: SUMO's own reason, else libsumo's exception.
+    #[error("SUMO stopped at time {time} s: {reason}")]
+    Step {
+        /// Simulation time of the step that failed, s.
+        time: f64,
+        /// Why, in SUMO's words.
+        reason: String,
     },
     /// A libsumo call raised an exception.
     #[error("libsumo {call}: {source}")]
@@ -155,7 +166,7 @@ impl SumoOptions {
             "--collision.check-junctions".to_string(),
             // SUMO's default reports a "collision" whenever a gap falls below the follower's
             // minGap (2.5 m): a check of its own car-following models. The metric counts contacts
-            // (DESIGN.md), so only bumpers that meet or overlap are reported.
+            // (docs/architecture.md), so only bumpers that meet or overlap are reported.
             "--collision.mingap-factor".to_string(),
             "0".to_string(),
             "--no-step-log".to_string(),
@@ -184,9 +195,9 @@ pub fn output_prefix(out: &Path) -> String {
 /// Where to put a vehicle hilo drives.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Placement {
-    /// Front bumper centre x, m.
+    /// Front bumper centre x, m (local frame).
     pub x: f64,
-    /// Front bumper centre y, m.
+    /// Front bumper centre y, m (local frame).
     pub y: f64,
     /// SUMO angle, degrees clockwise from north.
     pub angle_deg: f64,
@@ -203,9 +214,9 @@ pub struct Placement {
 pub struct VehicleRead {
     /// hilo's id of the vehicle (stable while it is in the simulation).
     pub agent: u64,
-    /// Front bumper centre x, m.
+    /// Front bumper centre x, m (local frame).
     pub x: f64,
-    /// Front bumper centre y, m.
+    /// Front bumper centre y, m (local frame).
     pub y: f64,
     /// SUMO angle: degrees clockwise from north.
     pub angle_deg: f64,
@@ -292,6 +303,7 @@ pub struct Sumo {
     gone: Vec<u64>,
     open: bool,
     console: Console,
+    origin: Origin,
 }
 
 fn get<'py>(m: &Bound<'py, PyAny>, name: &'static str) -> Result<Py<PyAny>, SumoError> {
@@ -317,13 +329,14 @@ impl Sumo {
             what: format!("cannot create {}: {e}", opts.output_dir.display()),
         })?;
         let console = Console::redirect(py, &opts.output_dir.join("console.log"))?;
+        let mark = console.mark();
         let started = console.quiet(py, || {
             libsumo.getattr("start").and_then(|s| s.call1((args,)))
         });
-        started.map_err(|source| SumoError::Start {
-            config: opts.config.clone(),
-            source,
+        started.map_err(|e| SumoError::Start {
+            reason: console.reason_since(mark, &e),
         })?;
+        let origin = net_origin(&libsumo)?;
         let var = |name: &'static str| -> Result<Py<PyAny>, SumoError> { get(&tc, name) };
         let position = var("VAR_POSITION")?;
         let angle = var("VAR_ANGLE")?;
@@ -379,15 +392,28 @@ impl Sumo {
             gone: Vec::new(),
             open: true,
             console,
+            origin,
         })
+    }
+
+    /// The world coordinates of the local frame's (0, 0).
+    pub fn origin(&self) -> Origin {
+        self.origin
     }
 
     /// Advances the simulation by one step.
     pub fn step(&self, py: Python<'_>) -> Result<(), SumoError> {
-        self.console
+        let mark = self.console.mark();
+        match self
+            .console
             .quiet(py, || self.f.step.bind(py).call1((0.0f64,)))
-            .ctx("simulationStep")?;
-        Ok(())
+        {
+            Ok(_) => Ok(()),
+            Err(e) => Err(SumoError::Step {
+                time: self.time(py).unwrap_or(f64::NAN),
+                reason: self.console.reason_since(mark, &e),
+            }),
+        }
     }
 
     /// Simulation time, s.
@@ -556,6 +582,7 @@ impl Sumo {
     ) -> Result<VehicleRead, SumoError> {
         let f = &self.f;
         let (x, y): (f64, f64) = call_getter(py, &f.position, id, "getPosition")?;
+        let (x, y) = self.origin.local(x, y);
         let angle_deg: f64 = call_getter(py, &f.angle, id, "getAngle")?;
         let speed: f64 = call_getter(py, &f.speed, id, "getSpeed")?;
         // The scene differences speeds once a vehicle has been seen; SUMO's own value is only
@@ -600,6 +627,7 @@ impl Sumo {
                 })
         };
         let (x, y): (f64, f64) = item(&self.vars.position)?.extract().ctx("position")?;
+        let (x, y) = self.origin.local(x, y);
         Ok(VehicleRead {
             agent,
             x,
@@ -692,19 +720,11 @@ impl Sumo {
         } else {
             KEEP_ROUTE_EXACT_ON_ROUTE
         };
+        let (x, y) = self.origin.world(p.x, p.y);
         self.f
             .move_to_xy
             .bind(py)
-            .call1((
-                id,
-                "",
-                -1,
-                p.x,
-                p.y,
-                p.angle_deg,
-                keep_route,
-                MATCH_THRESHOLD_M,
-            ))
+            .call1((id, "", -1, x, y, p.angle_deg, keep_route, MATCH_THRESHOLD_M))
             .ctx("moveToXY")?;
         self.f
             .set_speed
@@ -844,13 +864,18 @@ impl Sumo {
         Ok(())
     }
 
-    /// Every lane of the network, internal lanes included, in SUMO's order.
+    /// Every lane of the network, internal lanes included, in SUMO's order (shapes in the local
+    /// frame).
     pub fn lanes(&self, py: Python<'_>) -> Result<Vec<LaneRaw>, SumoError> {
         let (l, ids) = domain_ids(py, "lane")?;
         let mut lanes = Vec::with_capacity(ids.len());
         for id in ids {
             let call = |m: &'static str| l.call_method1(m, (&id,)).ctx(m);
             let shape: Vec<(f64, f64)> = call("getShape")?.extract().ctx("lane.getShape")?;
+            let shape = shape
+                .into_iter()
+                .map(|(x, y)| self.origin.local(x, y))
+                .collect();
             let mut links = Vec::new();
             for link in call("getLinks")?.try_iter().ctx("lane.getLinks")? {
                 let link = link.ctx("lane.getLinks")?;
@@ -941,6 +966,7 @@ struct Console {
     close: Py<PyAny>,
     saved: i32,
     sink: i32,
+    path: PathBuf,
 }
 
 impl Console {
@@ -964,7 +990,21 @@ impl Console {
             close: get(os.as_any(), "close")?,
             saved,
             sink,
+            path: path.to_path_buf(),
         })
+    }
+
+    /// Where the log ends now: what SUMO prints from here on is [`Console::reason_since`]'s.
+    fn mark(&self) -> u64 {
+        std::fs::metadata(&self.path).map_or(0, |m| m.len())
+    }
+
+    /// SUMO's own reason for a failure: the `Error:` lines it printed since `mark`, else the
+    /// exception libsumo raised (which only says that something failed).
+    fn reason_since(&self, mark: u64, e: &PyErr) -> String {
+        let text = std::fs::read(&self.path).unwrap_or_default();
+        let from = (mark as usize).min(text.len());
+        sumo_errors(&String::from_utf8_lossy(&text[from..])).unwrap_or_else(|| e.to_string())
     }
 
     /// Runs `f` with stderr going to the console log.
@@ -989,6 +1029,37 @@ impl Console {
         let _ = close.call1((self.sink,));
         let _ = close.call1((self.saved,));
     }
+}
+
+/// The errors in SUMO's console output, one sentence each: `Error: ` lines, with a line that
+/// only gives the position (`Error:  (At line/column 4/1).`) joined to the error before it.
+fn sumo_errors(console: &str) -> Option<String> {
+    let mut errors: Vec<String> = Vec::new();
+    for line in console.lines() {
+        let Some(msg) = line.strip_prefix("Error:") else {
+            continue;
+        };
+        let msg = msg.trim();
+        match errors.last_mut() {
+            Some(last) if msg.starts_with('(') => {
+                last.push(' ');
+                last.push_str(msg);
+            }
+            _ if !msg.is_empty() => errors.push(msg.to_string()),
+            _ => {}
+        }
+    }
+    (!errors.is_empty()).then(|| errors.join("; "))
+}
+
+/// The origin of the running network: the centre of SUMO's network boundary.
+fn net_origin(libsumo: &Bound<'_, PyAny>) -> Result<Origin, SumoError> {
+    let ((x0, y0), (x1, y1)): ((f64, f64), (f64, f64)) = libsumo
+        .getattr("simulation")
+        .and_then(|s| s.call_method0("getNetBoundary"))
+        .and_then(|b| b.extract())
+        .ctx("simulation.getNetBoundary")?;
+    Ok(Origin::centre_of((x0, y0), (x1, y1)))
 }
 
 /// A traffic light's slots with its id as a Python string.
@@ -1031,12 +1102,28 @@ mod tests {
     }
 
     #[test]
+    fn sumo_s_error_lines_make_one_reason_each_with_their_position() {
+        let console = "Warning: something harmless\n\
+                       Error: input ended before all started tags were ended; last tag started is 'input'\n\
+                       Error:  (At line/column 4/1).\n\
+                       Quitting (on error).\n";
+        assert_eq!(
+            sumo_errors(console).as_deref(),
+            Some(
+                "input ended before all started tags were ended; last tag started is 'input' (At line/column 4/1)."
+            )
+        );
+        assert_eq!(sumo_errors("Error: a\nError: b\n").as_deref(), Some("a; b"));
+        assert_eq!(sumo_errors("Warning: only this\n"), None);
+    }
+
+    #[test]
     fn the_output_prefix_climbs_to_the_root_and_descends_into_the_run_folder() {
         let p = output_prefix(Path::new("/work/out/acosta/sumo"));
         assert!(p.starts_with("../../"));
         assert!(p.ends_with("work/out/acosta/sumo/"));
         // What SUMO does with it: prefix the last component of a path resolved next to the config.
-        let resolved = format!("/work/shared/scenarios/bologna_acosta/{p}e1_output.xml");
+        let resolved = format!("/work/repo/scenarios/third_party/bologna_acosta/{p}e1_output.xml");
         let normal = std::path::absolute(&resolved)
             .unwrap()
             .to_string_lossy()

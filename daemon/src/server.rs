@@ -94,6 +94,14 @@ struct LateLog {
     unlogged: u64,
 }
 
+/// A session just opened, as its open reply tells it.
+struct Opened {
+    session: u64,
+    max_agents: u32,
+    /// "session open", with the map's repairs when there were any.
+    message: String,
+}
+
 impl LateLog {
     fn late(&mut self, total: Duration, t: &StageTimes, p: &PlannerSplit) {
         if self
@@ -632,11 +640,11 @@ impl Server {
                 Some(ControlKind::Open) => {
                     let result = self.open_session(&h, req.payload());
                     match result {
-                        Ok((id, max)) => self.reply_control(req, |r| {
-                            r.session = id;
-                            r.max_agents = max;
+                        Ok(opened) => self.reply_control(req, |r| {
+                            r.session = opened.session;
+                            r.max_agents = opened.max_agents;
                             r.sessions += 1;
-                            write_str(&mut r.message, "session open");
+                            write_str(&mut r.message, &opened.message);
                         }),
                         Err((code, msg)) => {
                             warn!(name = %read_str(&h.name), "session refused: {msg}");
@@ -690,11 +698,13 @@ impl Server {
         }
     }
 
+    /// Opens a session: validates the configuration, builds the map (repairing degenerate lanes,
+    /// each logged) and allocates the session's state.
     fn open_session(
         &mut self,
         h: &ControlHeader,
         map: &[MapElement],
-    ) -> Result<(u64, u32), (ErrorCode, String)> {
+    ) -> Result<Opened, (ErrorCode, String)> {
         let c = h.config;
         if self.slots.len() >= self.cfg.max_sessions {
             return Err((
@@ -730,12 +740,43 @@ impl Server {
                 ),
             ));
         }
+        for (field, v) in [("origin_x", c.origin_x), ("origin_y", c.origin_y)] {
+            if !(v.is_finite() && v.abs() < 1e9) {
+                return Err((
+                    ErrorCode::BadHeader,
+                    format!("config field `{field}` = {v} is not a world coordinate in metres"),
+                ));
+            }
+        }
         let index =
             MapIndex::build(map, c.signal_slots).map_err(|e| (ErrorCode::BadMap, e.to_string()))?;
         let id = self.next_session;
         self.next_session += 1;
         let name = read_str(&h.name);
-        info!(session = id, %name, lanes = index.len(), max_agents = c.max_agents, "session open");
+        for r in &index.repairs {
+            warn!(session = id, %name, "map: {r}");
+        }
+        let message = match index.repairs.as_slice() {
+            [] => "session open".to_string(),
+            repairs => format!(
+                "session open; {} degenerate lane(s) kept as short segments: {}",
+                repairs.len(),
+                repairs
+                    .iter()
+                    .map(|r| format!("{} ({:.2} m)", r.lane, r.length))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ),
+        };
+        info!(
+            session = id,
+            %name,
+            lanes = index.len(),
+            max_agents = c.max_agents,
+            origin_x = c.origin_x,
+            origin_y = c.origin_y,
+            "session open"
+        );
         let n = c.max_agents as usize;
         self.slots.push(Slot {
             session: Session::new(id, name, index, n, c.signal_slots as usize, c.dt),
@@ -750,7 +791,11 @@ impl Server {
             planner_split: PlannerSplit::default(),
             unassessed: Vec::with_capacity(n),
         });
-        Ok((id, c.max_agents))
+        Ok(Opened {
+            session: id,
+            max_agents: c.max_agents,
+            message,
+        })
     }
 
     fn refuse_step(&self, req: StepRequest, code: ErrorCode, message: &str, arrival: Instant) {

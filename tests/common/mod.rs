@@ -50,11 +50,16 @@ pub fn default_scenario() -> PathBuf {
     p
 }
 
-/// A scenario from `../shared/scenarios`.
-pub fn shared_scenario(rel: &str) -> PathBuf {
-    let p = root().join("../shared/scenarios").join(rel);
+/// A third-party scenario vendored under `scenarios/third_party`.
+pub fn vendored_scenario(rel: &str) -> PathBuf {
+    let p = root().join("scenarios/third_party").join(rel);
     assert!(p.exists(), "{} missing", p.display());
     p
+}
+
+/// A RESCO network of the sumo-rl package, as `hilo-sumo --scenario` names it.
+pub fn resco(name: &str) -> PathBuf {
+    PathBuf::from(format!("resco:{name}"))
 }
 
 /// An exported model for the tests (from `make models`).

@@ -17,7 +17,7 @@
 //! # fn main() -> Result<(), Box<dyn std::error::Error>> {
 //! let client = Client::connect(&ClientConfig::new("hilo", "example", 16))?;
 //! let map = [MapElement::lane(0, "a_0", 13.9, 3.2, 100.0, 0), MapElement::point(0.0, 0.0), MapElement::point(100.0, 0.0)];
-//! let cfg = SessionConfig { max_agents: 16, signal_slots: 0, dt: 0.1, seed: 1 };
+//! let cfg = SessionConfig { max_agents: 16, dt: 0.1, seed: 1, ..SessionConfig::default() };
 //! let session = client.open(cfg, &map, Duration::from_secs(2))?.session;
 //! let pending = client.send_step(1, |h, agents| {
 //!     h.session = session;

@@ -19,7 +19,9 @@
 
 pub mod client;
 pub mod kinematics;
+pub mod origin;
 pub mod service;
 pub mod types;
 
+pub use origin::Origin;
 pub use types::*;

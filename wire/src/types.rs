@@ -13,7 +13,7 @@
 use iceoryx2::prelude::*;
 
 /// Version of the memory layout of every type in this module; sent in every header.
-pub const LAYOUT_VERSION: u32 = 1;
+pub const LAYOUT_VERSION: u32 = 2;
 
 /// Most signal slots (one per SUMO traffic-light link) a session may declare.
 pub const MAX_SIGNAL_SLOTS: usize = 8192;
@@ -82,7 +82,7 @@ impl ControlKind {
 /// Session configuration sent on open.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("hilo.v1.SessionConfig")]
+#[type_name("hilo.v2.SessionConfig")]
 pub struct SessionConfig {
     /// Most agents a step request of this session will carry.
     pub max_agents: u32,
@@ -92,12 +92,30 @@ pub struct SessionConfig {
     pub dt: f32,
     /// Seed for anything stochastic the daemon does for this session.
     pub seed: u32,
+    /// World x of the session's origin, m. Every position of the session (map points, agents)
+    /// is sent relative to this origin, so that f32 stays exact wherever the network lies.
+    pub origin_x: f64,
+    /// World y of the session's origin, m.
+    pub origin_y: f64,
+}
+
+impl Default for SessionConfig {
+    fn default() -> Self {
+        Self {
+            max_agents: 0,
+            signal_slots: 0,
+            dt: 0.1,
+            seed: 0,
+            origin_x: 0.0,
+            origin_y: 0.0,
+        }
+    }
 }
 
 /// Header of a control request.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
-#[type_name("hilo.v1.ControlHeader")]
+#[type_name("hilo.v2.ControlHeader")]
 pub struct ControlHeader {
     /// Must equal [`LAYOUT_VERSION`].
     pub layout_version: u32,
@@ -118,12 +136,7 @@ impl Default for ControlHeader {
             kind: 0,
             session: 0,
             name: [0; NAME_LEN],
-            config: SessionConfig {
-                max_agents: 0,
-                signal_slots: 0,
-                dt: 0.1,
-                seed: 0,
-            },
+            config: SessionConfig::default(),
         }
     }
 }
@@ -135,7 +148,8 @@ pub enum MapElementKind {
     /// Starts lane number `lane` (lanes come in index order 0, 1, 2 …): `a` = speed limit m/s,
     /// `b` = width m, `c` = length m, `flags` = [`LANE_INTERNAL`] etc., `name` = lane id.
     Lane = 1,
-    /// A centreline point of the lane opened last: (`a`, `b`) = (x, y) in metres.
+    /// A centreline point of the lane opened last: (`a`, `b`) = (x, y) in metres, relative to the
+    /// session's origin ([`SessionConfig::origin_x`]).
     Point = 2,
     /// A successor of the lane opened last: `index` = successor lane, `slot` = signal slot
     /// controlling that connection or [`NONE_U32`], `flags` = [`LINK_PRIORITY`] if it has right of way.
@@ -160,7 +174,7 @@ pub const NEIGHBOUR_RIGHT: u32 = 2;
 /// means per kind. A flat tagged record keeps the upload one zero-copy slice of one fixed type.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("hilo.v1.MapElement")]
+#[type_name("hilo.v2.MapElement")]
 pub struct MapElement {
     /// A [`MapElementKind`] as `u32`.
     pub kind: u32,
@@ -312,7 +326,7 @@ impl ErrorCode {
 /// Header of a control reply.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
-#[type_name("hilo.v1.ControlReplyHeader")]
+#[type_name("hilo.v2.ControlReplyHeader")]
 pub struct ControlReplyHeader {
     /// [`LAYOUT_VERSION`] of the daemon.
     pub layout_version: u32,
@@ -361,7 +375,7 @@ pub const STEP_EXPLORE: u32 = 2;
 /// Header of a step request.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
-#[type_name("hilo.v1.StepHeader")]
+#[type_name("hilo.v2.StepHeader")]
 pub struct StepHeader {
     /// Must equal [`LAYOUT_VERSION`].
     pub layout_version: u32,
@@ -433,7 +447,7 @@ pub const AGENT_CONTROLLED: u32 = 1;
 /// One agent of a step request.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("hilo.v1.AgentState")]
+#[type_name("hilo.v2.AgentState")]
 pub struct AgentState {
     /// Stable agent id within the session.
     pub id: u64,
@@ -441,9 +455,9 @@ pub struct AgentState {
     pub flags: u32,
     /// Lane index in the session's map, or [`NONE_U32`] when not on a lane.
     pub lane: u32,
-    /// Position of the front bumper centre, x (m).
+    /// Position of the front bumper centre, x (m, relative to the session's origin).
     pub x: f32,
-    /// Position of the front bumper centre, y (m).
+    /// Position of the front bumper centre, y (m, relative to the session's origin).
     pub y: f32,
     /// Heading, radians counter-clockwise from +x.
     pub heading: f32,
@@ -489,7 +503,7 @@ impl Default for AgentState {
 /// Per-stage times of a step, microseconds.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("hilo.v1.StageTimes")]
+#[type_name("hilo.v2.StageTimes")]
 pub struct StageTimes {
     /// From the request's arrival to the start of work on it (batching and queueing).
     pub queue_us: u32,
@@ -512,7 +526,7 @@ pub struct StageTimes {
 /// Header of a step reply.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
-#[type_name("hilo.v1.StepReplyHeader")]
+#[type_name("hilo.v2.StepReplyHeader")]
 pub struct StepReplyHeader {
     /// [`LAYOUT_VERSION`] of the daemon.
     pub layout_version: u32,
@@ -649,7 +663,7 @@ impl Source {
 /// One agent of a step reply.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("hilo.v1.AgentControl")]
+#[type_name("hilo.v2.AgentControl")]
 pub struct AgentControl {
     /// Agent id (as in the request).
     pub id: u64,
@@ -690,11 +704,11 @@ mod tests {
     fn layouts_are_pinned() {
         assert_eq!(
             (size_of::<SessionConfig>(), align_of::<SessionConfig>()),
-            (16, 4)
+            (32, 8)
         );
         assert_eq!(
             (size_of::<ControlHeader>(), align_of::<ControlHeader>()),
-            (96, 8)
+            (112, 8)
         );
         assert_eq!((size_of::<MapElement>(), align_of::<MapElement>()), (64, 4));
         assert_eq!(
@@ -721,12 +735,12 @@ mod tests {
     }
 
     #[test]
-    fn type_names_carry_the_protocol_version() {
+    fn type_names_carry_the_layout_version() {
         unsafe {
-            assert_eq!(StepHeader::type_name(), "hilo.v1.StepHeader");
-            assert_eq!(AgentState::type_name(), "hilo.v1.AgentState");
-            assert_eq!(AgentControl::type_name(), "hilo.v1.AgentControl");
-            assert_eq!(MapElement::type_name(), "hilo.v1.MapElement");
+            assert_eq!(StepHeader::type_name(), "hilo.v2.StepHeader");
+            assert_eq!(AgentState::type_name(), "hilo.v2.AgentState");
+            assert_eq!(AgentControl::type_name(), "hilo.v2.AgentControl");
+            assert_eq!(MapElement::type_name(), "hilo.v2.MapElement");
         }
     }
 

@@ -2,7 +2,10 @@
 //! slot of each connection) and lateral neighbours, plus a uniform grid for nearest-lane queries.
 //!
 //! Built once at session open from the uploaded [`MapElement`] records; read-only afterwards.
+//! Lanes without two distinct centreline points are kept as short segments
+//! ([`super::repair`]); the repairs are listed in [`MapIndex::repairs`].
 
+use super::repair::{LaneRepair, SAME_POINT_M, repair_degenerate};
 use hilo_wire::types::{
     LANE_INTERNAL, LINK_PRIORITY, MapElement, MapElementKind, NEIGHBOUR_LEFT, NEIGHBOUR_RIGHT,
     NONE_U32, read_str,
@@ -53,7 +56,7 @@ impl Lane {
         *self
             .cum
             .last()
-            .expect("a lane has at least two points: checked at build")
+            .expect("a lane has at least two points: made so at build")
     }
 
     /// Point and unit direction at arc length `s` (clamped to the lane).
@@ -146,13 +149,11 @@ pub enum MapError {
         /// The value.
         value: f32,
     },
-    /// A lane with fewer than two centreline points.
-    #[error("lane {lane} has {points} centreline points; at least 2 are needed")]
-    ShortLane {
+    /// A lane with no centreline point and no connected lane to anchor it at.
+    #[error("lane {lane} has no centreline point and no connected lane with one")]
+    NoShape {
         /// Lane name.
         lane: String,
-        /// Number of points.
-        points: usize,
     },
     /// A successor or neighbour names a lane the map does not have.
     #[error("lane {lane}: {what} refers to lane index {index}, but the map has {lanes} lanes")]
@@ -183,6 +184,8 @@ pub enum MapError {
 pub struct MapIndex {
     /// Lanes by index.
     pub lanes: Vec<Lane>,
+    /// The degenerate lanes that were kept as segments, in lane order.
+    pub repairs: Vec<LaneRepair>,
     grid: HashMap<(i32, i32), Vec<u32>>,
 }
 
@@ -194,6 +197,7 @@ impl MapIndex {
     /// Builds the map from upload records; `signal_slots` is the session's declared slot count.
     pub fn build(records: &[MapElement], signal_slots: u32) -> Result<Self, MapError> {
         let mut lanes: Vec<Lane> = Vec::new();
+        let mut stated_length: Vec<f32> = Vec::new();
         let bad = |record: usize, lane: &str, field: &'static str, value: f32| MapError::BadValue {
             record,
             lane: lane.to_string(),
@@ -223,6 +227,10 @@ impl MapIndex {
                 if !(e.b.is_finite() && e.b > 0.0 && e.b < 50.0) {
                     return Err(bad(r, &name, "width", e.b));
                 }
+                if !(e.c.is_finite() && e.c >= 0.0) {
+                    return Err(bad(r, &name, "length", e.c));
+                }
+                stated_length.push(e.c);
                 lanes.push(Lane {
                     name,
                     pts: Vec::new(),
@@ -254,7 +262,11 @@ impl MapIndex {
                     }
                     let p = Vector2::new(e.a, e.b);
                     // Drop repeated points: they carry no direction.
-                    if lane.pts.last().is_none_or(|q| (p - q).norm() > 1e-3) {
+                    if lane
+                        .pts
+                        .last()
+                        .is_none_or(|q| (p - q).norm() > SAME_POINT_M)
+                    {
                         lane.pts.push(p);
                     }
                 }
@@ -285,13 +297,7 @@ impl MapIndex {
             return Err(MapError::Empty);
         }
         let n = lanes.len();
-        for lane in &mut lanes {
-            if lane.pts.len() < 2 {
-                return Err(MapError::ShortLane {
-                    lane: lane.name.clone(),
-                    points: lane.pts.len(),
-                });
-            }
+        for lane in &lanes {
             let refs = lane
                 .succ
                 .iter()
@@ -308,6 +314,12 @@ impl MapIndex {
                     });
                 }
             }
+        }
+        let repairs =
+            repair_degenerate(&mut lanes, &stated_length).map_err(|i| MapError::NoShape {
+                lane: lanes[i].name.clone(),
+            })?;
+        for lane in &mut lanes {
             let mut s = 0.0;
             lane.cum.push(0.0);
             for w in lane.pts.windows(2) {
@@ -327,7 +339,11 @@ impl MapIndex {
                 }
             }
         }
-        Ok(Self { lanes, grid })
+        Ok(Self {
+            lanes,
+            repairs,
+            grid,
+        })
     }
 
     /// Number of lanes.
@@ -384,6 +400,7 @@ impl MapIndex {
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
+    use crate::scene::repair::Toward;
 
     /// Two straight parallel lanes along +x (0 right, 1 left), 100 m, each followed by lane 2
     /// (0 through signal slot 0), lane 2 continuing 50 m further.
@@ -458,6 +475,90 @@ pub(crate) mod tests {
         m[1] = MapElement::point(f32::NAN, 0.0);
         let err = MapIndex::build(&m, 1).unwrap_err().to_string();
         assert!(err.contains("e_0") && err.contains("`x`"), "{err}");
+    }
+
+    /// A 0.1 m internal lane between lanes 0 and 2 of [`two_lane_road`] (0 → 3 → 2) whose two
+    /// points coincide, as SUMO writes some.
+    fn with_a_lane_of_one_point(stated_length: f32) -> Vec<MapElement> {
+        let mut m = two_lane_road();
+        m[3] = MapElement::successor(3, 0, LINK_PRIORITY);
+        m.extend([
+            MapElement::lane(3, ":j_0_0", 13.9, 3.2, stated_length, LANE_INTERNAL),
+            MapElement::point(100.0, 0.0),
+            MapElement::point(100.0, 0.0),
+            MapElement::successor(2, NONE_U32, LINK_PRIORITY),
+        ]);
+        m
+    }
+
+    #[test]
+    fn a_lane_of_one_point_is_kept_as_a_segment_of_its_length_toward_its_successor() {
+        let mut m = with_a_lane_of_one_point(0.1);
+        // the successor starts 0.1 m further on, as SUMO's shapes do
+        m[10] = MapElement::point(100.1, 0.0);
+        let map = MapIndex::build(&m, 1).unwrap();
+        let lane = map.lane(3);
+        assert_eq!(lane.pts.len(), 2);
+        assert!((lane.length() - 0.1).abs() < 1e-5);
+        let (_, dir) = lane.at(0.05);
+        assert!((dir.x - 1.0).abs() < 1e-5, "{dir:?}");
+        assert_eq!(map.repairs.len(), 1);
+        let r = &map.repairs[0];
+        assert_eq!(
+            (r.lane.as_str(), r.points, r.toward),
+            (":j_0_0", 1, Toward::Successor)
+        );
+        let text = r.to_string();
+        assert!(
+            text.contains(":j_0_0") && text.contains("f_0") && text.contains("0.10 m"),
+            "{text}"
+        );
+        // the lane is usable: found near its point, projected onto
+        let mut near = Vec::new();
+        map.lanes_near(Vector2::new(100.05, 0.0), 1.0, &mut near);
+        assert!(near.contains(&3));
+    }
+
+    #[test]
+    fn a_lane_whose_successor_starts_on_it_continues_its_predecessor() {
+        // successor f_0 starts at (100, 0), the very point of the degenerate lane
+        let map = MapIndex::build(&with_a_lane_of_one_point(0.1), 1).unwrap();
+        let r = &map.repairs[0];
+        assert_eq!(
+            (r.toward, r.neighbour.as_str()),
+            (Toward::Predecessor, "e_0")
+        );
+        let (_, dir) = map.lane(3).at(0.0);
+        assert!((dir.x - 1.0).abs() < 1e-5, "{dir:?}");
+    }
+
+    #[test]
+    fn a_lane_of_zero_length_still_gets_a_direction() {
+        let map = MapIndex::build(&with_a_lane_of_one_point(0.0), 1).unwrap();
+        assert!(map.lane(3).length() > 0.0);
+    }
+
+    #[test]
+    fn a_lane_with_no_point_and_no_connection_is_refused_by_name() {
+        let mut m = two_lane_road();
+        m.push(MapElement::lane(3, "lonely_0", 13.9, 3.2, 10.0, 0));
+        let err = MapIndex::build(&m, 1).unwrap_err();
+        assert_eq!(
+            err,
+            MapError::NoShape {
+                lane: "lonely_0".into()
+            }
+        );
+    }
+
+    #[test]
+    fn a_sound_map_needs_no_repair() {
+        assert!(
+            MapIndex::build(&two_lane_road(), 1)
+                .unwrap()
+                .repairs
+                .is_empty()
+        );
     }
 
     #[test]

@@ -4,6 +4,7 @@ pub mod featurizer;
 pub mod map;
 pub mod neighbors;
 pub mod path;
+pub mod repair;
 pub mod session;
 
 /// The 2-D vector of the scene's APIs (positions and directions, m), re-exported so that users of
