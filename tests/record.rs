@@ -10,49 +10,6 @@ use serde_json::Value;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-/// A `.npy` file: shape and raw little-endian data.
-struct Npy {
-    descr: String,
-    shape: Vec<usize>,
-    data: Vec<u8>,
-}
-
-impl Npy {
-    fn read(path: &Path) -> Npy {
-        let b = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-        assert_eq!(&b[..6], b"\x93NUMPY", "{}", path.display());
-        let hlen = u16::from_le_bytes([b[8], b[9]]) as usize;
-        let header = std::str::from_utf8(&b[10..10 + hlen]).unwrap();
-        let descr = header.split("'descr': '").nth(1).unwrap();
-        let descr = descr[..descr.find('\'').unwrap()].to_string();
-        let shape = header.split("'shape': (").nth(1).unwrap();
-        let shape: Vec<usize> = shape[..shape.find(')').unwrap()]
-            .split(',')
-            .filter(|s| !s.trim().is_empty())
-            .map(|s| s.trim().parse().unwrap())
-            .collect();
-        Npy {
-            descr,
-            shape,
-            data: b[10 + hlen..].to_vec(),
-        }
-    }
-    fn f32s(&self) -> Vec<f32> {
-        assert_eq!(self.descr, "<f4");
-        self.data
-            .chunks_exact(4)
-            .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
-            .collect()
-    }
-    fn i64s(&self) -> Vec<i64> {
-        assert_eq!(self.descr, "<i8");
-        self.data
-            .chunks_exact(8)
-            .map(|c| i64::from_le_bytes(c.try_into().unwrap()))
-            .collect()
-    }
-}
-
 fn record(out: &Path, steps: u64, seed: u64) -> std::process::Output {
     let _ = std::fs::remove_dir_all(out);
     run_with_watchdog(

@@ -243,3 +243,46 @@ pub fn summary(out: &Path) -> serde_json::Value {
     let text = std::fs::read_to_string(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
     serde_json::from_str(&text).unwrap()
 }
+
+/// A `.npy` file: shape and raw little-endian data.
+pub struct Npy {
+    pub descr: String,
+    pub shape: Vec<usize>,
+    pub data: Vec<u8>,
+}
+
+impl Npy {
+    pub fn read(path: &Path) -> Npy {
+        let b = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        assert_eq!(&b[..6], b"\x93NUMPY", "{}", path.display());
+        let hlen = u16::from_le_bytes([b[8], b[9]]) as usize;
+        let header = std::str::from_utf8(&b[10..10 + hlen]).unwrap();
+        let descr = header.split("'descr': '").nth(1).unwrap();
+        let descr = descr[..descr.find('\'').unwrap()].to_string();
+        let shape = header.split("'shape': (").nth(1).unwrap();
+        let shape: Vec<usize> = shape[..shape.find(')').unwrap()]
+            .split(',')
+            .filter(|s| !s.trim().is_empty())
+            .map(|s| s.trim().parse().unwrap())
+            .collect();
+        Npy {
+            descr,
+            shape,
+            data: b[10 + hlen..].to_vec(),
+        }
+    }
+    pub fn f32s(&self) -> Vec<f32> {
+        assert_eq!(self.descr, "<f4");
+        self.data
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+            .collect()
+    }
+    pub fn i64s(&self) -> Vec<i64> {
+        assert_eq!(self.descr, "<i8");
+        self.data
+            .chunks_exact(8)
+            .map(|c| i64::from_le_bytes(c.try_into().unwrap()))
+            .collect()
+    }
+}
