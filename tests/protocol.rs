@@ -286,3 +286,54 @@ fn agents_the_planner_has_no_time_for_brake_and_are_counted() {
     assert!(message.contains("unassessed=6"), "{message}");
     client.close(open.session, Duration::from_secs(5)).unwrap();
 }
+
+#[test]
+fn a_degenerate_lane_is_kept_named_in_the_open_reply_and_its_vehicles_are_driven() {
+    let p = prefix("degenerate");
+    let dir = out_dir("protocol-degenerate");
+    let d = Daemon::start(&p, &[], &dir.join("hilod.log"));
+    // e_0 → :j_0_0 (0.1 m, both shape points equal, as SUMO writes some) → f_0
+    let mut map = road();
+    map[3] = MapElement::successor(3, 0, LINK_PRIORITY);
+    map.extend([
+        MapElement::lane(3, ":j_0_0", 13.9, 3.2, 0.1, LANE_INTERNAL),
+        MapElement::point(200.0, 0.0),
+        MapElement::point(200.0, 0.0),
+        MapElement::successor(2, NONE_U32, LINK_PRIORITY),
+    ]);
+    let client = Client::connect(&ClientConfig::new(&p, "t-degenerate", 4)).unwrap();
+    let open = client
+        .open(config(4), &map, Duration::from_secs(5))
+        .unwrap();
+    assert_eq!(
+        open.status,
+        Status::Ok as u32,
+        "{}",
+        read_str(&open.message)
+    );
+    let message = read_str(&open.message);
+    assert!(message.contains(":j_0_0 (0.10 m)"), "{message}");
+    let on_it = AgentState {
+        lane: 3,
+        x: 200.05,
+        route: [2, NONE_U32, NONE_U32, NONE_U32, NONE_U32, NONE_U32],
+        ..car(1, 200.05, 3)
+    };
+    let (reply, controls) = step(&client, open.session, 1, &[on_it], SIGNAL_GREEN).unwrap();
+    assert_eq!(
+        reply.status,
+        Status::Ok as u32,
+        "{}",
+        read_str(&reply.message)
+    );
+    assert_eq!(controls[0].error, ErrorCode::None as u32);
+    assert_eq!(controls[0].source, Source::Expert as u32);
+    assert!(controls[0].accel.is_finite() && controls[0].steer.abs() < 0.1);
+    let log = d.log_text();
+    assert!(
+        log.contains(
+            "lane :j_0_0 has 1 distinct centreline point(s): kept as a straight 0.10 m segment"
+        ),
+        "{log}"
+    );
+}

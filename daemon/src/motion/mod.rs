@@ -3,6 +3,7 @@
 //! Wayformer through ONNX Runtime; [`worker::MotionWorker`] runs it off the serving thread so the
 //! budget guard can give up on it.
 
+pub mod mailbox;
 pub mod onnx;
 pub mod worker;
 

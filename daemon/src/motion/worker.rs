@@ -1,10 +1,15 @@
 //! Runs a motion model on its own thread, so that the serving thread can stop waiting at the
 //! budget's deadline: an overrunning run is terminated (ONNX Runtime's RunOptions terminate) and
 //! its result, if it still arrives, is discarded when collected.
+//!
+//! Jobs travel through two [`Mailbox`]es, and the model thread sleeps in `park` between runs:
+//! nothing the serving thread does ever waits on a lock or a half-done send of the model thread's.
 
+use super::mailbox::Mailbox;
 use super::{MotionError, MotionModel, Terminator, Variant};
 use crate::scene::featurizer::FeatureBatch;
-use std::sync::mpsc::{Receiver, Sender, TryRecvError, channel};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
@@ -51,12 +56,22 @@ pub enum Wait {
     Idle,
 }
 
-/// The model's thread and its channels.
+/// What the serving thread and the model thread share.
+#[derive(Default)]
+struct Shared {
+    /// The job to run (serving → model).
+    inbox: Mailbox<Job>,
+    /// The job run (model → serving).
+    outbox: Mailbox<Job>,
+    /// The worker is being dropped: the model thread ends.
+    stop: AtomicBool,
+}
+
+/// The model's thread and its mailboxes.
 pub struct MotionWorker {
     id: String,
     variant: Variant,
-    tx: Option<Sender<Job>>,
-    rx: Receiver<Job>,
+    shared: Arc<Shared>,
     busy: bool,
     terminator: Option<Box<dyn Terminator>>,
     thread: Option<JoinHandle<()>>,
@@ -66,8 +81,8 @@ impl MotionWorker {
     /// Moves `model` onto a new thread, at niceness `nice` (0 leaves it as started; see
     /// [`crate::priority`]).
     pub fn spawn(mut model: Box<dyn MotionModel>, nice: i32) -> Self {
-        let (tx, job_rx) = channel::<Job>();
-        let (done_tx, rx) = channel::<Job>();
+        let shared = Arc::new(Shared::default());
+        let theirs = shared.clone();
         let id = model.id().to_string();
         let variant = model.variant();
         let terminator = model.terminator();
@@ -79,12 +94,17 @@ impl MotionWorker {
                 {
                     tracing::warn!("cannot make the model thread nicer ({nice}): {e}");
                 }
-                while let Ok(mut job) = job_rx.recv() {
+                while !theirs.stop.load(Ordering::Acquire) {
+                    // `park` may return without an `unpark`: the inbox says whether there is work.
+                    let Some(mut job) = theirs.inbox.take() else {
+                        std::thread::park();
+                        continue;
+                    };
                     let t = Instant::now();
                     job.result = model.run(&job.batch, &mut job.out);
                     job.elapsed = t.elapsed();
-                    if done_tx.send(job).is_err() {
-                        break;
+                    if theirs.outbox.put(job).is_err() {
+                        unreachable!("one job in flight: the outbox was emptied before submit");
                     }
                 }
             })
@@ -92,8 +112,7 @@ impl MotionWorker {
         Self {
             id,
             variant,
-            tx: Some(tx),
-            rx,
+            shared,
             busy: false,
             terminator,
             thread: Some(thread),
@@ -123,14 +142,13 @@ impl MotionWorker {
         if let Some(t) = &self.terminator {
             t.reset();
         }
-        match self.tx.as_ref().map(|tx| tx.send(job)) {
-            Some(Ok(())) => {
-                self.busy = true;
-                Ok(())
-            }
-            Some(Err(e)) => Err(e.0),
-            None => unreachable!("the sender lives until drop"),
-        }
+        let Some(thread) = self.thread.as_ref().filter(|t| !t.is_finished()) else {
+            return Err(job);
+        };
+        self.shared.inbox.put(job)?;
+        thread.thread().unpark();
+        self.busy = true;
+        Ok(())
     }
 
     /// Waits for the run in flight until `deadline`; past it, terminates the run.
@@ -141,10 +159,10 @@ impl MotionWorker {
     /// [`MotionWorker::wait_until`], calling `between` every `every` while it waits (the serving
     /// thread takes in requests that arrive meanwhile, so that their budget starts on time).
     ///
-    /// It polls (`try_recv`, then sleeps `every`) rather than blocking on the channel: a blocked
-    /// receiver registers with the channel's waker, whose lock the model thread then takes to
-    /// wake it, and a model thread preempted while holding it (a busy machine) would hold up the
-    /// real-time serving thread with it: a priority inversion. Polling takes no lock. The last
+    /// It polls the outbox (then sleeps `every`) rather than blocking: a blocking wait would
+    /// share a lock or a wake-up with the model thread, and a model thread preempted in the middle
+    /// of it (a busy machine) would hold up the real-time serving thread: a priority inversion.
+    /// Polling the [`Mailbox`] never waits for the model thread. The last
     /// [`SPIN_BEFORE_DEADLINE`] it spins instead of sleeping: a sleeping vCPU halts, and waking it
     /// again can take milliseconds on a virtual machine whose host is busy.
     pub fn wait_until_with(
@@ -157,16 +175,14 @@ impl MotionWorker {
             return Wait::Idle;
         }
         loop {
-            match self.rx.try_recv() {
-                Ok(job) => {
-                    self.busy = false;
-                    return Wait::Done(job);
-                }
-                Err(TryRecvError::Disconnected) => {
-                    self.busy = false;
-                    return Wait::Idle;
-                }
-                Err(TryRecvError::Empty) => {}
+            if let Some(job) = self.shared.outbox.take() {
+                self.busy = false;
+                return Wait::Done(job);
+            }
+            if self.thread.as_ref().is_none_or(|t| t.is_finished()) {
+                // The model thread is gone (it panicked): nothing will come.
+                self.busy = false;
+                return Wait::Idle;
             }
             let now = Instant::now();
             if now >= deadline {
@@ -190,13 +206,9 @@ impl MotionWorker {
         if !self.busy {
             return None;
         }
-        match self.rx.try_recv() {
-            Ok(job) => {
-                self.busy = false;
-                Some(job)
-            }
-            Err(_) => None,
-        }
+        let job = self.shared.outbox.take()?;
+        self.busy = false;
+        Some(job)
     }
 }
 
@@ -205,8 +217,9 @@ impl Drop for MotionWorker {
         if let Some(t) = &self.terminator {
             t.terminate();
         }
-        self.tx = None;
+        self.shared.stop.store(true, Ordering::Release);
         if let Some(h) = self.thread.take() {
+            h.thread().unpark();
             let _ = h.join();
         }
     }
