@@ -9,6 +9,7 @@ use crate::config::Config;
 use crate::dataset::{Dataset, Perturbed};
 use crate::expert::{self, Idm};
 use crate::motion::MotionModel;
+use crate::motion::mailbox::Mailbox;
 use crate::motion::onnx::{ModelError, OnnxMotion, OrtSettings, init_runtime};
 use crate::motion::worker::{Job, MotionWorker, Wait};
 use crate::planner::rules::RulePolicy;
@@ -29,7 +30,7 @@ use iceoryx2::port::listener::Listener;
 use iceoryx2::port::server::Server as IoxServer;
 use iceoryx2::prelude::*;
 use std::path::{Path, PathBuf};
-use std::sync::mpsc::{Receiver, TryRecvError};
+use std::sync::Arc;
 use std::time::{Duration, Instant, SystemTime};
 use tracing::{debug, info, warn};
 
@@ -206,7 +207,9 @@ const APPLY_DEADLINE_EVERY: usize = 32;
 struct PendingSwap {
     req: Option<ControlRequest>,
     path: PathBuf,
-    rx: Receiver<Result<OnnxMotion, ModelError>>,
+    /// The loader's outcome, polled between steps without waiting (see [`Mailbox`]).
+    loaded: Arc<Mailbox<Result<OnnxMotion, ModelError>>>,
+    loader: std::thread::JoinHandle<()>,
 }
 
 fn modified(path: &Path) -> Option<SystemTime> {
@@ -525,19 +528,21 @@ impl Server {
             intra_threads: self.cfg.threads,
             spinning: false,
         };
-        let (tx, rx) = std::sync::mpsc::channel();
+        let loaded = Arc::new(Mailbox::default());
+        let theirs = loaded.clone();
         let load_path = path.clone();
-        std::thread::Builder::new()
+        let loader = std::thread::Builder::new()
             .name("hilod-model-load".into())
             .spawn(move || {
-                let _ = tx.send(OnnxMotion::load(env, &load_path, settings));
+                let _ = theirs.put(OnnxMotion::load(env, &load_path, settings));
             })
             .map_err(|e| format!("cannot start the loader thread: {e}"))?;
         info!(path = %path.display(), "loading a model to swap in");
         self.swap = Some(PendingSwap {
             req: None,
             path,
-            rx,
+            loaded,
+            loader,
         });
         Ok(())
     }
@@ -547,10 +552,13 @@ impl Server {
         let Some(s) = &self.swap else {
             return;
         };
-        let outcome = match s.rx.try_recv() {
-            Err(TryRecvError::Empty) => return,
-            Ok(r) => r.map_err(|e| e.to_string()),
-            Err(TryRecvError::Disconnected) => Err("the loader thread died".to_string()),
+        let outcome = match s.loaded.take() {
+            Some(r) => r.map_err(|e| e.to_string()),
+            // Finished without a result: it panicked.
+            None if s.loader.is_finished() && !s.loaded.is_full() => {
+                Err("the loader thread died".to_string())
+            }
+            None => return,
         };
         let s = self.swap.take().expect("checked above: this is a bug");
         let old = read_str(&self.motion_id);
