@@ -28,7 +28,7 @@ INGOLSTADT := resco:ingolstadt7
 ACOSTA := scenarios/third_party/bologna_acosta/run.sumocfg
 RECORD := $(BIN)/hilo-sumo record --no-progress
 
-.PHONY: demo test build scenario models lint unit integration pytest clean help data train export-models eval bench benches
+.PHONY: demo test build scenario models lint unit integration pytest clean help data train export-models eval bench benches networks
 
 help:
 	@echo "make demo   set up everything, then run the default scenario ($(STEPS) steps) with the trained model"
@@ -36,6 +36,7 @@ help:
 	@echo "make data   record the training and held-out data (SUMO's drivers, through hilod)"
 	@echo "make train  record the data if needed, train both shipped models, export them with cards"
 	@echo "make eval   closed- and open-loop evaluation table (out/eval/table.{md,json,png})"
+	@echo "make networks  every RESCO network, bologna_acosta and the grid, 4 controllers (out/networks/)"
 	@echo "make bench  latency benchmark (out/bench/bench.{json,png}); BENCH_ARGS=... passes flags"
 
 $(VENV)/.runtime: requirements/runtime.txt requirements/scenarios.txt
@@ -107,6 +108,16 @@ export-models: $(VENV)/.train $(HELDOUT)/manifest.json
 eval: build $(SCENARIO) $(VENV)/.train $(HELDOUT)/manifest.json
 	$(PY) scripts/eval.py --out out/eval --steps $(STEPS) --command-model $(COMMAND_MODEL) \
 	  --passive-model $(PASSIVE_MODEL) --heldout-data $(HELDOUT) --bin-dir $(BIN)
+
+# Every network a user is likely to try first (README "Scenarios"), driven by SUMO's drivers, the
+# expert and both shipped models, all vehicles controlled: out/networks/table.{md,json,png}.
+RESCO := arterial4x4 cologne1 cologne3 cologne8 grid4x4 ingolstadt1 ingolstadt7 ingolstadt21
+comma := ,
+NETWORKS := $(subst $() ,$(comma),$(foreach n,$(RESCO),$(n)=resco:$(n)) bologna_acosta=$(ACOSTA) grid=$(SCENARIO))
+NETWORK_STEPS ?= 1000
+networks: build $(SCENARIO) $(VENV)/.train
+	$(PY) scripts/eval.py --out out/networks --steps $(NETWORK_STEPS) --scenarios $(NETWORKS) \
+	  --command-model $(COMMAND_MODEL) --passive-model $(PASSIVE_MODEL) --skip-open-loop --bin-dir $(BIN)
 
 # Models exported for the tests: untrained command-conditioned Wayformers (two seeds: two different
 # files for the swap test) and one with a deliberately wrong schema, which hilod must refuse.

@@ -107,6 +107,7 @@ COLUMNS = (
     Column("collision_per_km", "collision /km", _sig3, True, True),
     Column("ade_m", "ADE (m)", lambda x: f"{x:.3f}", False, True),
     Column("km_driven", "km driven", lambda x: f"{x:.1f}", False, False),
+    Column("vehicles_controlled_peak", "vehicles peak", lambda x: f"{int(x)}", False, False),
     Column("daemon_step_p50_ms", "daemon step p50 (ms)", lambda x: f"{x:.2f}", False, True),
     Column("daemon_step_p99_ms", "daemon step p99 (ms)", lambda x: f"{x:.2f}", False, True),
     Column("late_responses", "late responses", lambda x: f"{int(x)}", False, False),

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import math
 import os
 import subprocess
 from dataclasses import dataclass, field
@@ -89,6 +90,18 @@ def wheelbase(length: np.ndarray) -> np.ndarray:
     return np.maximum(f32(0.6) * length, f32(1.0)).astype(np.float32)
 
 
+def _round_half_away(v: float) -> float:
+    """Rust's `f64::round`: halves away from zero (Python's round() goes to even)."""
+    return math.copysign(math.floor(abs(v) + 0.5), v)
+
+
+def net_origin(boundary) -> tuple[float, float]:
+    """The session origin hilo-sumo sends (`Origin::centre_of`): the centre of the network's
+    boundary, rounded to whole metres; positions are relative to it."""
+    (x0, y0), (x1, y1) = boundary
+    return _round_half_away(0.5 * (x0 + x1)), _round_half_away(0.5 * (y0 + y1))
+
+
 def bicycle_step(x, y, heading, speed, accel, steer, wb, dt):
     """`kinematics::step` in f32, vectorised: the front-axle bicycle model from the front bumper."""
     dt = f32(dt)
@@ -149,6 +162,7 @@ class TraciSim:
         with contextlib.redirect_stdout(io.StringIO()):
             traci.init(port, numRetries=100, label=label, proc=self.proc, doSwitch=False)
         self.conn = traci.getConnection(label)
+        self.origin = net_origin(self.conn.simulation.getNetBoundary())
         self.tracks: dict[str, Track] = {}
         self.order: list[str] = []
         self.next_agent = 1
@@ -156,14 +170,23 @@ class TraciSim:
 
     # ---- map ---------------------------------------------------------------------------------
 
+    def local(self, x: float, y: float) -> tuple[float, float]:
+        """World → local frame, in float64 (`Origin::local`)."""
+        return x - self.origin[0], y - self.origin[1]
+
+    def world(self, x: float, y: float) -> tuple[float, float]:
+        """Local frame → world (`Origin::world`)."""
+        return x + self.origin[0], y + self.origin[1]
+
     def road_map(self) -> RoadMap:
         """Every lane (internal ones included) and traffic light, as the bridge uploads them."""
         ln = self.conn.lane
         lanes = []
         for lid in ln.getIDList():
             links = [(lk[0], lk[4], bool(lk[1])) for lk in ln.getLinks(lid, True)]
+            shape = [self.local(x, y) for x, y in ln.getShape(lid)]
             lanes.append(RawLane(lid, ln.getEdgeID(lid), ln.getMaxSpeed(lid), ln.getWidth(lid),
-                                 ln.getLength(lid), list(ln.getShape(lid)), links))
+                                 ln.getLength(lid), shape, links))
         tl = self.conn.trafficlight
         tls = {t: [list(c) for c in tl.getControlledLinks(t)] for t in tl.getIDList()}
         self.map = RoadMap(lanes, tls)
@@ -200,7 +223,7 @@ class TraciSim:
                 t.x, t.y, t.heading, t.speed, t.accel, t.yaw_rate = t.next
                 t.next = None
             else:
-                px, py = r[tc.VAR_POSITION]
+                px, py = self.local(*r[tc.VAR_POSITION])
                 prev_x, prev_y, prev_h, prev_v = t.x, t.y, t.heading, t.speed
                 t.x, t.y = f32(px), f32(py)
                 t.heading = heading_from_sumo(r[tc.VAR_ANGLE])[()]
@@ -311,7 +334,8 @@ class TraciSim:
                     t.reroute_to = route[-1]
                 keep = KEEP_ROUTE_EXACT_ANYWHERE
             try:
-                veh.moveToXY(t.sumo_id, "", -1, float(nx[k]), float(ny[k]), sumo_angle(nh[k]), keep,
+                wx, wy = self.world(float(nx[k]), float(ny[k]))
+                veh.moveToXY(t.sumo_id, "", -1, wx, wy, sumo_angle(nh[k]), keep,
                              MATCH_THRESHOLD_M)
                 veh.setSpeed(t.sumo_id, float(nv[k]))
                 placed += 1
