@@ -325,18 +325,7 @@ fn an_exported_model_drives_sumo_through_the_daemon_and_its_inputs_are_recorded(
         .map_or_else(|| root().join("build/recorded"), std::path::PathBuf::from);
     let _ = std::fs::remove_dir_all(&rec);
     let model = model("wayformer-untrained.onnx");
-    let _d = Daemon::start(
-        &p,
-        &[
-            "--model",
-            model.to_str().unwrap(),
-            "--record-inputs",
-            rec.to_str().unwrap(),
-            "--record-every",
-            "50",
-        ],
-        &out.join("hilod.log"),
-    );
+    let _d = Daemon::recording(&p, &model, &rec, 50, &[], &out.join("hilod.log"));
     let run_dir = out.join("run");
     let run = run_with_watchdog(
         bridge(&p, &default_scenario(), 300, &run_dir).arg("--no-spawn"),

@@ -24,18 +24,12 @@ fn an_exported_model_answers_every_controlled_agent_and_records_its_inputs() {
     let dir = out_dir("models-answer");
     let rec = dir.join("recorded");
     let model = model("wayformer-untrained.onnx");
-    let _d = Daemon::start(
+    let _d = Daemon::recording(
         &p,
-        &[
-            "--model",
-            model.to_str().unwrap(),
-            "--record-inputs",
-            rec.to_str().unwrap(),
-            "--record-every",
-            "2",
-            "--budget-ms",
-            "1000",
-        ],
+        &model,
+        &rec,
+        2,
+        &["--budget-ms", "1000"],
         &dir.join("hilod.log"),
     );
     let client = Client::connect(&ClientConfig::new(&p, "t-model", 8)).unwrap();

@@ -7,17 +7,10 @@
 mod common;
 
 use common::*;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::Duration;
 
 const STEPS: u64 = 1000;
-
-/// The shipped command-conditioned model.
-fn shipped_model() -> PathBuf {
-    let p = root().join("models/onnx/wayformer-command.onnx");
-    assert!(p.is_file(), "{} missing", p.display());
-    p
-}
 
 /// Runs `scenario` with `model` (or the expert) and checks what every network must give: the
 /// run finishes all its steps, every vehicle is hilo's, no step is late, missed or refused.
@@ -64,7 +57,7 @@ fn drive(test: &str, scenario: &Path, model: Option<&Path>) -> (serde_json::Valu
 
 /// Both controllers on `scenario`; the map's degenerate lanes, if it has any, are `degenerate`.
 fn network(name: &str, scenario: &Path, degenerate: &[&str]) {
-    let model = shipped_model();
+    let model = shipped_model("wayformer-command.onnx");
     for (controller, m) in [("expert", None), ("model", Some(model.as_path()))] {
         let (_, log) = drive(&format!("networks-{name}-{controller}"), scenario, m);
         for lane in degenerate {

@@ -15,7 +15,16 @@ use std::time::Duration;
 const DX: i64 = 450_000;
 const DY: i64 = 5_600_000;
 const STEPS: u64 = 300;
-const RECORD_EVERY: &str = "25";
+const RECORD_EVERY: u64 = 25;
+/// The summary's closed-loop metrics, which must agree.
+const METRICS: [&str; 6] = [
+    "km_driven",
+    "avg_speed_mps",
+    "hard_accel_per_km",
+    "sharp_turn_per_km",
+    "safety_flag_per_km",
+    "collision_per_km",
+];
 /// Largest difference allowed, relative to max(|value|, 1).
 const TOLERANCE: f32 = 1e-4;
 
@@ -24,29 +33,17 @@ fn python() -> PathBuf {
     std::env::var_os("HILO_PYTHON").map_or_else(|| root().join(".venv/bin/python3"), PathBuf::from)
 }
 
-/// The shipped command-conditioned model.
-fn shipped_model() -> PathBuf {
-    let p = root().join("models/onnx/wayformer-command.onnx");
-    assert!(p.is_file(), "{} missing", p.display());
-    p
-}
-
 /// Runs `scenario` closed loop with its own hilod recording inputs under `out/inputs`.
 fn drive(test: &str, scenario: &Path, out: &Path) -> serde_json::Value {
     let p = prefix(test);
     std::fs::create_dir_all(out).unwrap();
     let inputs = out.join("inputs");
-    let model = shipped_model();
-    let _daemon = Daemon::start(
+    let _daemon = Daemon::recording(
         &p,
-        &[
-            "--model",
-            model.to_str().unwrap(),
-            "--record-inputs",
-            inputs.to_str().unwrap(),
-            "--record-every",
-            RECORD_EVERY,
-        ],
+        &shipped_model("wayformer-command.onnx"),
+        &inputs,
+        RECORD_EVERY,
+        &[],
         &out.join("hilod.log"),
     );
     let run = run_with_watchdog(
@@ -145,14 +142,7 @@ fn a_network_moved_to_utm_coordinates_gives_the_same_features_controls_and_metri
         "controls differ by {controls} (relative)"
     );
 
-    for key in [
-        "km_driven",
-        "avg_speed_mps",
-        "hard_accel_per_km",
-        "sharp_turn_per_km",
-        "safety_flag_per_km",
-        "collision_per_km",
-    ] {
+    for key in METRICS {
         let (a, b) = (home[key].as_f64().unwrap(), far[key].as_f64().unwrap());
         assert!(
             (a - b).abs() <= 1e-6 * a.abs().max(1.0),

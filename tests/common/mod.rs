@@ -62,6 +62,13 @@ pub fn resco(name: &str) -> PathBuf {
     PathBuf::from(format!("resco:{name}"))
 }
 
+/// A model shipped in `models/onnx/` (e.g. `wayformer-command.onnx`).
+pub fn shipped_model(name: &str) -> PathBuf {
+    let p = root().join("models/onnx").join(name);
+    assert!(p.is_file(), "{} missing", p.display());
+    p
+}
+
 /// An exported model for the tests (from `make models`).
 pub fn model(name: &str) -> PathBuf {
     let dir =
@@ -156,6 +163,29 @@ impl Daemon {
                 self.log_text()
             );
         }
+    }
+
+    /// Starts `hilod` with `model`, writing the model inputs and outputs of every `every`-th
+    /// step under `dir` (`--record-inputs`), plus `args`.
+    pub fn recording(
+        prefix: &str,
+        model: &Path,
+        dir: &Path,
+        every: u64,
+        args: &[&str],
+        log: &Path,
+    ) -> Daemon {
+        let every = every.to_string();
+        let mut all = vec![
+            "--model",
+            model.to_str().expect("a UTF-8 model path"),
+            "--record-inputs",
+            dir.to_str().expect("a UTF-8 record folder"),
+            "--record-every",
+            &every,
+        ];
+        all.extend_from_slice(args);
+        Daemon::start(prefix, &all, log)
     }
 
     pub fn log_text(&self) -> String {
