@@ -563,7 +563,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="recorded hilo.dataset.v1 folder for the open-loop ADE (not trained on)")
     p.add_argument("--scenarios", default="grid=build/scenarios/grid/grid.sumocfg,"
                    "bologna_acosta=scenarios/third_party/bologna_acosta/run.sumocfg",
-                   help="NAME=SUMOCFG[,NAME=SUMOCFG...]")
+                   help="NAME=SCENARIO[,NAME=SCENARIO...], each as hilo-sumo --scenario takes it "
+                        "(a .sumocfg, a folder with one, or resco:NAME)")
     p.add_argument("--bin-dir", type=Path, default=Path("target/release"), help="hilo-sumo and hilod")
     p.add_argument("--run-timeout-s", type=float, default=3600.0, help="most seconds one run may take")
     p.add_argument("--skip-closed-loop", action="store_true",
@@ -611,7 +612,8 @@ def _main(args: argparse.Namespace) -> int:
                 raise EvalError(f"{args.bin_dir / tool} does not exist "
                                 "(build with `make build`, or pass --bin-dir)")
         for name, path in scenarios:
-            if not Path(path).is_file():
+            # `resco:NAME` is resolved (or refused, with the names there are) by hilo-sumo.
+            if not path.startswith("resco:") and not Path(path).exists():
                 raise EvalError(f"scenario {name}: {path} does not exist")
     if not os.environ.get("SUMO_HOME") and _sumo_home():
         os.environ["SUMO_HOME"] = _sumo_home()
