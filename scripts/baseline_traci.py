@@ -3,7 +3,7 @@
 
 Every step it reads the scene from SUMO over TraCI, builds the model's inputs in numpy, runs the
 same ONNX model through onnxruntime in Python and places every vehicle where the first control
-takes it, then steps SUMO. It is the baseline of issue 4 item 3: what a `hilo-sumo run
+takes it, then steps SUMO. It is the Python baseline of the benchmark: what a `hilo-sumo run
 --control all --model M` step costs when done the obvious way, and `scripts/test_baseline.py`
 checks that it computes the same thing.
 

@@ -1,4 +1,4 @@
-//! Transport comparison (issue 4, item 2): the same step payloads and the same server loop over
+//! Transport comparison: the same step payloads and the same server loop over
 //! iceoryx2, a Unix domain socket and TCP loopback, round-trip latency side by side, and what the
 //! way the server waits costs CPU-bound work running beside it.
 //!

@@ -241,7 +241,7 @@ mod tests {
     use super::*;
 
     #[test]
-    fn the_issue_s_command_line_parses() {
+    fn the_readme_s_command_line_parses() {
         let cli = Cli::try_parse_from([
             "hilo-sumo",
             "run",
