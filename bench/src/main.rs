@@ -17,6 +17,7 @@ use hilo_bench::run::{DaemonSpec, RunResult, RunSpec};
 use hilo_bench::{baseline, platform, sumo_run, transport};
 use hilo_bridge::map::RoadMap;
 use hilo_bridge::python;
+use hilo_bridge::scenario::Scenario;
 use hilo_bridge::sumo::{ReadPath, Sumo, SumoOptions};
 use pyo3::Python;
 use serde_json::json;
@@ -27,9 +28,10 @@ use std::path::{Path, PathBuf};
 #[derive(Debug, Parser)]
 #[command(name = "hilo-bench", version, about)]
 struct Args {
-    /// SUMO scenario whose map the synthetic scenes use (and that the sumo and baseline parts run).
-    #[arg(long, default_value = "build/scenarios/grid/grid.sumocfg")]
-    scenario: PathBuf,
+    /// SUMO scenario whose map the synthetic scenes use (and that the sumo and baseline parts
+    /// run), as `hilo-sumo --scenario` takes it: a .sumocfg, a folder with one, or `resco:NAME`.
+    #[arg(long, default_value = "build/scenarios/grid/grid.sumocfg", value_parser = parse_scenario)]
+    scenario: Scenario,
     /// Agents per synthetic scene, one session each (comma separated).
     #[arg(long, value_delimiter = ',', default_value = "100,300,1000,3000")]
     agents: Vec<usize>,
@@ -115,13 +117,9 @@ fn main() -> Result<()> {
     if !args.model.is_file() {
         bail!("no model at {}", args.model.display());
     }
-    let scenario_name = args
-        .scenario
-        .file_stem()
-        .map(|s| s.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    eprintln!("[bench] map of {}", args.scenario.display());
-    let (lanes, map) = load_map(&args.scenario, &args.out.join("map-sumo"))?;
+    let scenario_name = args.scenario.name();
+    eprintln!("[bench] map of {}", args.scenario);
+    let (scenario, lanes, map) = load_map(&args.scenario, &args.out.join("map-sumo"))?;
     eprintln!(
         "[bench] {} lanes ({} internal), {} signal slots",
         map.stats.lanes, map.stats.internal_lanes, map.stats.signal_slots
@@ -237,7 +235,7 @@ fn main() -> Result<()> {
         let r = sumo_run::run(&sumo_run::SumoRun {
             hilo_sumo: hilo_sumo.clone(),
             hilod: daemon.hilod.clone(),
-            scenario: args.scenario.clone(),
+            scenario: scenario.clone(),
             model: args.model.clone(),
             steps: args.sumo_steps,
             budget_ms: args.budget_ms,
@@ -276,7 +274,7 @@ fn main() -> Result<()> {
                 hilo: sumo_run::SumoRun {
                     hilo_sumo,
                     hilod: daemon.hilod.clone(),
-                    scenario: args.scenario.clone(),
+                    scenario: scenario.clone(),
                     model: args.model.clone(),
                     steps: args.baseline_steps,
                     budget_ms: args.budget_ms,
@@ -289,7 +287,7 @@ fn main() -> Result<()> {
         None
     };
     let report = json!({
-        "scenario": args.scenario,
+        "scenario": scenario,
         "budget_ms": args.budget_ms,
         "machine": machine(),
         "wake_jitter": jitter_idle,
@@ -307,16 +305,21 @@ fn main() -> Result<()> {
     Ok(())
 }
 
-/// The scenario's lanes and map upload, read through libsumo (SUMO is started and closed).
-fn load_map(scenario: &Path, out: &Path) -> Result<(Vec<hilo_bridge::map::LaneRaw>, RoadMap)> {
+/// A scenario's `.sumocfg`, lanes and map upload.
+type LoadedMap = (PathBuf, Vec<hilo_bridge::map::LaneRaw>, RoadMap);
+
+/// Resolves the scenario and reads its lanes and map upload through libsumo (SUMO is started and
+/// closed).
+fn load_map(scenario: &Scenario, out: &Path) -> Result<LoadedMap> {
     Python::initialize();
     Python::attach(|py| -> Result<_> {
         let venv = python::find_venv(None);
         python::prepare(py, venv.as_deref())?;
+        let config = scenario.resolve(py)?;
         let mut sumo = Sumo::start(
             py,
             &SumoOptions {
-                config: scenario.to_path_buf(),
+                config: config.clone(),
                 dt: 0.1,
                 seed: 1,
                 output_dir: out.to_path_buf(),
@@ -328,7 +331,7 @@ fn load_map(scenario: &Path, out: &Path) -> Result<(Vec<hilo_bridge::map::LaneRa
         let tls = sumo.traffic_lights(py)?;
         sumo.close(py)?;
         let map = RoadMap::build(&lanes, &tls)?;
-        Ok((lanes, map))
+        Ok((config, lanes, map))
     })
 }
 
@@ -373,4 +376,8 @@ fn plot(python: &Path, json: &Path, png: &Path) {
             python.display()
         ),
     }
+}
+
+fn parse_scenario(s: &str) -> std::result::Result<Scenario, String> {
+    s.parse()
 }
