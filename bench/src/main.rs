@@ -30,7 +30,7 @@ use std::path::{Path, PathBuf};
 struct Args {
     /// SUMO scenario whose map the synthetic scenes use (and that the sumo and baseline parts
     /// run), as `hilo-sumo --scenario` takes it: a .sumocfg, a folder with one, or `resco:NAME`.
-    #[arg(long, default_value = "build/scenarios/grid/grid.sumocfg", value_parser = parse_scenario)]
+    #[arg(long, default_value = "build/scenarios/grid/grid.sumocfg")]
     scenario: Scenario,
     /// Agents per synthetic scene, one session each (comma separated).
     #[arg(long, value_delimiter = ',', default_value = "100,300,1000,3000")]
@@ -376,8 +376,4 @@ fn plot(python: &Path, json: &Path, png: &Path) {
             python.display()
         ),
     }
-}
-
-fn parse_scenario(s: &str) -> std::result::Result<Scenario, String> {
-    s.parse()
 }

@@ -37,8 +37,7 @@ pub struct RecordArgs {
     #[arg(
         long,
         env = "HILO_SCENARIO",
-        default_value = "build/scenarios/grid/grid.sumocfg",
-        value_parser = parse_scenario
+        default_value = "build/scenarios/grid/grid.sumocfg"
     )]
     pub scenario: Scenario,
     /// Steps to run.
@@ -148,8 +147,7 @@ pub struct RunArgs {
     #[arg(
         long,
         env = "HILO_SCENARIO",
-        default_value = "build/scenarios/grid/grid.sumocfg",
-        value_parser = parse_scenario
+        default_value = "build/scenarios/grid/grid.sumocfg"
     )]
     pub scenario: Scenario,
     /// Steps to run.
@@ -215,10 +213,6 @@ pub struct RunArgs {
     /// Record mode (set by `hilo-sumo record`).
     #[arg(skip)]
     pub record: Option<RecordSpec>,
-}
-
-fn parse_scenario(s: &str) -> Result<Scenario, String> {
-    s.parse()
 }
 
 fn parse_control(s: &str) -> Result<ControlSpec, String> {

@@ -11,7 +11,7 @@
 
 use hilo_wire::client::{self, Client, PendingControl, PendingStep};
 use hilo_wire::service::{Ipc, ServiceNames};
-use hilo_wire::{AgentState, ErrorCode, MapElement, SessionConfig, Status, read_str};
+use hilo_wire::{AgentState, ErrorCode, MapElement, Origin, SessionConfig, Status, read_str};
 use iceoryx2::prelude::*;
 use std::time::{Duration, Instant};
 
@@ -36,7 +36,7 @@ pub struct ClientConfig {
     /// Seed of the session.
     pub seed: u32,
     /// World coordinates of the session's origin, m: every position sent is relative to it.
-    pub origin: (f64, f64),
+    pub origin: Origin,
     /// Budget to use when the daemon does not state one.
     pub budget: Duration,
     /// Extra wait past the budget before falling back.
@@ -229,8 +229,8 @@ impl DaemonClient {
             signal_slots: self.cfg.signal_slots,
             dt: self.cfg.dt,
             seed: self.cfg.seed,
-            origin_x: self.cfg.origin.0,
-            origin_y: self.cfg.origin.1,
+            origin_x: self.cfg.origin.x,
+            origin_y: self.cfg.origin.y,
         }
     }
 

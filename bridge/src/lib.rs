@@ -7,8 +7,8 @@
 //! (the map upload and signal slots), [`scene`] (agent states), [`selection`] (which vehicles hilo
 //! controls), [`client`] (the daemon connection), [`control`] (applying controls), [`footprint`]
 //! and [`metrics`] (the closed-loop metrics), [`summary`] (result files), [`spawn`] (starting the
-//! daemon), [`scenario`] (what `--scenario` names), [`run`] (the stepping loop), [`record`] (the dataset manifest) and [`cli`] (the command
-//! line).
+//! daemon), [`scenario`] (what `--scenario` names), [`run`] (the stepping loop), [`record`] (the
+//! dataset manifest) and [`cli`] (the command line).
 //!
 //! ```
 //! use hilo_bridge::footprint::{Footprint, time_to_collision};

@@ -187,7 +187,7 @@ impl Loop {
                 map_len: map.elements.len(),
                 dt: args.dt as f32,
                 seed: args.seed as u32,
-                origin: (sumo.origin().x, sumo.origin().y),
+                origin: sumo.origin(),
                 budget: Duration::from_millis(args.budget_ms),
                 grace: Duration::from_millis(args.grace_ms),
                 probe_interval: Duration::from_millis(500),

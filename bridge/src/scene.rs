@@ -2,10 +2,10 @@
 //! [`AgentState`] rows of a step request and the samples of the metrics.
 //!
 //! For a vehicle hilo drove in the last step, the bridge's own integrated pose is the truth (after
-//! `moveToXY` SUMO's speed and acceleration are not the vehicle's: docs/architecture.md pitfall); lane and
-//! lane position still come from SUMO. For every other vehicle (SUMO-driven, or hilo's after a
-//! fallback step) the pose is re-synced from SUMO and acceleration and yaw rate are differences
-//! over one step.
+//! `moveToXY` SUMO's speed and acceleration are not the vehicle's: docs/architecture.md, pitfalls);
+//! lane and lane position still come from SUMO. For every other vehicle (SUMO-driven, or hilo's
+//! after a fallback step) the pose is re-synced from SUMO and acceleration and yaw rate are
+//! differences over one step.
 
 use crate::footprint::Footprint;
 use crate::metrics::Sample;
