@@ -344,8 +344,10 @@ mod tests {
                     to: to.into(),
                     via: via.into(),
                     priority: true,
+                    yields_to: Vec::new(),
                 })
                 .collect(),
+            internal_foes: Vec::new(),
         }
     }
 

@@ -442,7 +442,7 @@ impl BenchScene {
                 .iter()
                 .map(|a| (a.error == ErrorCode::None).then(|| Vector2::new(a.state.x, a.state.y))),
         );
-        self.tracks.build(&sess.map, &sess.agents);
+        self.tracks.build(&sess.map, &sess.agents, &sess.signals);
         self.situations.clear();
         let scene = situation::Scene {
             map: &sess.map,

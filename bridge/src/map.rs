@@ -10,8 +10,8 @@
 //! has link indices; the slot of a connection is `base(tls) + link index`.
 
 use hilo_wire::{
-    LANE_INTERNAL, LINK_PRIORITY, MAX_SIGNAL_SLOTS, MapElement, NEIGHBOUR_LEFT, NEIGHBOUR_RIGHT,
-    NONE_U32,
+    FOE_YIELD, LANE_INTERNAL, LINK_PRIORITY, MAX_SIGNAL_SLOTS, MapElement, NEIGHBOUR_LEFT,
+    NEIGHBOUR_RIGHT, NONE_U32,
 };
 use std::collections::HashMap;
 
@@ -32,6 +32,9 @@ pub struct LaneRaw {
     pub shape: Vec<(f64, f64)>,
     /// Outgoing connections.
     pub links: Vec<LaneLink>,
+    /// Internal lanes of the same junction whose paths conflict with this one (internal lanes
+    /// only; SUMO's `lane.getInternalFoes`).
+    pub internal_foes: Vec<String>,
 }
 
 /// One outgoing connection of a lane.
@@ -43,6 +46,9 @@ pub struct LaneLink {
     pub via: String,
     /// Whether the connection has right of way.
     pub priority: bool,
+    /// The lanes whose connections this one gives way to (SUMO's `lane.getFoes`: the junction
+    /// logic's response).
+    pub yields_to: Vec<String>,
 }
 
 /// A traffic light as read from SUMO.
@@ -127,6 +133,48 @@ pub enum MapError {
     TooManySignals(u32),
 }
 
+/// The junction logic of every internal lane: its conflicting internal lanes, each with whether
+/// it gives way. An internal lane is entered by one connection (from the lane before it, through
+/// it or straight to it); it gives way to a foe when the lane before the foe is one whose
+/// connections that entering connection yields to.
+fn foes(lanes: &[LaneRaw]) -> HashMap<&str, Vec<(&str, bool)>> {
+    // internal lane → (lane before it, the lanes its entering connection yields to)
+    let mut entered: HashMap<&str, (&str, &[String])> = HashMap::new();
+    for l in lanes {
+        for link in &l.links {
+            let into = if link.via.is_empty() {
+                &link.to
+            } else {
+                &link.via
+            };
+            if into.starts_with(':') {
+                entered
+                    .entry(into.as_str())
+                    .or_insert((l.id.as_str(), link.yields_to.as_slice()));
+            }
+        }
+    }
+    let mut out = HashMap::new();
+    for l in lanes.iter().filter(|l| !l.internal_foes.is_empty()) {
+        let Some(&(_, yields_to)) = entered.get(l.id.as_str()) else {
+            continue;
+        };
+        let list = l
+            .internal_foes
+            .iter()
+            .map(|f| {
+                let before = entered.get(f.as_str()).map(|&(b, _)| b);
+                let yields = yields_to
+                    .iter()
+                    .any(|y| y == f || before.is_some_and(|b| b == y));
+                (f.as_str(), yields)
+            })
+            .collect();
+        out.insert(l.id.as_str(), list);
+    }
+    out
+}
+
 /// Counts of what the map holds.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
 pub struct MapStats {
@@ -140,6 +188,8 @@ pub struct MapStats {
     pub successors: usize,
     /// Neighbour records.
     pub neighbours: usize,
+    /// Foe records (conflicts between internal lanes).
+    pub foes: usize,
     /// Traffic lights.
     pub traffic_lights: usize,
     /// Signal slots.
@@ -159,14 +209,23 @@ pub struct RoadMap {
     pub internal: Vec<bool>,
     /// Signal slot numbering.
     pub slots: SignalSlots,
+    /// (lane, approached lane) → the internal lane of their connection.
+    vias: HashMap<(u32, u32), u32>,
     /// The upload, in protocol order.
     pub elements: Vec<MapElement>,
     /// Counts.
     pub stats: MapStats,
 }
 
+impl RoadMap {
+    /// The internal lane through which `from` connects to `to`, if they connect through one.
+    pub fn via(&self, from: u32, to: u32) -> Option<u32> {
+        self.vias.get(&(from, to)).copied()
+    }
+}
+
 /// SUMO's index of a lane within its edge (the number after the last `_`).
-fn lane_number(id: &str) -> Option<u32> {
+pub fn lane_number(id: &str) -> Option<u32> {
     id.rsplit_once('_').and_then(|(_, n)| n.parse().ok())
 }
 
@@ -198,6 +257,8 @@ impl RoadMap {
             signal_slots: slots.total(),
             ..MapStats::default()
         };
+        let foes = foes(lanes);
+        let mut vias = HashMap::new();
         let mut elements = Vec::new();
         for (i, l) in lanes.iter().enumerate() {
             let internal = l.id.starts_with(':');
@@ -224,6 +285,11 @@ impl RoadMap {
                 let Some(&succ) = index.get(next) else {
                     continue;
                 };
+                if let Some(&to) = index.get(&link.to)
+                    && !link.via.is_empty()
+                {
+                    vias.insert((i as u32, to), succ);
+                }
                 let flags = if link.priority { LINK_PRIORITY } else { 0 };
                 elements.push(MapElement::successor(
                     succ,
@@ -231,6 +297,12 @@ impl RoadMap {
                     flags,
                 ));
                 stats.successors += 1;
+            }
+            for &(foe, yields) in foes.get(l.id.as_str()).into_iter().flatten() {
+                if let Some(&f) = index.get(foe) {
+                    elements.push(MapElement::foe(f, if yields { FOE_YIELD } else { 0 }));
+                    stats.foes += 1;
+                }
             }
             if let (Some(n), Some(same_edge)) = (lane_number(&l.id), by_edge.get(l.edge.as_str())) {
                 if let Some(&left) = same_edge.get(&(n + 1)) {
@@ -249,6 +321,7 @@ impl RoadMap {
             lengths: lanes.iter().map(|l| l.length as f32).collect(),
             internal: lanes.iter().map(|l| l.id.starts_with(':')).collect(),
             slots,
+            vias,
             elements,
             stats,
         })
@@ -284,8 +357,10 @@ mod tests {
                     to: to.into(),
                     via: via.into(),
                     priority,
+                    yields_to: Vec::new(),
                 })
                 .collect(),
+            internal_foes: Vec::new(),
         }
     }
 
@@ -339,6 +414,48 @@ mod tests {
         assert_eq!((succ[1].index, succ[1].slot, succ[1].flags), (3, 1, 0));
         assert_eq!((succ[2].index, succ[2].slot), (4, NONE_U32));
         assert_eq!(m.stats.successors, 4);
+    }
+
+    #[test]
+    fn internal_lanes_carry_their_conflicts_and_who_gives_way() {
+        // A crossroads: w_0 → e_0 through :J_0_0 (major), s_0 → n_0 through :J_1_0, which gives
+        // way to w_0's connection (SUMO's getFoes names w_0); both internal lanes conflict.
+        let mut lanes = vec![
+            lane("w_0", "w", &[("e_0", ":J_0_0", true)]),
+            lane("s_0", "s", &[("n_0", ":J_1_0", false)]),
+            lane(":J_0_0", ":J_0", &[("e_0", "", true)]),
+            lane(":J_1_0", ":J_1", &[("n_0", "", true)]),
+            lane("e_0", "e", &[]),
+            lane("n_0", "n", &[]),
+        ];
+        lanes[1].links[0].yields_to = vec!["w_0".into()];
+        lanes[2].internal_foes = vec![":J_1_0".into()];
+        lanes[3].internal_foes = vec![":J_0_0".into()];
+        let m = RoadMap::build(&lanes, &[]).unwrap();
+        assert_eq!(m.stats.foes, 2);
+        let foes_of = |lane: &str| -> Vec<(u32, u32)> {
+            let i = m.index[lane] as usize;
+            let start = m
+                .elements
+                .iter()
+                .position(|e| e.kind == MapElementKind::Lane as u32 && e.index == i as u32)
+                .unwrap();
+            m.elements[start + 1..]
+                .iter()
+                .take_while(|e| e.kind != MapElementKind::Lane as u32)
+                .filter(|e| e.kind == MapElementKind::Foe as u32)
+                .map(|e| (e.index, e.flags))
+                .collect()
+        };
+        assert_eq!(foes_of(":J_0_0"), vec![(m.index[":J_1_0"], 0)]);
+        assert_eq!(foes_of(":J_1_0"), vec![(m.index[":J_0_0"], FOE_YIELD)]);
+        assert!(foes_of("w_0").is_empty());
+        // The connections' internal lanes, for routes built from lane sequences.
+        assert_eq!(
+            m.via(m.index["w_0"], m.index["e_0"]),
+            Some(m.index[":J_0_0"])
+        );
+        assert_eq!(m.via(m.index["w_0"], m.index["n_0"]), None);
     }
 
     #[test]

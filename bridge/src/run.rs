@@ -166,9 +166,10 @@ impl Loop {
         drop(lanes);
         let tls_handles = sumo.tls_handles(py, &map.slots);
         tracing::info!(
-            "map: {} lanes ({} internal), {} traffic lights, {} signal slots, {} records",
+            "map: {} lanes ({} internal, {} conflicts between them), {} traffic lights, {} signal slots, {} records",
             map.stats.lanes,
             map.stats.internal_lanes,
+            map.stats.foes,
             map.stats.traffic_lights,
             map.stats.signal_slots,
             map.elements.len()
@@ -352,8 +353,8 @@ impl Loop {
             });
             for i in 0..scene.stale_routes().len() {
                 let agent = scene.stale_routes()[i];
-                let n = sumo.route_ahead(py, agent, &map.index, &mut route)?;
                 let lane = scene.track(agent).map_or(NONE_U32, |t| t.state.lane);
+                let n = sumo.route_ahead(py, agent, lane, &map, &mut route)?;
                 let final_edge = n == 0 && map.internal.get(lane as usize) == Some(&false);
                 scene.set_route(agent, &route, n, final_edge);
             }

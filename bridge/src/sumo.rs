@@ -10,7 +10,7 @@
 //! the network's [`Origin`] (the centre of its bounding box), taken in f64, so that nothing
 //! downstream loses precision on a georeferenced network far from (0, 0).
 
-use crate::map::{LaneLink, LaneRaw, TlsRaw};
+use crate::map::{LaneLink, LaneRaw, RoadMap, TlsRaw, lane_number};
 use hilo_wire::{NONE_U32, Origin, ROUTE_LANES};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyString, PyTuple};
@@ -268,6 +268,7 @@ struct Funcs {
     subscribe: Py<PyAny>,
     all_subscriptions: Py<PyAny>,
     next_links: Py<PyAny>,
+    best_lanes: Py<PyAny>,
     move_to_xy: Py<PyAny>,
     remove: Py<PyAny>,
     route: Py<PyAny>,
@@ -364,6 +365,7 @@ impl Sumo {
                 subscribe: get(&l, "vehicle_subscribe")?,
                 all_subscriptions: get(&l, "vehicle_getAllSubscriptionResults")?,
                 next_links: get(&l, "vehicle_getNextLinks")?,
+                best_lanes: get(&l, "vehicle_getBestLanes")?,
                 move_to_xy: get(&l, "vehicle_moveToXY")?,
                 remove: get(&l, "vehicle_remove")?,
                 route: get(&l, "vehicle_getRoute")?,
@@ -643,17 +645,26 @@ impl Sumo {
     /// The next lanes ahead of `agent` on its route (for each upcoming link: the internal `via`
     /// lane, then the approached lane), as map indices, at most [`ROUTE_LANES`]. Returns how many
     /// entries of `out` are valid.
+    ///
+    /// They continue SUMO's best lane of the vehicle's edge (`getBestLanes`: the lane from which
+    /// the route goes on furthest without a lane change). When that is not the vehicle's own lane
+    /// `lane`, the route starts from another lane of the edge and the daemon sees the lane change
+    /// the route needs as soon as the vehicle is on the edge, not where the lane ends.
     pub fn route_ahead(
         &self,
         py: Python<'_>,
         agent: u64,
-        lanes: &HashMap<String, u32>,
+        lane: u32,
+        map: &RoadMap,
         out: &mut [u32; ROUTE_LANES],
     ) -> Result<u32, SumoError> {
         out.fill(NONE_U32);
         let Some(v) = self.vehicles.get(&agent) else {
             return Ok(0);
         };
+        if let Some(n) = self.best_lane_route(py, v, lane, map, out)? {
+            return Ok(n);
+        }
         let links = self
             .f
             .next_links
@@ -676,13 +687,66 @@ impl Sumo {
                 if n == ROUTE_LANES {
                     return Ok(n as u32);
                 }
-                if let Some(&i) = lanes.get(&lane) {
+                if let Some(&i) = map.index.get(&lane) {
                     out[n] = i;
                     n += 1;
                 }
             }
         }
         Ok(n as u32)
+    }
+
+    /// The route ahead from the best lane of the vehicle's edge, when that is another lane than
+    /// its own `lane`; `None` when it is its own lane (or SUMO has no best lanes for it).
+    fn best_lane_route(
+        &self,
+        py: Python<'_>,
+        v: &VehicleInfo,
+        lane: u32,
+        map: &RoadMap,
+        out: &mut [u32; ROUTE_LANES],
+    ) -> Result<Option<u32>, SumoError> {
+        let Some(own) = map.names.get(lane as usize) else {
+            return Ok(None);
+        };
+        let best = self
+            .f
+            .best_lanes
+            .bind(py)
+            .call1((v.handle.bind(py),))
+            .ctx("getBestLanes")?;
+        // (laneID, length, occupation, offset, allowsContinuation, nextLanes)
+        let best: Vec<(String, f64, f64, i32, bool, Vec<String>)> =
+            best.extract().ctx("getBestLanes")?;
+        let Some(mine) = best.iter().find(|b| &b.0 == own) else {
+            return Ok(None);
+        };
+        if mine.3 == 0 {
+            return Ok(None);
+        }
+        // The lane `offset` lanes over (SUMO numbers lanes from the right, offset > 0 is left).
+        let Some(target) = lane_number(own)
+            .and_then(|k| k.checked_add_signed(mine.3))
+            .and_then(|k| best.iter().find(|b| lane_number(&b.0) == Some(k)))
+        else {
+            return Ok(None);
+        };
+        let mut n = 0usize;
+        let lanes: Vec<u32> = target
+            .5
+            .iter()
+            .filter_map(|l| map.index.get(l).copied())
+            .collect();
+        for w in lanes.windows(2) {
+            for l in map.via(w[0], w[1]).into_iter().chain([w[1]]) {
+                if n == ROUTE_LANES {
+                    return Ok(Some(n as u32));
+                }
+                out[n] = l;
+                n += 1;
+            }
+        }
+        Ok((n > 0).then_some(n as u32))
     }
 
     /// Places `agent` at the exact pose and sets its speed (see [`Placement`]).
@@ -879,11 +943,17 @@ impl Sumo {
             let mut links = Vec::new();
             for link in call("getLinks")?.try_iter().ctx("lane.getLinks")? {
                 let link = link.ctx("lane.getLinks")?;
+                let to: String = link
+                    .get_item(0)
+                    .and_then(|v| v.extract())
+                    .ctx("lane.getLinks")?;
+                let yields_to: Vec<String> = l
+                    .call_method1("getFoes", (&id, &to))
+                    .and_then(|v| v.extract())
+                    .ctx("lane.getFoes")?;
                 links.push(LaneLink {
-                    to: link
-                        .get_item(0)
-                        .and_then(|v| v.extract())
-                        .ctx("lane.getLinks")?,
+                    yields_to,
+                    to,
                     priority: link
                         .get_item(1)
                         .and_then(|v| v.extract())
@@ -894,7 +964,15 @@ impl Sumo {
                         .ctx("lane.getLinks")?,
                 });
             }
+            let internal_foes: Vec<String> = if id.starts_with(':') {
+                call("getInternalFoes")?
+                    .extract()
+                    .ctx("lane.getInternalFoes")?
+            } else {
+                Vec::new()
+            };
             lanes.push(LaneRaw {
+                internal_foes,
                 edge: call("getEdgeID")?.extract().ctx("lane.getEdgeID")?,
                 speed_limit: call("getMaxSpeed")?.extract().ctx("lane.getMaxSpeed")?,
                 width: call("getWidth")?.extract().ctx("lane.getWidth")?,

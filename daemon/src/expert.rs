@@ -16,6 +16,9 @@ const STANLEY_SOFT: f32 = 1.0;
 /// Largest steering share of the cross-track term (keeps lane changes gentle), rad.
 const MAX_CROSS_TRACK: f32 = 0.25;
 
+/// Arc length over which the path's curvature is measured, m.
+const CURVATURE_BASE: f32 = 2.0;
+
 /// Largest change of yaw rate in one step, rad/s.
 const MAX_YAW_CHANGE: f32 = 0.08;
 
@@ -26,7 +29,7 @@ pub struct Idm {
     pub a_max: f32,
     /// Comfortable deceleration, m/s².
     pub b: f32,
-    /// Standstill gap, m.
+    /// Standstill gap behind a vehicle, m.
     pub s0: f32,
     /// Time headway, s.
     pub headway: f32,
@@ -35,47 +38,87 @@ pub struct Idm {
 impl Default for Idm {
     fn default() -> Self {
         Self {
-            a_max: 1.8,
-            b: 2.5,
-            s0: 2.0,
-            headway: 1.2,
+            a_max: 2.6,
+            b: 4.5,
+            s0: 2.5,
+            headway: 0.8,
+        }
+    }
+}
+
+/// Speed up to which a vehicle drives up to where it is to stop, m/s.
+const STOP_APPROACH: f32 = 5.0;
+
+/// A commanded speed below this is a plan to stop, m/s.
+const STOP_TARGET: f32 = 0.5;
+
+/// Standstill gap before a line (a stop line, a give-way point, the end of a lane), m.
+pub const LINE_STANDSTILL: f32 = 1.0;
+
+/// Something to stay behind: a vehicle, or a line to stop at.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Obstacle {
+    /// Distance from the front bumper, m (≥ 0).
+    pub gap: f32,
+    /// Its speed along the path, m/s.
+    pub speed: f32,
+    /// The gap to keep when standing behind it, m.
+    pub standstill: f32,
+}
+
+impl Obstacle {
+    /// A standing line `d` metres ahead.
+    pub fn line(d: f32) -> Self {
+        Self {
+            gap: d.max(0.0),
+            speed: 0.0,
+            standstill: LINE_STANDSTILL,
         }
     }
 }
 
 impl Idm {
-    /// Acceleration at speed `v` towards `v0`, with an obstacle `gap` metres ahead moving at `v_lead`.
-    pub fn accel(&self, v: f32, v0: f32, obstacle: Option<(f32, f32)>) -> f32 {
+    /// Acceleration at speed `v` towards `v0`, behind `obstacle`.
+    pub fn accel(&self, v: f32, v0: f32, obstacle: Option<Obstacle>) -> f32 {
         let v0 = v0.max(0.1);
         // Above the desired speed (a lower limit or a curve ahead) slow down comfortably, not with
         // the free-road term's runaway braking.
         let free = (1.0 - (v / v0).powi(4)).max(-self.b / self.a_max);
         let interaction = match obstacle {
-            Some((gap, v_lead)) => {
-                let s_star = self.s0
-                    + (v * self.headway + v * (v - v_lead) / (2.0 * (self.a_max * self.b).sqrt()))
+            Some(o) => {
+                let s_star = o.standstill
+                    + (v * self.headway + v * (v - o.speed) / (2.0 * (self.a_max * self.b).sqrt()))
                         .max(0.0);
-                (s_star / gap.max(0.1)).powi(2)
+                (s_star / o.gap.max(0.1)).powi(2)
             }
             None => 0.0,
         };
         self.a_max * (free - interaction)
     }
+
+    /// The shield's IDM: the expert's acceleration and braking, a shorter gap and headway.
+    pub fn shield() -> Self {
+        Self {
+            s0: 1.0,
+            headway: 0.5,
+            ..Self::default()
+        }
+    }
 }
 
-/// The nearest obstacle ahead as (gap m, speed m/s): the leader, or a standing one — a stop line
-/// at red, a give-way point (crossing traffic first), the end of a lane whose needed lane change
-/// has no gap yet — whichever is nearer.
-fn obstacle(map: &MapIndex, sit: &Situation) -> Option<(f32, f32)> {
-    let mut obstacle = sit.leader.map(|l| (l.gap, l.speed));
-    let lane_end =
-        (sit.change.is_some() && sit.change_blocked).then(|| sit.path.end_of(map, 0) - 2.0);
-    for d in [sit.stop.map(|d| d - 1.0), sit.yield_at, lane_end]
-        .into_iter()
-        .flatten()
-    {
-        let line = (d.max(0.0), 0.0);
-        if obstacle.is_none_or(|(g, _)| line.0 < g) {
+/// The nearest obstacle ahead: the leader, or a line — a stop line at red, a give-way point
+/// (crossing traffic first, or no room behind the junction), the end of a lane whose needed lane
+/// change has no gap yet — whichever is nearer.
+fn obstacle(map: &MapIndex, sit: &Situation, idm: &Idm) -> Option<Obstacle> {
+    let mut obstacle = sit.leader.map(|l| Obstacle {
+        gap: l.gap,
+        speed: l.speed,
+        standstill: idm.s0,
+    });
+    let lane_end = (sit.change.is_some() && sit.change_blocked).then(|| sit.path.end_of(map, 0));
+    for d in [sit.stop, sit.yield_at, lane_end].into_iter().flatten() {
+        let line = Obstacle::line(d);
+        if obstacle.is_none_or(|o| line.gap - line.standstill < o.gap - o.standstill) {
             obstacle = Some(line);
         }
     }
@@ -87,20 +130,17 @@ fn obstacle(map: &MapIndex, sit: &Situation) -> Option<(f32, f32)> {
 /// (a short headway: it intervenes only where a careful driver would already be braking), else
 /// `None`. The model's acceleration is capped at this; its steering is kept.
 pub fn shield(map: &MapIndex, me: &AgentState, sit: &Situation, idm: &Idm) -> Option<f32> {
-    let obstacle = obstacle(map, sit)?;
+    let obstacle = obstacle(map, sit, idm)?;
     let a = idm.accel(me.speed, sit.speed_limit.max(me.speed), Some(obstacle));
     (a < 0.0).then_some(a.max(hilo_wire::kinematics::MIN_ACCEL))
 }
 
-impl Idm {
-    /// The shield's IDM: the expert's acceleration and braking, a shorter gap and headway.
-    pub fn shield() -> Self {
-        Self {
-            s0: 1.0,
-            headway: 0.5,
-            ..Self::default()
-        }
-    }
+/// Where a stop command stops: just past its last waypoint along its path, m ahead.
+fn stop_point(map: &MapIndex, me: &AgentState, cmd: &Command) -> Option<f32> {
+    let [x, y] = cmd.waypoints[cmd.waypoints.len() - 1];
+    let s_here = cmd.path.locate(map, Vector2::new(me.x, me.y), 20.0)?.0;
+    let (s_stop, _) = cmd.path.locate(map, Vector2::new(x, y), 120.0)?;
+    Some(s_stop - s_here + LINE_STANDSTILL)
 }
 
 /// The expert's control for one agent: (acceleration, steering angle).
@@ -112,23 +152,40 @@ pub fn control(
     idm: &Idm,
 ) -> (f32, f32) {
     let v = me.speed;
-    let v0 = if cmd.valid {
-        cmd.target_speed.min(sit.speed_limit)
+    let mut obstacle = obstacle(map, sit, idm);
+    // Changing lanes: the vehicle ahead on the target lane is a leader too.
+    if cmd.valid
+        && matches!(cmd.maneuver, Maneuver::ChangeLeft | Maneuver::ChangeRight)
+        && let Some(l) = sit.change_leader
+        && obstacle.is_none_or(|o| l.gap - idm.s0 < o.gap - o.standstill)
+    {
+        obstacle = Some(Obstacle {
+            gap: l.gap,
+            speed: l.speed,
+            standstill: idm.s0,
+        });
+    }
+    // A stop command stops behind what the situation has ahead, or, with nothing ahead, at the
+    // command's own stopping point: without speeding up towards it, but driving up to it from a
+    // standstill short of it. Any other command sets the speed to keep.
+    let approach = sit.speed_limit.min(v.max(STOP_APPROACH));
+    let v0 = if cmd.valid && cmd.maneuver == Maneuver::Stop {
+        if obstacle.is_none() {
+            obstacle = stop_point(map, me, cmd).map(Obstacle::line);
+        }
+        approach
+    } else if cmd.valid && cmd.target_speed < STOP_TARGET && obstacle.is_some() {
+        // A stop plan under another manoeuvre (a lane change while slowing for a red light):
+        // the obstacle ahead stops it.
+        approach
+    } else if cmd.valid {
+        cmd.target_speed.min(sit.speed_limit).max(0.5)
     } else {
         sit.speed_limit
     };
-    let obstacle = obstacle(map, sit);
-    let mut accel = idm.accel(
-        v,
-        v0.max(if cmd.maneuver == Maneuver::Stop {
-            0.1
-        } else {
-            0.5
-        }),
-        obstacle,
-    );
+    let mut accel = idm.accel(v, v0, obstacle);
     // Stand still rather than creep when stopped at an obstacle.
-    if v < 0.2 && obstacle.is_some_and(|(g, _)| g < idm.s0) {
+    if v < 0.2 && obstacle.is_some_and(|o| o.gap < o.standstill + 1.0) {
         accel = accel.min(0.0);
     }
 
@@ -144,11 +201,18 @@ pub fn control(
         .atan()
         .clamp(-MAX_CROSS_TRACK, MAX_CROSS_TRACK);
     let steer = (heading_err - cross).clamp(-MAX_STEER, MAX_STEER);
-    // Limit how fast the yaw rate may change, so the path is followed without jerks.
+    // Limit how fast the yaw rate may change, so the path is followed without jerks — except
+    // towards the yaw rate the path's own curvature asks for at this speed (feed-forward: a turn
+    // is entered as it comes, not late and wide).
     let wb = wheelbase(me.length);
     let steer = if v > 0.5 {
         let yaw = v * steer.sin() / wb;
-        let limited = yaw.clamp(me.yaw_rate - MAX_YAW_CHANGE, me.yaw_rate + MAX_YAW_CHANGE);
+        let (_, dir_on, _) = path.at(map, s_here + preview + CURVATURE_BASE);
+        let path_yaw =
+            v * wrap_angle(dir_on.y.atan2(dir_on.x) - dir.y.atan2(dir.x)) / CURVATURE_BASE;
+        let lo = me.yaw_rate.min(path_yaw) - MAX_YAW_CHANGE;
+        let hi = me.yaw_rate.max(path_yaw) + MAX_YAW_CHANGE;
+        let limited = yaw.clamp(lo, hi);
         (limited * wb / v)
             .clamp(-1.0, 1.0)
             .asin()
@@ -165,6 +229,8 @@ mod tests {
     use crate::planner::situation::Leader;
     use crate::scene::map::tests::two_lane_road;
     use crate::scene::path::Path;
+    use core::f32::consts::FRAC_PI_2;
+    use hilo_wire::types::MapElement;
 
     fn setup(y: f32, heading: f32, speed: f32) -> (MapIndex, AgentState, Situation) {
         let map = MapIndex::build(&two_lane_road(), 1).unwrap();
@@ -183,6 +249,7 @@ mod tests {
             speed_limit: 13.9,
             change: None,
             change_blocked: false,
+            change_leader: None,
             yield_at: None,
         };
         (map, me, sit)
@@ -244,13 +311,113 @@ mod tests {
         });
         let cap = shield(&map, &me, &sit, &idm).expect("must brake");
         assert!(cap < -4.0, "cap {cap}");
-        // A red stop line close ahead caps too; a stopped car at it may not creep on.
+        // A red stop line close ahead caps too; a stopped car at it (within the standstill gap
+        // kept before a line) may not creep on.
         let (map, mut me, mut sit) = setup(0.0, 0.0, 6.0);
         sit.stop = Some(6.0);
         assert!(shield(&map, &me, &sit, &idm).is_some_and(|a| a < -1.0));
         me.speed = 0.0;
-        sit.stop = Some(1.2);
+        sit.stop = Some(0.9 * LINE_STANDSTILL);
         assert!(shield(&map, &me, &sit, &idm).is_some_and(|a| a <= 0.0));
+    }
+
+    fn command(map: &MapIndex, me: &AgentState, sit: &Situation, maneuver: Maneuver) -> Command {
+        let target = if maneuver == Maneuver::Stop {
+            0.0
+        } else {
+            13.9
+        };
+        Command {
+            maneuver,
+            target_speed: target,
+            path: sit.path,
+            waypoints: crate::planner::rules::waypoints(map, &sit.path, me.speed, target, None),
+            valid: true,
+        }
+    }
+
+    #[test]
+    fn a_stop_command_drives_up_to_the_red_line_ahead_instead_of_standing_short_of_it() {
+        let (map, me, mut sit) = setup(0.0, 0.0, 0.0);
+        sit.stop = Some(30.0);
+        let cmd = command(&map, &me, &sit, Maneuver::Stop);
+        let (a, _) = control(&map, &me, &sit, &cmd, &Idm::default());
+        assert!(a > 1.0, "moves up towards the line 30 m ahead: accel {a}");
+        // Close to the line it stops.
+        sit.stop = Some(0.5 * LINE_STANDSTILL);
+        let (a, _) = control(&map, &me, &sit, &cmd, &Idm::default());
+        assert!(a <= 0.0, "accel {a}");
+    }
+
+    #[test]
+    fn a_stop_command_with_nothing_ahead_stops_at_its_own_stopping_point() {
+        let (map, me, sit) = setup(0.0, 0.0, 8.0);
+        let cmd = command(&map, &me, &sit, Maneuver::Stop);
+        let (a, _) = control(&map, &me, &sit, &cmd, &Idm::default());
+        assert!(a < -2.0, "brakes towards the waypoints' end: accel {a}");
+    }
+
+    #[test]
+    fn a_lane_change_while_slowing_for_a_red_line_brakes_for_the_line_only() {
+        let (map, me, mut sit) = setup(0.0, 0.0, 10.0);
+        sit.stop = Some(60.0);
+        let mut cmd = command(&map, &me, &sit, Maneuver::ChangeLeft);
+        cmd.target_speed = 0.0;
+        let (a, _) = control(&map, &me, &sit, &cmd, &Idm::default());
+        assert!(a > -2.0, "no hard braking 60 m before the line: accel {a}");
+    }
+
+    #[test]
+    fn a_slow_vehicle_on_the_target_lane_is_a_leader_during_the_change() {
+        let (map, me, mut sit) = setup(0.0, 0.0, 10.0);
+        let cmd = command(&map, &me, &sit, Maneuver::ChangeLeft);
+        let (free, _) = control(&map, &me, &sit, &cmd, &Idm::default());
+        sit.change_leader = Some(Leader {
+            agent: 1,
+            gap: 6.0,
+            speed: 2.0,
+        });
+        let (a, _) = control(&map, &me, &sit, &cmd, &Idm::default());
+        assert!(free > 0.0 && a < -3.0, "free {free}, behind it {a}");
+        // Keeping the lane, the vehicle beside is not in the way.
+        let keep = command(&map, &me, &sit, Maneuver::Keep);
+        let (a, _) = control(&map, &me, &sit, &keep, &Idm::default());
+        assert!(a > 0.0, "accel {a}");
+    }
+
+    #[test]
+    fn a_turn_is_entered_with_the_yaw_rate_its_curvature_asks_for() {
+        // A quarter circle of radius 20 m, turning left, after a short straight.
+        let r = 20.0f32;
+        let mut m = vec![
+            MapElement::lane(0, "arc_0", 13.9, 3.2, 10.0 + r * FRAC_PI_2, 0),
+            MapElement::point(-10.0, 0.0),
+        ];
+        for k in 0..=16 {
+            let t = FRAC_PI_2 * k as f32 / 16.0;
+            m.push(MapElement::point(r * t.sin(), r * (1.0 - t.cos())));
+        }
+        let map = MapIndex::build(&m, 0).unwrap();
+        let v = 8.0;
+        let me = AgentState {
+            lane: 0,
+            x: 1.0,
+            y: 0.0,
+            speed: v,
+            ..AgentState::default()
+        };
+        let sit = Situation {
+            path: Path::follow(&map, 0, 11.0, &[], 40.0),
+            ..Situation::on_path(Path::follow(&map, 0, 11.0, &[], 40.0), 13.9)
+        };
+        let (_, steer) = control(&map, &me, &sit, &Command::none(), &Idm::default());
+        let yaw = v * steer.sin() / wheelbase(me.length);
+        // Far more than one step's change from going straight: most of v / r.
+        assert!(
+            yaw > 0.6 * v / r,
+            "yaw rate {yaw} for a curve asking {}",
+            v / r
+        );
     }
 
     #[test]

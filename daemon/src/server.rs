@@ -965,7 +965,7 @@ impl Server {
             slot.grid.rebuild(sess.agents.iter().map(|a| {
                 (a.error == ErrorCode::None).then(|| nalgebra::Vector2::new(a.state.x, a.state.y))
             }));
-            slot.tracks.build(&sess.map, &sess.agents);
+            slot.tracks.build(&sess.map, &sess.agents, &sess.signals);
             let t_paths = Instant::now();
             let n = sess.agents.len();
             slot.situations.clear();

@@ -64,6 +64,16 @@ def horizon(speed: np.ndarray) -> np.ndarray:
     return np.clip(speed * f32(4.0) + f32(25.0), f32(30.0), f32(80.0)).astype(np.float32)
 
 
+#: `situation::STOP_HORIZON`: least look-ahead for stop lines, m.
+STOP_HORIZON = f32(50.0)
+
+
+def track_length(speed: np.ndarray) -> np.ndarray:
+    """`Tracks::build`: how far each agent's path and its samples reach (the look-ahead + 10 m, at
+    least the stop-line look-ahead + 10 m), m."""
+    return np.maximum(horizon(speed) + f32(10.0), STOP_HORIZON + f32(10.0)).astype(np.float32)
+
+
 class Session:
     """A session's state: the map and each agent's history ring (`session.rs`).
 
@@ -220,10 +230,10 @@ def follow(m: RoadMap, lane: int, s0: np.float32, route: list[int], min_len: np.
 
 
 def agent_paths(m: RoadMap, a: Agents) -> Paths:
-    """`Tracks::build` / `Path::of_agent` with the look-ahead the daemon uses (horizon + 10 m)."""
+    """`Tracks::build` / `Path::of_agent` with the look-ahead the daemon uses (`track_length`)."""
     b = len(a)
     s0, _, _ = m.project(a.lane, np.stack([a.x, a.y], 1)) if b else (np.zeros(0, np.float32),) * 3
-    min_len = (horizon(a.speed) + f32(10.0)).astype(np.float32)
+    min_len = track_length(a.speed)
     lanes = np.zeros((b, MAX_PATH_LANES), dtype=np.int64)
     n = np.zeros(b, dtype=np.int64)
     rl = np.minimum(a.route_len, ROUTE_LANES)
@@ -302,7 +312,7 @@ def keep_commands(m: RoadMap, a: Agents, paths: Paths) -> Commands:
     `rules::waypoints(map, path, v, target, None)`. Leaders, red lights, give-way points and lane
     changes (the other branches of the rules) are not looked at."""
     b = len(a)
-    h = horizon(a.speed) + f32(10.0)
+    h = track_length(a.speed)
     total = np.maximum(np.minimum(paths.length(m), h), f32(0.0))
     n = np.minimum(np.floor(total / SAMPLE_STEP).astype(np.int64) + 1, MAX_SAMPLES)
     ks = np.arange(MAX_SAMPLES, dtype=np.float32)[None, :] * SAMPLE_STEP

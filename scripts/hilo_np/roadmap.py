@@ -53,7 +53,7 @@ def signal_slots(tls: dict[str, list[list[tuple[str, str, str]]]]) -> tuple[dict
     return by_conn, lights, total
 
 
-def _lane_number(lane_id: str) -> int | None:
+def lane_number(lane_id: str) -> int | None:
     _, sep, n = lane_id.rpartition("_")
     if not sep:
         return None
@@ -82,13 +82,17 @@ class RoadMap:
         self.succ: list[list[tuple[int, int, bool]]] = []
         #: per lane: {successor lane: slot} (first connection wins, as `Lane::link_to`).
         self.link_slot: list[dict[int, int]] = []
-        for l in lanes:
+        #: (lane, approached lane) → the internal lane of their connection (`RoadMap::via`).
+        self.via: dict[tuple[int, int], int] = {}
+        for i, l in enumerate(lanes):
             out = []
             for to, via, prio in l.links:
                 nxt = via if via else to
                 j = self.index.get(nxt)
                 if j is None:
                     continue
+                if via and to in self.index:
+                    self.via[(i, self.index[to])] = j
                 out.append((j, self.slot_of.get((l.id, to), NONE_U32), bool(prio)))
             self.succ.append(out)
             d: dict[int, int] = {}
@@ -109,13 +113,13 @@ class RoadMap:
         ]
         by_edge: dict[str, dict[int, int]] = {}
         for i, l in enumerate(lanes):
-            k = _lane_number(l.id)
+            k = lane_number(l.id)
             if k is not None:
                 by_edge.setdefault(l.edge, {})[k] = i
         self.left = np.full(n, -1, dtype=np.int64)
         self.right = np.full(n, -1, dtype=np.int64)
         for i, l in enumerate(lanes):
-            k = _lane_number(l.id)
+            k = lane_number(l.id)
             same = by_edge.get(l.edge)
             if k is None or same is None:
                 continue

@@ -24,7 +24,7 @@ import traci
 import traci.constants as tc
 
 from .features import Agents
-from .roadmap import RawLane, RoadMap
+from .roadmap import RawLane, RoadMap, lane_number
 from .schema import NONE_U32, ROUTE_LANES, SIGNAL_OF_CHAR, wrap_angle
 
 f32 = np.float32
@@ -241,11 +241,36 @@ class TraciSim:
             if lane != t.route_lane and lane != NONE_U32:
                 self._route(t)
 
-    def _route(self, t: Track) -> None:
-        """`Sumo::route_ahead`: for each upcoming link the via lane, then the approached lane."""
-        idx = self.map.index
+    def _best_lane_route(self, t: Track) -> list[int] | None:
+        """`Sumo::best_lane_route`: the route ahead from SUMO's best lane of the vehicle's edge when
+        that is another lane than its own, else None."""
+        if t.lane == NONE_U32:
+            return None
+        own = self.map.names[t.lane]
+        best = self.conn.vehicle.getBestLanes(t.sumo_id)
+        mine = next((b for b in best if b[0] == own), None)
+        if mine is None or mine[3] == 0:
+            return None
+        k = lane_number(own)
+        target = None if k is None else next((b for b in best if lane_number(b[0]) == k + mine[3]), None)
+        if target is None:
+            return None
+        lanes = [self.map.index[l] for l in target[5] if l in self.map.index]
         out: list[int] = []
-        for link in self.conn.vehicle.getNextLinks(t.sumo_id):
+        for a, b in zip(lanes, lanes[1:]):
+            for l in ([self.map.via[(a, b)]] if (a, b) in self.map.via else []) + [b]:
+                if len(out) == ROUTE_LANES:
+                    return out
+                out.append(l)
+        return out or None
+
+    def _route(self, t: Track) -> None:
+        """`Sumo::route_ahead`: for each upcoming link the via lane, then the approached lane, from
+        SUMO's best lane of the edge."""
+        idx = self.map.index
+        out: list[int] = self._best_lane_route(t) or []
+        links = [] if out else self.conn.vehicle.getNextLinks(t.sumo_id)
+        for link in links:
             for lane in (link[4], link[0]):
                 if len(out) == ROUTE_LANES:
                     break

@@ -157,18 +157,27 @@ pub enum MapElementKind {
     /// A lateral neighbour of the lane opened last: `index` = lane, `flags` = [`NEIGHBOUR_LEFT`] or
     /// [`NEIGHBOUR_RIGHT`].
     Neighbour = 4,
+    /// A conflict of the lane opened last (an internal lane) with another internal lane of the
+    /// same junction, from the network's own junction logic: `index` = the conflicting lane,
+    /// `flags` = [`FOE_YIELD`] when a vehicle on the lane opened last must give way to one on
+    /// `index` (on a signalled connection, only while its signal is a minor green). Optional: a map
+    /// without them has its crossings judged from the geometry.
+    Foe = 5,
 }
 
 /// Lane flag: the lane is inside a junction.
 pub const LANE_INTERNAL: u32 = 1;
 /// Successor flag: the connection has priority (no yield needed).
 pub const LINK_PRIORITY: u32 = 1;
+/// Foe flag: the lane opened last gives way to the foe lane.
+pub const FOE_YIELD: u32 = 1;
 /// Neighbour flag: the neighbour is to the left.
 pub const NEIGHBOUR_LEFT: u32 = 1;
 /// Neighbour flag: the neighbour is to the right.
 pub const NEIGHBOUR_RIGHT: u32 = 2;
 
-/// One record of the map upload: a tagged union of lane, centreline point, successor and neighbour.
+/// One record of the map upload: a tagged union of lane, centreline point, successor, neighbour and
+/// foe.
 ///
 /// The map is the sequence of records in upload order; see [`MapElementKind`] for what each field
 /// means per kind. A flat tagged record keeps the upload one zero-copy slice of one fixed type.
@@ -243,6 +252,14 @@ impl MapElement {
         let mut e = Self::blank(MapElementKind::Successor);
         e.index = lane;
         e.slot = slot;
+        e.flags = flags;
+        e
+    }
+
+    /// A conflicting internal lane of the current (internal) lane.
+    pub fn foe(lane: u32, flags: u32) -> Self {
+        let mut e = Self::blank(MapElementKind::Foe);
+        e.index = lane;
         e.flags = flags;
         e
     }

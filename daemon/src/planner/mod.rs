@@ -3,6 +3,7 @@
 //! level seeing the commands already chosen by the agents before it (Stackelberg order).
 
 pub mod hindsight;
+pub mod junction;
 pub mod rules;
 pub mod situation;
 

@@ -123,23 +123,6 @@ pub fn decide(
             target.min((2.0 * RAMP_DOWN * d).sqrt())
         };
         stop_at = Some(d + 1.0);
-    } else if let Some((side, lane)) = sit.change
-        && !sit.change_blocked
-    {
-        maneuver = match side {
-            Side::Left => Maneuver::ChangeLeft,
-            Side::Right => Maneuver::ChangeRight,
-        };
-        let target_lane = map.lane(lane);
-        let (s, _, _) = target_lane.project(Vector2::new(me.x, me.y));
-        // Move over within a few seconds: start the waypoints a little ahead on the target lane.
-        path = Path::follow(
-            map,
-            lane,
-            s,
-            &me.route[..(me.route_len as usize).min(me.route.len())],
-            60.0,
-        );
     } else if sit.change.is_some() && sit.change_blocked && sit.path.end_of(map, 0) < 40.0 {
         // The lane change the route needs has no gap yet: wait near the end of the lane.
         maneuver = Maneuver::Yield;
@@ -148,6 +131,26 @@ pub fn decide(
         stop_at = Some(d + 1.0);
     } else if v < 0.85 * target {
         maneuver = Maneuver::Accelerate;
+    }
+    // The lane change the route needs comes first whenever the target lane has a gap: made while
+    // slowing for what is ahead, not after it (a driver that waits at the red light in the wrong
+    // lane misses its turn). The speed plan stays.
+    if let Some((side, lane)) = sit.change
+        && !sit.change_blocked
+    {
+        maneuver = match side {
+            Side::Left => Maneuver::ChangeLeft,
+            Side::Right => Maneuver::ChangeRight,
+        };
+        let target_lane = map.lane(lane);
+        let (s, _, _) = target_lane.project(Vector2::new(me.x, me.y));
+        path = Path::follow(
+            map,
+            lane,
+            s,
+            &me.route[..(me.route_len as usize).min(me.route.len())],
+            60.0,
+        );
     }
     Command {
         maneuver,
@@ -205,6 +208,7 @@ mod tests {
             speed_limit: 13.9,
             change: None,
             change_blocked: false,
+            change_leader: None,
             yield_at: None,
         }
     }
@@ -228,6 +232,24 @@ mod tests {
         let c = decide(&map, &me(10.0), &s, None);
         assert_eq!(c.maneuver, Maneuver::Stop);
         assert!(c.waypoints.iter().all(|w| w[0] <= 10.0 + 19.0 + 1e-3));
+    }
+
+    #[test]
+    fn the_lane_change_the_route_needs_is_made_while_slowing_for_a_red_light() {
+        let map = MapIndex::build(&two_lane_road(), 1).unwrap();
+        let mut s = sit(&map);
+        s.stop = Some(30.0);
+        s.change = Some((Side::Left, 1));
+        let c = decide(&map, &me(10.0), &s, None);
+        assert_eq!(c.maneuver, Maneuver::ChangeLeft);
+        assert_eq!(c.path.lanes()[0], 1, "the waypoints follow the target lane");
+        assert_eq!(
+            c.target_speed, 0.0,
+            "the speed plan still stops for the light"
+        );
+        // No gap: it stays in its lane and stops.
+        s.change_blocked = true;
+        assert_eq!(decide(&map, &me(10.0), &s, None).maneuver, Maneuver::Stop);
     }
 
     #[test]

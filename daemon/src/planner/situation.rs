@@ -2,6 +2,7 @@
 //! its path, the leader on it, the nearest stop line with a red light, and whether the route needs
 //! a lane change.
 
+use super::junction::{self, Approach, Party, Verdict};
 use crate::scene::map::MapIndex;
 use crate::scene::neighbors::AgentGrid;
 use crate::scene::path::{Path, Samples};
@@ -44,6 +45,8 @@ pub struct Situation {
     pub change: Option<(Side, u32)>,
     /// The needed lane change has no gap in the target lane now.
     pub change_blocked: bool,
+    /// The vehicle ahead on the target lane of the needed lane change.
+    pub change_leader: Option<Leader>,
     /// Distance to a point where the agent must wait to give way to crossing traffic, m.
     pub yield_at: Option<f32>,
 }
@@ -67,10 +70,15 @@ impl Situation {
             speed_limit: 1.0,
             change: None,
             change_blocked: false,
+            change_leader: None,
             yield_at: None,
         }
     }
 }
+
+/// Least look-ahead for stop lines, whatever the speed (a stop line that comes and goes with the
+/// speed makes a driver brake and accelerate by turns), m.
+pub const STOP_HORIZON: f32 = 50.0;
 
 /// Look-ahead along the path for leaders and signals, m.
 pub fn horizon(speed: f32) -> f32 {
@@ -91,20 +99,28 @@ pub struct Tracks {
     pub paths: Vec<Path>,
     /// Samples of each path over the agent's look-ahead.
     pub samples: Vec<Samples>,
+    /// Each path's way through its next junction, under this step's signals.
+    pub approaches: Vec<Option<Approach>>,
 }
 
 impl Tracks {
-    /// Recomputes the tracks of `agents`.
-    pub fn build(&mut self, map: &MapIndex, agents: &[Agent]) {
+    /// Recomputes the tracks of `agents` under this step's `signals`.
+    pub fn build(&mut self, map: &MapIndex, agents: &[Agent], signals: &[u8]) {
         self.paths.clear();
         self.samples.clear();
+        self.approaches.clear();
         for a in agents {
             let (path, h) = if a.error == ErrorCode::None {
-                let h = horizon(a.state.speed) + 10.0;
+                let h = (horizon(a.state.speed) + 10.0).max(STOP_HORIZON + 10.0);
                 (Path::of_agent(map, &a.state, h), h)
             } else {
                 (Path::on(0, 0.0), 0.0)
             };
+            self.approaches.push(if a.error == ErrorCode::None {
+                Approach::of(map, &path, signals)
+            } else {
+                None
+            });
             self.paths.push(path);
             self.samples.push(Samples::of(map, &path, h));
         }
@@ -152,6 +168,9 @@ fn junction_priority(map: &MapIndex, path: &Path, signals: &[u8]) -> (bool, bool
 const CURVE_LATERAL_ACCEL: f32 = 2.5;
 /// Deceleration assumed to slow down for a curve ahead, m/s².
 const CURVE_DECEL: f32 = 2.0;
+
+/// Radius within which vehicles approaching a conflicting connection are looked for, m.
+const JUNCTION_RADIUS: f32 = 70.0;
 
 /// Look-ahead for crossing conflicts, m.
 const CONFLICT_HORIZON: f32 = 40.0;
@@ -206,7 +225,7 @@ pub fn assess(scene: &Scene<'_>, i: usize, scratch: &mut Scratch) -> Situation {
     let lanes = path.lanes();
     for k in 0..lanes.len() {
         let end = path.end_of(map, k);
-        if end > h {
+        if end > h.max(STOP_HORIZON) {
             break;
         }
         let here = map.lane(lanes[k]);
@@ -230,7 +249,14 @@ pub fn assess(scene: &Scene<'_>, i: usize, scratch: &mut Scratch) -> Situation {
     // traffic: the first point where another path crosses ours, and who goes first there.
     scratch.near.clear();
     let p = Vector2::new(me.x, me.y);
-    grid.near(p, h, i as u32, &mut scratch.near);
+    let mine_approach = tracks.approaches[i].filter(|_| map.has_junction_logic());
+    // Vehicles arriving at a conflicting connection are looked for further out than leaders.
+    let radius = if mine_approach.is_some_and(|a| !a.inside()) {
+        h.max(JUNCTION_RADIUS)
+    } else {
+        h
+    };
+    grid.near(p, radius, i as u32, &mut scratch.near);
     let mut leader: Option<Leader> = None;
     let mut yield_at: Option<f32> = None;
     let (me_inside, me_priority) = junction_priority(map, &path, signals);
@@ -271,6 +297,46 @@ pub fn assess(scene: &Scene<'_>, i: usize, scratch: &mut Scratch) -> Situation {
         }
         if mine.locate_within(front, corridor).is_some() {
             continue; // behind us on our path: a follower
+        }
+        if let (Some(ma), Some(oa)) = (mine_approach, tracks.approaches[j as usize]) {
+            let me_party = Party {
+                approach: ma,
+                speed: me.speed,
+                length: me.length,
+                id: me.id,
+            };
+            let other = Party {
+                approach: oa,
+                speed: o.speed,
+                length: o.length,
+                id: o.id,
+            };
+            match junction::judge(map, &me_party, &other, lane.speed_limit) {
+                Verdict::GiveWay => {
+                    let at = ma.entry;
+                    if yield_at.is_none_or(|y| at < y) {
+                        yield_at = Some(at);
+                    }
+                    continue;
+                }
+                Verdict::GiveWayInside => {
+                    // Wait before the crossing point; ways that only merge are sorted out by
+                    // following whoever gets ahead.
+                    let clearance = 0.5 * (me.width + o.width) + 0.3;
+                    if let Some((s_me, _)) = mine.crossing(&tracks.samples[j as usize], clearance)
+                        && s_me >= 0.0
+                    {
+                        let at = (s_me - 0.5 * o.width - 1.0).max(0.0);
+                        if yield_at.is_none_or(|y| at < y) {
+                            yield_at = Some(at);
+                        }
+                    }
+                    continue;
+                }
+                Verdict::Go | Verdict::NoConflict => continue,
+            }
+        } else if mine_approach.is_some() {
+            continue; // no way through a junction: no conflict there
         }
         if !near_junction || dist > CONFLICT_HORIZON {
             continue;
@@ -317,9 +383,11 @@ pub fn assess(scene: &Scene<'_>, i: usize, scratch: &mut Scratch) -> Situation {
         }
     }
 
-    // A needed lane change waits for a gap beside: nobody on the target lane within the
-    // distances the two speeds need.
+    // A needed lane change waits for a gap beside: room ahead and behind on the target lane for
+    // the two speeds (a closing speed needs the distance to brake it away). The nearest vehicle
+    // ahead there becomes a leader too while the change is made.
     let mut change_blocked = false;
+    let mut change_leader: Option<Leader> = None;
     if let Some((_, target)) = change {
         let t = map.lane(target);
         let (s_me, _, _) = t.project(p);
@@ -332,13 +400,19 @@ pub fn assess(scene: &Scene<'_>, i: usize, scratch: &mut Scratch) -> Situation {
             if lat.abs() > 0.5 * t.width + 0.5 * o.width {
                 continue;
             }
-            let ahead = s_o - o.length - s_me;
-            let behind = s_me - me.length - s_o;
-            if (s_o >= s_me && ahead < (0.6 * me.speed).max(4.0))
-                || (s_o < s_me && behind < (1.0 * o.speed).max(4.0))
-            {
-                change_blocked = true;
-                break;
+            if s_o >= s_me {
+                let ahead = (s_o - o.length - s_me).max(0.0);
+                change_blocked |= ahead < change_gap(me.speed, o.speed);
+                if change_leader.is_none_or(|l| ahead < l.gap) {
+                    change_leader = Some(Leader {
+                        agent: j,
+                        gap: ahead,
+                        speed: o.speed,
+                    });
+                }
+            } else {
+                let behind = s_me - me.length - s_o;
+                change_blocked |= behind < change_gap(o.speed, me.speed);
             }
         }
     }
@@ -353,9 +427,23 @@ pub fn assess(scene: &Scene<'_>, i: usize, scratch: &mut Scratch) -> Situation {
             .max(1.0),
         change,
         change_blocked,
+        change_leader,
         yield_at,
     }
 }
+
+/// Gap a lane change needs between a follower at `v_back` and a leader at `v_front`, m: a
+/// standstill gap, half a second of the follower's travel, and the distance to brake away a
+/// closing speed comfortably.
+pub fn change_gap(v_back: f32, v_front: f32) -> f32 {
+    let closing = (v_back * v_back - v_front * v_front).max(0.0) / (2.0 * CHANGE_DECEL);
+    CHANGE_STANDSTILL + 0.5 * v_back + closing
+}
+
+/// Standstill gap of a lane change, m.
+const CHANGE_STANDSTILL: f32 = 2.5;
+/// Deceleration a lane change may ask of either vehicle, m/s².
+const CHANGE_DECEL: f32 = 3.0;
 
 #[cfg(test)]
 mod tests {
@@ -386,7 +474,7 @@ mod tests {
 
     fn run(map: &MapIndex, agents: &[Agent], signals: &[u8], i: usize) -> Situation {
         let mut tracks = Tracks::default();
-        tracks.build(map, agents);
+        tracks.build(map, agents, signals);
         let g = grid(agents);
         let scene = Scene {
             map,
@@ -472,6 +560,28 @@ mod tests {
         assert!(s.leader.is_none());
         // The car already in the junction does not wait for the one approaching.
         assert!(run(&map, &agents, &[], 1).yield_at.is_none());
+    }
+
+    #[test]
+    fn a_lane_change_needs_room_for_the_closing_speed_and_sees_the_leader_there() {
+        // Standing still, a car's length and a little more is room enough; closing at speed is not.
+        assert!(change_gap(0.0, 0.0) < 3.0);
+        assert!(change_gap(12.0, 0.0) > 25.0);
+        assert!(change_gap(12.0, 12.0) < change_gap(12.0, 6.0));
+        let map = MapIndex::build(&two_lane_road(), 1).unwrap();
+        // On lane 1, the route goes on from lane 0; a car on lane 0 22 m ahead of our front.
+        let me = agent(10.0, 1, 3.2, 10.0);
+        let ahead = agent(36.5, 0, 0.0, 10.0);
+        let s = run(&map, &[me, ahead], &[SIGNAL_GREEN], 0);
+        assert_eq!(s.change, Some((Side::Right, 0)));
+        assert!(!s.change_blocked);
+        let l = s.change_leader.expect("the car on the target lane");
+        assert_eq!(l.agent, 1);
+        assert!((l.gap - 22.0).abs() < 0.1, "gap {}", l.gap);
+        // The same car standing 8 m ahead blocks the change at 10 m/s.
+        let standing = agent(22.5, 0, 0.0, 0.0);
+        let s = run(&map, &[me, standing], &[SIGNAL_GREEN], 0);
+        assert!(s.change_blocked);
     }
 
     #[test]

@@ -7,8 +7,8 @@
 
 use super::repair::{LaneRepair, SAME_POINT_M, repair_degenerate};
 use hilo_wire::types::{
-    LANE_INTERNAL, LINK_PRIORITY, MapElement, MapElementKind, NEIGHBOUR_LEFT, NEIGHBOUR_RIGHT,
-    NONE_U32, read_str,
+    FOE_YIELD, LANE_INTERNAL, LINK_PRIORITY, MapElement, MapElementKind, NEIGHBOUR_LEFT,
+    NEIGHBOUR_RIGHT, NONE_U32, read_str,
 };
 use nalgebra::Vector2;
 use std::collections::HashMap;
@@ -25,6 +25,16 @@ pub struct Link {
     pub slot: u32,
     /// The connection has right of way.
     pub priority: bool,
+}
+
+/// A conflict between two internal lanes of a junction, from the network's junction logic.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Foe {
+    /// The conflicting internal lane.
+    pub lane: u32,
+    /// A vehicle on this lane gives way to one on the foe lane (on a signalled connection only
+    /// while its signal is a minor green).
+    pub yields: bool,
 }
 
 /// One lane.
@@ -44,6 +54,8 @@ pub struct Lane {
     pub internal: bool,
     /// Outgoing connections.
     pub succ: Vec<Link>,
+    /// Conflicting internal lanes (internal lanes of maps that carry junction logic only).
+    pub foes: Vec<Foe>,
     /// Lane to the left, if any.
     pub left: Option<u32>,
     /// Lane to the right, if any.
@@ -103,6 +115,11 @@ impl Lane {
     pub fn link_to(&self, next: u32) -> Option<&Link> {
         self.succ.iter().find(|l| l.lane == next)
     }
+
+    /// The conflict with internal lane `other`, if the junction logic has one.
+    pub fn foe(&self, other: u32) -> Option<&Foe> {
+        self.foes.iter().find(|f| f.lane == other)
+    }
 }
 
 /// Why a map upload was refused.
@@ -160,7 +177,7 @@ pub enum MapError {
     UnknownLane {
         /// Lane name.
         lane: String,
-        /// "successor" or "neighbour".
+        /// "successor", "neighbour" or "foe".
         what: &'static str,
         /// The index.
         index: u32,
@@ -186,6 +203,7 @@ pub struct MapIndex {
     pub lanes: Vec<Lane>,
     /// The degenerate lanes that were kept as segments, in lane order.
     pub repairs: Vec<LaneRepair>,
+    junction_logic: bool,
     grid: HashMap<(i32, i32), Vec<u32>>,
 }
 
@@ -210,6 +228,7 @@ impl MapIndex {
                 2 => MapElementKind::Point,
                 3 => MapElementKind::Successor,
                 4 => MapElementKind::Neighbour,
+                5 => MapElementKind::Foe,
                 k => return Err(MapError::UnknownKind { record: r, kind: k }),
             };
             if kind == MapElementKind::Lane {
@@ -239,6 +258,7 @@ impl MapIndex {
                     width: e.b,
                     internal: e.flags & LANE_INTERNAL != 0,
                     succ: Vec::new(),
+                    foes: Vec::new(),
                     left: None,
                     right: None,
                 });
@@ -247,6 +267,7 @@ impl MapIndex {
             let what = match kind {
                 MapElementKind::Point => "point",
                 MapElementKind::Successor => "successor",
+                MapElementKind::Foe => "foe",
                 _ => "neighbour",
             };
             let lane = lanes
@@ -284,6 +305,10 @@ impl MapIndex {
                         priority: e.flags & LINK_PRIORITY != 0,
                     });
                 }
+                MapElementKind::Foe => lane.foes.push(Foe {
+                    lane: e.index,
+                    yields: e.flags & FOE_YIELD != 0,
+                }),
                 _ => {
                     if e.flags & NEIGHBOUR_LEFT != 0 {
                         lane.left = Some(e.index);
@@ -302,6 +327,7 @@ impl MapIndex {
                 .succ
                 .iter()
                 .map(|l| ("successor", l.lane))
+                .chain(lane.foes.iter().map(|f| ("foe", f.lane)))
                 .chain(lane.left.map(|l| ("neighbour", l)))
                 .chain(lane.right.map(|l| ("neighbour", l)));
             for (what, index) in refs {
@@ -340,10 +366,16 @@ impl MapIndex {
             }
         }
         Ok(Self {
+            junction_logic: lanes.iter().any(|l| !l.foes.is_empty()),
             lanes,
             repairs,
             grid,
         })
+    }
+
+    /// Whether the map carries the network's junction logic (foe records).
+    pub fn has_junction_logic(&self) -> bool {
+        self.junction_logic
     }
 
     /// Number of lanes.
@@ -465,6 +497,37 @@ pub(crate) mod tests {
         let err = MapIndex::build(&m, 1).unwrap_err();
         assert!(
             matches!(err, MapError::UnknownLane { index: 9, .. }),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn foe_records_give_the_junction_logic_and_a_foe_must_exist() {
+        let mut m = two_lane_road();
+        assert!(!MapIndex::build(&m, 1).unwrap().has_junction_logic());
+        // Lane 2 (the last opened) conflicts with lane 1 and gives way to it.
+        m.push(MapElement::foe(1, FOE_YIELD));
+        let map = MapIndex::build(&m, 1).unwrap();
+        assert!(map.has_junction_logic());
+        assert_eq!(
+            map.lane(2).foe(1),
+            Some(&Foe {
+                lane: 1,
+                yields: true
+            })
+        );
+        assert_eq!(map.lane(2).foe(0), None);
+        m.push(MapElement::foe(7, 0));
+        let err = MapIndex::build(&m, 1).unwrap_err();
+        assert!(
+            matches!(
+                err,
+                MapError::UnknownLane {
+                    what: "foe",
+                    index: 7,
+                    ..
+                }
+            ),
             "{err}"
         );
     }

@@ -1,0 +1,311 @@
+//! Right of way at junctions from the network's own junction logic: which internal lanes conflict
+//! and which of two conflicting connections gives way (the map's foe records), under the signal
+//! state of the moment (a major green `G` never gives way, a minor green `g` gives way like an
+//! unsignalled minor connection), and the timing of the vehicles approaching.
+
+use crate::scene::map::MapIndex;
+use crate::scene::path::Path;
+use hilo_wire::types::{NONE_U32, SIGNAL_GREEN, SIGNAL_RED};
+
+/// Look-ahead for vehicles approaching a conflicting connection, s.
+pub const LOOKAHEAD_S: f32 = 8.0;
+/// Margin between a priority vehicle's arrival and the moment a giving-way one has cleared, s.
+pub const MARGIN_S: f32 = 1.0;
+/// Below this speed an approaching vehicle is standing (it waits for something itself), m/s.
+pub const STANDING: f32 = 0.3;
+/// Acceleration assumed for a vehicle crossing from where it is, m/s².
+const CROSSING_ACCEL: f32 = 2.0;
+
+/// An agent's way through the next junction on its path.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Approach {
+    /// The first internal lane of the path.
+    pub lane: u32,
+    /// Distance to its start (the stop line), m; 0 when on it already.
+    pub entry: f32,
+    /// Distance to the end of the path's internal lanes there (where it leaves the junction), m.
+    pub exit: f32,
+    /// The connection into it has right of way now: a major green, or an unsignalled connection.
+    /// (Unsignalled connections give way by the junction logic's foe records.)
+    pub major_green: bool,
+    /// The connection into it is open: not red.
+    pub open: bool,
+}
+
+impl Approach {
+    /// The approach of `path` to its first junction, if the path reaches one.
+    pub fn of(map: &MapIndex, path: &Path, signals: &[u8]) -> Option<Self> {
+        let lanes = path.lanes();
+        let k = lanes.iter().position(|&l| map.lane(l).internal)?;
+        let last = lanes[k..]
+            .iter()
+            .take_while(|&&l| map.lane(l).internal)
+            .count()
+            + k
+            - 1;
+        let entry = if k == 0 {
+            0.0
+        } else {
+            path.end_of(map, k - 1).max(0.0)
+        };
+        let signal = if k == 0 {
+            None
+        } else {
+            map.lane(lanes[k - 1])
+                .link_to(lanes[k])
+                .filter(|l| l.slot != NONE_U32)
+                .map(|l| signals.get(l.slot as usize).copied().unwrap_or(0))
+        };
+        Some(Self {
+            lane: lanes[k],
+            entry,
+            exit: path.end_of(map, last).max(entry),
+            major_green: signal == Some(SIGNAL_GREEN),
+            open: signal != Some(SIGNAL_RED),
+        })
+    }
+
+    /// Whether the agent is inside the junction (committed to its way through).
+    pub fn inside(&self) -> bool {
+        self.entry <= 0.0
+    }
+}
+
+/// One of the two vehicles at a conflict: its approach, speed and length.
+#[derive(Debug, Clone, Copy)]
+pub struct Party {
+    /// Its way through the junction.
+    pub approach: Approach,
+    /// Speed, m/s.
+    pub speed: f32,
+    /// Length, m.
+    pub length: f32,
+    /// Agent id (the last tie-break).
+    pub id: u64,
+}
+
+/// Time to cover `d` metres from speed `v`, speeding up at [`CROSSING_ACCEL`] (no faster than
+/// `v_max`), s.
+fn time_to_cover(d: f32, v: f32, v_max: f32) -> f32 {
+    let v_max = v_max.max(v).max(1.0);
+    let a = CROSSING_ACCEL;
+    let d_ramp = (v_max * v_max - v * v) / (2.0 * a);
+    if d <= d_ramp {
+        ((v * v + 2.0 * a * d).sqrt() - v) / a
+    } else {
+        (v_max - v) / a + (d - d_ramp) / v_max
+    }
+}
+
+/// Two vehicles inside the junction on conflicting ways: one order for both of them, so that
+/// they never wait for each other — the junction logic's priority, else the one further through,
+/// else the lower id.
+fn both_inside(map: &MapIndex, me: &Party, other: &Party, me_yields: bool) -> Verdict {
+    let other_yields = map
+        .lane(other.approach.lane)
+        .foe(me.approach.lane)
+        .is_some_and(|f| f.yields);
+    let other_first = if me_yields != other_yields {
+        me_yields
+    } else if (me.approach.exit - other.approach.exit).abs() > SAME_PROGRESS {
+        other.approach.exit < me.approach.exit
+    } else {
+        other.id < me.id
+    };
+    if other_first {
+        Verdict::GiveWayInside
+    } else {
+        Verdict::Go
+    }
+}
+
+/// Distances to the way out that count as equally far through a junction, m.
+const SAME_PROGRESS: f32 = 1.0;
+
+/// What the junction logic says about `me` and `other` this step.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Verdict {
+    /// Their ways through the junction do not conflict.
+    NoConflict,
+    /// `me` waits at its stop line.
+    GiveWay,
+    /// `me` goes.
+    Go,
+    /// Both are inside already and `me` lets the other through first: it waits before the
+    /// point where their ways cross.
+    GiveWayInside,
+}
+
+/// Decides whether `me`, approaching a junction, gives way to `other`; `speed_limit` is the speed
+/// `me` crosses at, at most.
+pub fn judge(map: &MapIndex, me: &Party, other: &Party, speed_limit: f32) -> Verdict {
+    let Some(foe) = map.lane(me.approach.lane).foe(other.approach.lane) else {
+        return Verdict::NoConflict;
+    };
+    // A vehicle standing inside the junction holds nobody up: where it stands in the way, it is a
+    // leader; elsewhere, waiting for it could close a circle of vehicles waiting for each other.
+    let other_moving_inside = other.approach.inside() && other.speed >= STANDING;
+    if me.approach.inside() {
+        return if other_moving_inside {
+            both_inside(map, me, other, foe.yields)
+        } else {
+            Verdict::Go
+        };
+    }
+    // A vehicle driving inside the junction on a conflicting way is committed: wait until it
+    // has left.
+    if other_moving_inside {
+        return Verdict::GiveWay;
+    }
+    if other.approach.inside() {
+        return Verdict::Go;
+    }
+    if !foe.yields || me.approach.major_green || !other.approach.open {
+        return Verdict::Go;
+    }
+    if other.speed < STANDING {
+        return Verdict::Go;
+    }
+    let t_other = other.approach.entry / other.speed.max(1.0);
+    if t_other > LOOKAHEAD_S {
+        return Verdict::Go;
+    }
+    let t_clear = time_to_cover(me.approach.exit + me.length, me.speed, speed_limit);
+    if t_other < t_clear + MARGIN_S {
+        Verdict::GiveWay
+    } else {
+        Verdict::Go
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use hilo_wire::types::{FOE_YIELD, LANE_INTERNAL, MapElement, SIGNAL_GREEN_MINOR};
+
+    /// A crossroads: `w_0` runs east into internal lane 2 (`:j_0_0`), `s_0` runs north into
+    /// internal lane 3 (`:j_1_0`), both on to `e_0` / `n_0`. The northbound connection gives way
+    /// to the eastbound one; `slot` is the signal slot of both connections (or none).
+    fn crossroads(slot: u32) -> MapIndex {
+        let lane = |i, name, x0: f32, y0: f32, x1: f32, y1: f32, flags| {
+            let len = ((x1 - x0).powi(2) + (y1 - y0).powi(2)).sqrt();
+            [
+                MapElement::lane(i, name, 13.9, 3.2, len, flags),
+                MapElement::point(x0, y0),
+                MapElement::point(x1, y1),
+            ]
+        };
+        let mut m = Vec::new();
+        m.extend(lane(0, "w_0", 0.0, 0.0, 90.0, 0.0, 0));
+        m.push(MapElement::successor(2, slot, 1));
+        m.extend(lane(1, "s_0", 100.0, -100.0, 100.0, -10.0, 0));
+        m.push(MapElement::successor(3, slot, 0));
+        m.extend(lane(2, ":j_0_0", 90.0, 0.0, 110.0, 0.0, LANE_INTERNAL));
+        m.push(MapElement::successor(4, NONE_U32, 1));
+        m.push(MapElement::foe(3, 0));
+        m.extend(lane(3, ":j_1_0", 100.0, -10.0, 100.0, 10.0, LANE_INTERNAL));
+        m.push(MapElement::successor(5, NONE_U32, 1));
+        m.push(MapElement::foe(2, FOE_YIELD));
+        m.extend(lane(4, "e_0", 110.0, 0.0, 200.0, 0.0, 0));
+        m.extend(lane(5, "n_0", 100.0, 10.0, 100.0, 100.0, 0));
+        let slots = if slot == NONE_U32 { 0 } else { slot + 1 };
+        MapIndex::build(&m, slots).unwrap()
+    }
+
+    fn party(
+        map: &MapIndex,
+        lane: u32,
+        s: f32,
+        route: &[u32],
+        speed: f32,
+        signals: &[u8],
+    ) -> Party {
+        let path = Path::follow(map, lane, s, route, 120.0);
+        Party {
+            approach: Approach::of(map, &path, signals).expect("reaches the junction"),
+            speed,
+            length: 4.5,
+            id: lane as u64,
+        }
+    }
+
+    #[test]
+    fn the_approach_measures_entry_and_exit_along_the_path() {
+        let map = crossroads(NONE_U32);
+        let p = party(&map, 0, 60.0, &[4], 10.0, &[]);
+        assert_eq!(p.approach.lane, 2);
+        assert!((p.approach.entry - 30.0).abs() < 1e-3);
+        assert!((p.approach.exit - 50.0).abs() < 1e-3);
+        assert!(p.approach.open && !p.approach.major_green);
+        let inside = party(&map, 2, 5.0, &[4], 10.0, &[]);
+        assert!(inside.approach.inside());
+    }
+
+    #[test]
+    fn the_minor_connection_gives_way_to_an_arriving_major_one_and_not_the_reverse() {
+        let map = crossroads(NONE_U32);
+        let minor = party(&map, 1, 85.0, &[5], 2.0, &[]); // 5 m before its stop line
+        let major = party(&map, 0, 50.0, &[4], 12.0, &[]); // 40 m out at 12 m/s
+        assert_eq!(judge(&map, &minor, &major, 13.9), Verdict::GiveWay);
+        assert_eq!(judge(&map, &major, &minor, 13.9), Verdict::Go);
+        // A major vehicle far away, or standing, does not hold the minor one up.
+        let far = party(&map, 0, 0.0, &[4], 5.0, &[]);
+        assert_eq!(judge(&map, &minor, &far, 13.9), Verdict::Go);
+        let standing = party(&map, 0, 80.0, &[4], 0.0, &[]);
+        assert_eq!(judge(&map, &minor, &standing, 13.9), Verdict::Go);
+    }
+
+    #[test]
+    fn a_vehicle_inside_the_junction_goes_first_whoever_has_priority() {
+        let map = crossroads(NONE_U32);
+        let major = party(&map, 0, 80.0, &[4], 10.0, &[]);
+        let minor_inside = party(&map, 3, 2.0, &[5], 3.0, &[]);
+        assert_eq!(judge(&map, &major, &minor_inside, 13.9), Verdict::GiveWay);
+        assert_eq!(judge(&map, &minor_inside, &major, 13.9), Verdict::Go);
+        // Both inside: the junction logic's order holds for both, so neither waits for the other.
+        let major_inside = party(&map, 2, 2.0, &[4], 3.0, &[]);
+        assert_eq!(
+            judge(&map, &minor_inside, &major_inside, 13.9),
+            Verdict::GiveWayInside
+        );
+        assert_eq!(judge(&map, &major_inside, &minor_inside, 13.9), Verdict::Go);
+    }
+
+    #[test]
+    fn a_vehicle_standing_inside_the_junction_holds_nobody_up() {
+        let map = crossroads(NONE_U32);
+        let major = party(&map, 0, 80.0, &[4], 10.0, &[]);
+        let standing_inside = party(&map, 3, 2.0, &[5], 0.0, &[]);
+        assert_eq!(judge(&map, &major, &standing_inside, 13.9), Verdict::Go);
+        let major_inside = party(&map, 2, 2.0, &[4], 3.0, &[]);
+        assert_eq!(
+            judge(&map, &major_inside, &standing_inside, 13.9),
+            Verdict::Go
+        );
+    }
+
+    #[test]
+    fn signals_decide_over_the_junction_logic() {
+        let map = crossroads(0);
+        // Under a major green the connection never gives way to arriving traffic.
+        let minor = party(&map, 1, 85.0, &[5], 2.0, &[SIGNAL_GREEN]);
+        let major = party(&map, 0, 50.0, &[4], 12.0, &[SIGNAL_GREEN]);
+        assert!(minor.approach.major_green);
+        assert_eq!(judge(&map, &minor, &major, 13.9), Verdict::Go);
+        // Under a minor green it gives way as the logic says.
+        let minor = party(&map, 1, 85.0, &[5], 2.0, &[SIGNAL_GREEN_MINOR]);
+        assert_eq!(judge(&map, &minor, &major, 13.9), Verdict::GiveWay);
+        // A foe held by red is not coming.
+        let held = party(&map, 0, 50.0, &[4], 12.0, &[SIGNAL_RED]);
+        assert!(!held.approach.open);
+        assert_eq!(judge(&map, &minor, &held, 13.9), Verdict::Go);
+    }
+
+    #[test]
+    fn lanes_that_do_not_conflict_never_hold_each_other_up() {
+        let map = crossroads(NONE_U32);
+        let a = party(&map, 0, 80.0, &[4], 10.0, &[]);
+        let b = party(&map, 0, 60.0, &[4], 10.0, &[]);
+        assert_eq!(judge(&map, &a, &b, 13.9), Verdict::NoConflict);
+    }
+}
