@@ -183,6 +183,83 @@ fn record_writes_labelled_shards_and_a_manifest() {
     );
 }
 
+/// One shard's target of a recording, by (step, agent id): its `fut_pose` rows.
+fn futures(out: &Path) -> std::collections::HashMap<(i64, i64), Vec<f32>> {
+    let m = manifest(out);
+    let mut rows = std::collections::HashMap::new();
+    for sh in m["shards"].as_array().unwrap() {
+        let dir = out.join(sh["path"].as_str().unwrap());
+        let step = Npy::read(&dir.join("step.npy")).i64s();
+        let id = Npy::read(&dir.join("agent_id.npy")).i64s();
+        let pose = Npy::read(&dir.join("fut_pose.npy")).f32s();
+        for (r, key) in step.into_iter().zip(id).enumerate() {
+            rows.insert(key, pose[r * 80..(r + 1) * 80].to_vec());
+        }
+    }
+    rows
+}
+
+#[test]
+fn expert_labels_are_the_experts_rollout_and_its_first_step_is_what_the_expert_then_did() {
+    // The expert drives both runs; one records what the vehicles did, the other the expert's
+    // rollout from each recorded state. Step one of the rollout must be exactly the next step of
+    // the run (the same expert, state and bicycle model); later steps drift apart where the run's
+    // signals change and SUMO's lane assignment differs from the rollout's own.
+    let logged = out_dir("record-driven-logged");
+    let expert = out_dir("record-driven-expert");
+    for (d, label) in [(&logged, "logged"), (&expert, "expert")] {
+        let _ = std::fs::remove_dir_all(d);
+        let run = run_with_watchdog(
+            std::process::Command::new(bin("hilo-sumo"))
+                .args([
+                    "record", "--steps", "200", "--every", "10", "--drive", "daemon",
+                ])
+                .arg("--label")
+                .arg(label)
+                .arg("--scenario")
+                .arg(default_scenario())
+                .arg("--out")
+                .arg(d)
+                .arg("--hilod")
+                .arg(bin("hilod"))
+                .arg("--no-progress"),
+            Duration::from_secs(300),
+        );
+        assert!(
+            run.status.success(),
+            "{}",
+            String::from_utf8_lossy(&run.stderr)
+        );
+        let m = manifest(d);
+        assert_eq!(m["label"], label);
+        assert_eq!(m["driver"], "expert");
+        let s = summary(d);
+        assert_eq!(s["controller"], "expert (recording)", "{s}");
+    }
+    let (a, b) = (futures(&logged), futures(&expert));
+    // The logged run drops the scenes whose future ran past the end; the expert's has them all.
+    assert!(
+        b.len() > a.len() && a.len() > 300,
+        "{} / {}",
+        a.len(),
+        b.len()
+    );
+    let mut first = Vec::new();
+    let mut fifth = Vec::new();
+    for (key, la) in &a {
+        let lb = &b[key];
+        let d = |k: usize| {
+            ((la[4 * k] - lb[4 * k]).powi(2) + (la[4 * k + 1] - lb[4 * k + 1]).powi(2)).sqrt()
+        };
+        first.push(d(0));
+        fifth.push(d(4));
+    }
+    let worst = first.iter().cloned().fold(0.0f32, f32::max);
+    assert!(worst < 1e-3, "step one differs by up to {worst} m");
+    let same = fifth.iter().filter(|&&e| e < 1e-3).count() as f64 / fifth.len() as f64;
+    assert!(same > 0.8, "only {same:.2} of step-five poses agree");
+}
+
 #[test]
 fn recording_is_deterministic() {
     let a = out_dir("record-a");

@@ -24,8 +24,9 @@ pub struct Cli {
 pub enum Command {
     /// Run a scenario closed-loop and write summary.json, steps.csv and collisions.csv.
     Run(RunArgs),
-    /// Record training data: SUMO's own drivers drive; a hilod started for the purpose writes
-    /// the model inputs, logged futures and hindsight commands (docs/dataset.md).
+    /// Record training data: SUMO's own drivers drive (or hilod, `--drive daemon`); a hilod
+    /// started for the purpose writes the model inputs, the futures (logged, or the expert's,
+    /// `--label expert`) and hindsight commands (docs/dataset.md).
     Record(RecordArgs),
 }
 
@@ -59,6 +60,21 @@ pub struct RecordArgs {
     /// data on how to get back to the lane.
     #[arg(long)]
     pub perturb: bool,
+    /// Who drives while recording: SUMO's drivers, or hilod (its motion model with `--model`,
+    /// else the rule-based expert) — the states a learned driver visits, for co-training.
+    #[arg(long, value_enum, default_value_t = RecordDriver::Sumo)]
+    pub drive: RecordDriver,
+    /// Motion model of the daemon when it drives (`--drive daemon`).
+    #[arg(long, env = "HILO_MODEL")]
+    pub model: Option<PathBuf>,
+    /// ONNX Runtime library for the daemon (`--ort-lib`; else ORT_DYLIB_PATH is inherited).
+    #[arg(long)]
+    pub ort_lib: Option<PathBuf>,
+    /// Where each recorded row's future comes from: what the vehicles did next (`logged`), or
+    /// the recovery expert's rollout from the recorded state under each vehicle's command
+    /// (`expert`).
+    #[arg(long, value_enum, default_value_t = RecordLabel::Logged)]
+    pub label: RecordLabel,
     /// Seconds per step.
     #[arg(long, default_value_t = 0.1)]
     pub dt: f64,
@@ -79,8 +95,37 @@ pub struct RecordArgs {
     pub no_progress: bool,
 }
 
+/// Who drives while recording.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum RecordDriver {
+    /// SUMO's own drivers.
+    Sumo,
+    /// hilod: its motion model, or the rule-based expert without one.
+    Daemon,
+}
+
+/// Where recorded futures come from (hilod `--dataset-label`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum RecordLabel {
+    /// What the vehicles did next.
+    Logged,
+    /// The recovery expert's rollout from the recorded state.
+    Expert,
+}
+
+impl RecordLabel {
+    /// The value of hilod's `--dataset-label`.
+    pub fn as_arg(self) -> &'static str {
+        match self {
+            RecordLabel::Logged => "logged",
+            RecordLabel::Expert => "expert",
+        }
+    }
+}
+
 /// Record mode of a run: every vehicle is sent as controlled (so the daemon plans each one as
-/// at run time) and SUMO's drivers drive them all; the daemon started for the run records.
+/// at run time); SUMO's drivers drive them all, or hilod does; the daemon started for the run
+/// records.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct RecordSpec {
     /// Output folder of the dataset.
@@ -91,11 +136,21 @@ pub struct RecordSpec {
     pub scenes_per_shard: usize,
     /// Perturb every other recorded scene.
     pub perturb: bool,
+    /// Who drives.
+    pub drive: RecordDriver,
+    /// Where the futures come from.
+    pub label: RecordLabel,
 }
 
 impl RecordArgs {
-    /// The run that records: daemon controller, a private daemon, SUMO driving.
+    /// The run that records: daemon controller, a private daemon, SUMO or the daemon driving.
     pub fn run_args(&self) -> RunArgs {
+        // SUMO driving, the answer's timing does not matter, only that every step is recorded;
+        // the daemon driving, it keeps its usual budget.
+        let budget_ms = match self.drive {
+            RecordDriver::Sumo => 1000,
+            RecordDriver::Daemon => 40,
+        };
         RunArgs {
             scenario: self.scenario.clone(),
             steps: self.steps,
@@ -106,14 +161,13 @@ impl RecordArgs {
             dt: self.dt,
             service_prefix: format!("hilo-record-{}", std::process::id()),
             max_agents: self.max_agents,
-            // SUMO drives: the answer's timing does not matter, only that every step is recorded.
-            budget_ms: 1000,
+            budget_ms,
             grace_ms: 1000,
             hilod: self.hilod.clone(),
             no_spawn: false,
             spawn_timeout_s: 20,
-            model: None,
-            ort_lib: None,
+            model: self.model.clone(),
+            ort_lib: self.ort_lib.clone(),
             python_venv: self.python_venv.clone(),
             read_path: ReadPath::Getters,
             sumo_args: self.sumo_args.clone(),
@@ -123,6 +177,8 @@ impl RecordArgs {
                 every: self.every,
                 scenes_per_shard: self.scenes_per_shard,
                 perturb: self.perturb,
+                drive: self.drive,
+                label: self.label,
             }),
         }
     }
@@ -294,9 +350,52 @@ mod tests {
         assert_eq!(run.out_dir(), PathBuf::from("data/x"));
         let spec = run.record.unwrap();
         assert_eq!((spec.every, spec.scenes_per_shard), (2, 64));
+        assert_eq!(
+            (spec.drive, spec.label),
+            (RecordDriver::Sumo, RecordLabel::Logged)
+        );
+        assert_eq!(
+            run.budget_ms, 1000,
+            "SUMO drives: the answer's timing does not matter"
+        );
         assert!(
             Cli::try_parse_from(["hilo-sumo", "record"]).is_err(),
             "--out is required"
+        );
+    }
+
+    #[test]
+    fn record_can_let_the_daemon_drive_with_a_model_and_label_with_the_expert() {
+        let cli = Cli::try_parse_from([
+            "hilo-sumo",
+            "record",
+            "--out",
+            "data/x",
+            "--drive",
+            "daemon",
+            "--model",
+            "m.onnx",
+            "--label",
+            "expert",
+        ])
+        .unwrap();
+        let Command::Record(r) = cli.command else {
+            panic!("record parses as record")
+        };
+        let run = r.run_args();
+        assert_eq!(run.model, Some(PathBuf::from("m.onnx")));
+        assert_eq!(
+            run.budget_ms, 40,
+            "the daemon drives within its usual budget"
+        );
+        let spec = run.record.unwrap();
+        assert_eq!(
+            (spec.drive, spec.label),
+            (RecordDriver::Daemon, RecordLabel::Expert)
+        );
+        assert_eq!(spec.label.as_arg(), "expert");
+        assert!(
+            Cli::try_parse_from(["hilo-sumo", "record", "--out", "d", "--label", "x"]).is_err()
         );
     }
 

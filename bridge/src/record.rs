@@ -94,6 +94,14 @@ pub fn write_manifest(args: &RecordArgs, steps: u64) -> Result<ManifestTotals, M
         "steps": steps,
         "record_every": args.every,
         "perturbed": args.perturb,
+        "driver": match args.drive {
+            crate::cli::RecordDriver::Sumo => "sumo".to_string(),
+            crate::cli::RecordDriver::Daemon => args
+                .model
+                .as_ref()
+                .map_or("expert".to_string(), |m| m.display().to_string()),
+        },
+        "label": args.label.as_arg(),
         "dt": args.dt,
         "scenes": scenes,
         "rows": rows,

@@ -5,7 +5,7 @@
 //! let SUMO drive it when there is no usable answer), compute the metrics on the state, step
 //! SUMO. A daemon is connected to, or started when none answers, and stopped at the end.
 
-use crate::cli::{ControllerArg, RunArgs};
+use crate::cli::{ControllerArg, RecordDriver, RunArgs};
 use crate::client::{ClientConfig, ClientError, DaemonClient, StepAnswer};
 use crate::control::{self, Actuation, SourceCounts};
 use crate::map::{MapError, RoadMap};
@@ -146,8 +146,12 @@ impl Loop {
         selector: Selector,
         node: Node<Ipc>,
     ) -> Result<Summary, RunError> {
-        // In record mode SUMO drives every vehicle; otherwise the selection is hilo's.
-        let drive = args.record.is_none();
+        // Recording, SUMO drives every vehicle unless the daemon is to; otherwise the selection
+        // is hilo's.
+        let drive = args
+            .record
+            .as_ref()
+            .is_none_or(|r| r.drive == RecordDriver::Daemon);
         let venv = python::find_venv(args.python_venv.as_deref());
         let site = python::prepare(py, venv.as_deref())?;
         tracing::debug!("python site-packages: {site:?}");
@@ -223,6 +227,7 @@ impl Loop {
                             if r.perturb {
                                 a.push("--dataset-perturb".into());
                             }
+                            a.extend(["--dataset-label".into(), r.label.as_arg().into()]);
                             a
                         }
                         None => Vec::new(),
@@ -286,8 +291,15 @@ impl Loop {
                         .into(),
                 ));
             }
-            controller = "sumo (recording)".to_string();
-            tracing::info!("recording: SUMO's drivers drive every vehicle; hilod writes the data");
+            if drive {
+                controller = format!("{controller} (recording)");
+                tracing::info!("recording: {controller} drives; hilod writes the data");
+            } else {
+                controller = "sumo (recording)".to_string();
+                tracing::info!(
+                    "recording: SUMO's drivers drive every vehicle; hilod writes the data"
+                );
+            }
         }
         let dt = args.dt as f32;
         let mut scene = Scene::new(dt);

@@ -79,6 +79,10 @@ pub struct Args {
     /// With `--record-dataset`, scenes per shard.
     #[arg(long, default_value_t = 64)]
     pub scenes_per_shard: usize,
+    /// With `--record-dataset`, where each row's future comes from: what the agents did next
+    /// (`logged`), or the recovery expert's rollout from the recorded state (`expert`).
+    #[arg(long, value_enum, default_value_t = crate::dataset::Label::Logged)]
+    pub dataset_label: crate::dataset::Label,
     /// Log filter (tracing `EnvFilter` syntax); ONNX Runtime logs under `ort`.
     #[arg(long, env = "HILO_LOG", default_value = "info,ort=warn")]
     pub log: String,
@@ -182,6 +186,7 @@ impl Args {
                     every: self.dataset_every,
                     scenes_per_shard: self.scenes_per_shard,
                     perturb: self.dataset_perturb,
+                    label: self.dataset_label,
                 }),
         })
     }

@@ -33,6 +33,21 @@ pub struct DatasetConfig {
     pub scenes_per_shard: usize,
     /// Perturb every other recorded scene (see [`perturbation`]).
     pub perturb: bool,
+    /// Where each row's future comes from.
+    pub label: Label,
+}
+
+/// Where the future targets of recorded rows come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Label {
+    /// What the agents really did over the next `T_F` steps (the drivers of the run).
+    #[default]
+    Logged,
+    /// The recovery expert's rollout from the recorded state, each agent realising its command
+    /// of that step (`planner::rollout`): the target of co-training on states the learned driver
+    /// visited.
+    Expert,
 }
 
 /// Largest lateral offset of a perturbed agent, m.
@@ -278,6 +293,7 @@ impl Dataset {
         session: &Session,
         paths: &[Path],
         perturb: &[[f32; 2]],
+        expert: Option<&[[Option<FutureState>; T_F]]>,
         batch: &FeatureBatch,
         rows: std::ops::Range<usize>,
     ) {
@@ -287,7 +303,7 @@ impl Dataset {
         let mut scene_paths = Vec::with_capacity(rows.len());
         let mut row_of = HashMap::with_capacity(rows.len());
         let mut offsets = Vec::with_capacity(rows.len());
-        for (r, &(_, i)) in batch.owner[rows].iter().enumerate() {
+        for (r, &(_, i)) in batch.owner[rows.clone()].iter().enumerate() {
             let a = &session.agents[i as usize];
             now.push(a.state);
             scene_paths.push(paths[i as usize]);
@@ -295,19 +311,34 @@ impl Dataset {
             offsets.push(perturb.get(i as usize).copied().unwrap_or([0.0; 2]));
         }
         let n = now.len();
-        self.sessions
-            .entry(session.id)
-            .or_default()
-            .pending
-            .push_back(PendingScene {
-                step: session.step,
-                inputs,
-                now,
-                paths: scene_paths,
-                row_of,
-                future: vec![[None; T_F]; n],
-                perturb: offsets,
-            });
+        let mut scene = PendingScene {
+            step: session.step,
+            inputs,
+            now,
+            paths: scene_paths,
+            row_of,
+            future: vec![[None; T_F]; n],
+            perturb: offsets,
+        };
+        let data = self.sessions.entry(session.id).or_default();
+        let Some(expert) = expert else {
+            data.pending.push_back(scene);
+            return;
+        };
+        // The expert's rollout is the future: the scene is complete now.
+        for (r, &(_, i)) in batch.owner[rows].iter().enumerate() {
+            scene.future[r] = expert[i as usize];
+        }
+        label_into(&session.map, session.dt, &scene, &mut data.shard);
+        if data.shard.scenes >= self.cfg.scenes_per_shard {
+            self.writer
+                .write(session.id, std::mem::take(&mut data.shard), self.cfg.label);
+        }
+    }
+
+    /// Where the recorded rows' futures come from.
+    pub fn label(&self) -> Label {
+        self.cfg.label
     }
 
     /// Collects this step's poses into the futures of `session`'s pending scenes and labels the
@@ -352,7 +383,7 @@ impl Dataset {
             label_into(&session.map, session.dt, &scene, &mut data.shard);
             if data.shard.scenes >= self.cfg.scenes_per_shard {
                 self.writer
-                    .write(session.id, std::mem::take(&mut data.shard));
+                    .write(session.id, std::mem::take(&mut data.shard), self.cfg.label);
             }
         }
     }
@@ -360,7 +391,7 @@ impl Dataset {
     /// The session ended: scenes still waiting for their future are dropped, the rest written.
     pub fn close(&mut self, session: u64) {
         if let Some(data) = self.sessions.remove(&session) {
-            self.writer.write(session, data.shard);
+            self.writer.write(session, data.shard, self.cfg.label);
             info!(
                 session,
                 rows = self.writer.rows,
@@ -373,7 +404,7 @@ impl Dataset {
 
 impl ShardWriter {
     /// Writes `shard` (atomically: a `.tmp` folder renamed) if it holds any scene.
-    fn write(&mut self, session: u64, mut shard: Shard) {
+    fn write(&mut self, session: u64, mut shard: Shard, label: Label) {
         if shard.scenes == 0 {
             return;
         }
@@ -425,6 +456,7 @@ impl ShardWriter {
                 "last_step": shard.last_step,
                 "t_future": T_F,
                 "dt": crate::schema::DT,
+                "label": label,
             });
             write_file(
                 &tmp.join("meta.json"),

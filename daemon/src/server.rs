@@ -6,12 +6,14 @@
 //! ([`MotionWorker`]) so that a late model never delays a response past the budget.
 
 use crate::config::Config;
-use crate::dataset::{Dataset, Perturbed};
+use crate::dataset::{Dataset, Label, Perturbed};
 use crate::expert::{self, Idm};
 use crate::motion::MotionModel;
 use crate::motion::mailbox::Mailbox;
 use crate::motion::onnx::{ModelError, OnnxMotion, OrtSettings, init_runtime};
 use crate::motion::worker::{Job, MotionWorker, Wait};
+use crate::planner::hindsight::FutureState;
+use crate::planner::rollout::{self, Rollout};
 use crate::planner::rules::RulePolicy;
 use crate::planner::situation::{self, Situation};
 use crate::planner::{Command, CommandPolicy, Planner};
@@ -157,6 +159,8 @@ pub struct Server {
     planner: Planner,
     policy: Box<dyn CommandPolicy>,
     idm: Idm,
+    /// The expert's rollouts for expert-labelled recording.
+    rollout: Rollout,
     featurizer: Featurizer,
     worker: Option<MotionWorker>,
     spare: Option<Job>,
@@ -339,6 +343,7 @@ impl Server {
             planner: Planner::default(),
             policy,
             idm: Idm::default(),
+            rollout: Rollout::default(),
             featurizer: Featurizer::default(),
             worker,
             spare: Some(Job::new()),
@@ -1101,6 +1106,25 @@ impl Server {
                 }
             })
             .collect();
+        // Expert labels: the rollout from the state as featurized (displaced, when perturbed).
+        let expert: Vec<Vec<[Option<FutureState>; T_F]>> = recorded
+            .iter()
+            .map(|&k| {
+                let mut out = Vec::new();
+                if dataset.label() == Label::Expert {
+                    let slot = &self.slots[k];
+                    let from = rollout::Start {
+                        map: &slot.session.map,
+                        agents: &slot.session.agents,
+                        signals: &slot.session.signals,
+                        commands: &slot.commands,
+                    };
+                    self.rollout
+                        .run(&from, &self.idm, slot.session.dt, &mut out);
+                }
+                out
+            })
+            .collect();
         let views: Vec<SessionView<'_>> = recorded.iter().map(|&k| self.slots[k].view()).collect();
         self.featurizer.build(&views, &mut self.dataset_batch);
         for (v, rows) in self.dataset_batch.session_rows() {
@@ -1109,6 +1133,7 @@ impl Server {
                 &slot.session,
                 &slot.tracks.paths,
                 &perturbed[v].offsets,
+                (dataset.label() == Label::Expert).then_some(expert[v].as_slice()),
                 &self.dataset_batch,
                 rows,
             );

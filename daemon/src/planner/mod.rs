@@ -4,6 +4,7 @@
 
 pub mod hindsight;
 pub mod junction;
+pub mod rollout;
 pub mod rules;
 pub mod situation;
 
