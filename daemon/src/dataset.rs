@@ -360,14 +360,7 @@ impl Dataset {
                     continue;
                 }
                 if let Some(&r) = scene.row_of.get(&a.state.id) {
-                    let s = &a.state;
-                    scene.future[r][k] = Some(FutureState {
-                        x: s.x,
-                        y: s.y,
-                        heading: s.heading,
-                        speed: s.speed,
-                        lane: s.lane,
-                    });
+                    scene.future[r][k] = Some(FutureState::of(&a.state));
                 }
             }
         }

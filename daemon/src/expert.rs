@@ -3,7 +3,7 @@
 //! the command's path (the route centreline, or the target lane of a lane change).
 
 use crate::planner::Command;
-use crate::planner::situation::Situation;
+use crate::planner::situation::{Leader, Situation};
 use crate::scene::map::MapIndex;
 use hilo_wire::kinematics::{MAX_STEER, clamp_control, wheelbase, wrap_angle};
 use hilo_wire::types::{AgentState, Maneuver};
@@ -75,6 +75,28 @@ impl Obstacle {
             standstill: LINE_STANDSTILL,
         }
     }
+
+    /// A vehicle ahead, kept `idm.s0` behind.
+    pub fn vehicle(l: &Leader, idm: &Idm) -> Self {
+        Self {
+            gap: l.gap,
+            speed: l.speed,
+            standstill: idm.s0,
+        }
+    }
+
+    /// Room left before the standstill gap, m: what makes one obstacle nearer than another.
+    fn room(&self) -> f32 {
+        self.gap - self.standstill
+    }
+}
+
+/// The nearer of `current` and `other`.
+fn nearer(current: Option<Obstacle>, other: Obstacle) -> Option<Obstacle> {
+    match current {
+        Some(o) if o.room() <= other.room() => Some(o),
+        _ => Some(other),
+    }
 }
 
 impl Idm {
@@ -107,22 +129,15 @@ impl Idm {
 }
 
 /// The nearest obstacle ahead: the leader, or a line — a stop line at red, a give-way point
-/// (crossing traffic first, or no room behind the junction), the end of a lane whose needed lane
-/// change has no gap yet — whichever is nearer.
+/// (traffic with right of way first), the end of a lane whose needed lane change has no gap yet —
+/// whichever is nearer.
 fn obstacle(map: &MapIndex, sit: &Situation, idm: &Idm) -> Option<Obstacle> {
-    let mut obstacle = sit.leader.map(|l| Obstacle {
-        gap: l.gap,
-        speed: l.speed,
-        standstill: idm.s0,
-    });
     let lane_end = (sit.change.is_some() && sit.change_blocked).then(|| sit.path.end_of(map, 0));
-    for d in [sit.stop, sit.yield_at, lane_end].into_iter().flatten() {
-        let line = Obstacle::line(d);
-        if obstacle.is_none_or(|o| line.gap - line.standstill < o.gap - o.standstill) {
-            obstacle = Some(line);
-        }
-    }
-    obstacle
+    [sit.stop, sit.yield_at, lane_end]
+        .into_iter()
+        .flatten()
+        .map(Obstacle::line)
+        .fold(sit.leader.map(|l| Obstacle::vehicle(&l, idm)), nearer)
 }
 
 /// The safety shield over a learned controller: the most acceleration allowed for an agent, when
@@ -135,10 +150,10 @@ pub fn shield(map: &MapIndex, me: &AgentState, sit: &Situation, idm: &Idm) -> Op
     (a < 0.0).then_some(a.max(hilo_wire::kinematics::MIN_ACCEL))
 }
 
-/// Where a stop command stops: just past its last waypoint along its path, m ahead.
-fn stop_point(map: &MapIndex, me: &AgentState, cmd: &Command) -> Option<f32> {
+/// Where a stop command stops: just past its last waypoint along its path, m ahead of `s_here`
+/// (the agent's arc length on that path).
+fn stop_point(map: &MapIndex, s_here: f32, cmd: &Command) -> Option<f32> {
     let [x, y] = cmd.waypoints[cmd.waypoints.len() - 1];
-    let s_here = cmd.path.locate(map, Vector2::new(me.x, me.y), 20.0)?.0;
     let (s_stop, _) = cmd.path.locate(map, Vector2::new(x, y), 120.0)?;
     Some(s_stop - s_here + LINE_STANDSTILL)
 }
@@ -152,18 +167,17 @@ pub fn control(
     idm: &Idm,
 ) -> (f32, f32) {
     let v = me.speed;
+    // Where the agent is on the path it follows (the command's, else its own).
+    let path = if cmd.valid { &cmd.path } else { &sit.path };
+    let p = Vector2::new(me.x, me.y);
+    let (s_here, lat) = path.locate(map, p, 20.0).unwrap_or((0.0, 0.0));
     let mut obstacle = obstacle(map, sit, idm);
     // Changing lanes: the vehicle ahead on the target lane is a leader too.
     if cmd.valid
         && matches!(cmd.maneuver, Maneuver::ChangeLeft | Maneuver::ChangeRight)
         && let Some(l) = sit.change_leader
-        && obstacle.is_none_or(|o| l.gap - idm.s0 < o.gap - o.standstill)
     {
-        obstacle = Some(Obstacle {
-            gap: l.gap,
-            speed: l.speed,
-            standstill: idm.s0,
-        });
+        obstacle = nearer(obstacle, Obstacle::vehicle(&l, idm));
     }
     // A stop command stops behind what the situation has ahead, or, with nothing ahead, at the
     // command's own stopping point: without speeding up towards it, but driving up to it from a
@@ -171,7 +185,7 @@ pub fn control(
     let approach = sit.speed_limit.min(v.max(STOP_APPROACH));
     let v0 = if cmd.valid && cmd.maneuver == Maneuver::Stop {
         if obstacle.is_none() {
-            obstacle = stop_point(map, me, cmd).map(Obstacle::line);
+            obstacle = stop_point(map, s_here, cmd).map(Obstacle::line);
         }
         approach
     } else if cmd.valid && cmd.target_speed < STOP_TARGET && obstacle.is_some() {
@@ -191,9 +205,6 @@ pub fn control(
 
     // Stanley steering for the front-bumper reference: the path's heading a little ahead plus a
     // cross-track term that brings the front point back onto the path.
-    let path = if cmd.valid { &cmd.path } else { &sit.path };
-    let p = Vector2::new(me.x, me.y);
-    let (s_here, lat) = path.locate(map, p, 20.0).unwrap_or((0.0, 0.0));
     let preview = (0.3 * v).clamp(0.5, 4.0);
     let (_, dir, _) = path.at(map, s_here + preview);
     let heading_err = wrap_angle(dir.y.atan2(dir.x) - me.heading);
@@ -226,7 +237,6 @@ pub fn control(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::planner::situation::Leader;
     use crate::scene::map::tests::two_lane_road;
     use crate::scene::path::Path;
     use core::f32::consts::FRAC_PI_2;

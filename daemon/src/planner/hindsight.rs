@@ -32,6 +32,19 @@ pub struct FutureState {
     pub lane: u32,
 }
 
+impl FutureState {
+    /// The future state an agent's state is.
+    pub fn of(s: &AgentState) -> Self {
+        Self {
+            x: s.x,
+            y: s.y,
+            heading: s.heading,
+            speed: s.speed,
+            lane: s.lane,
+        }
+    }
+}
+
 /// A hindsight command.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Label {

@@ -121,17 +121,9 @@ impl Rollout {
     /// Writes every agent's state as step `k` of its future.
     fn record<const H: usize>(&self, k: usize, out: &mut [[Option<FutureState>; H]]) {
         for (a, f) in self.agents.iter().zip(out.iter_mut()) {
-            if a.error != ErrorCode::None {
-                continue;
+            if a.error == ErrorCode::None {
+                f[k] = Some(FutureState::of(&a.state));
             }
-            let s = &a.state;
-            f[k] = Some(FutureState {
-                x: s.x,
-                y: s.y,
-                heading: s.heading,
-                speed: s.speed,
-                lane: s.lane,
-            });
         }
     }
 }
@@ -170,29 +162,11 @@ fn follow_lanes(map: &MapIndex, agent: &mut Agent, sit: &Situation) {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::planner::situation::tests::agent;
     use crate::scene::map::tests::two_lane_road;
-    use hilo_wire::types::{AGENT_CONTROLLED, AgentState, SIGNAL_GREEN, SIGNAL_RED};
+    use hilo_wire::types::{SIGNAL_GREEN, SIGNAL_RED};
 
     const H: usize = 20;
-
-    fn car(id: u64, x: f32, lane: u32, speed: f32) -> Agent {
-        Agent {
-            state: AgentState {
-                id,
-                flags: AGENT_CONTROLLED,
-                lane,
-                x,
-                y: if lane == 1 { 3.2 } else { 0.0 },
-                speed,
-                route_len: 1,
-                route: [2, NONE_U32, NONE_U32, NONE_U32, NONE_U32, NONE_U32],
-                ..AgentState::default()
-            },
-            slot: 0,
-            controlled: true,
-            error: ErrorCode::None,
-        }
-    }
 
     fn roll(map: &MapIndex, agents: &[Agent], signal: u8) -> Vec<[Option<FutureState>; H]> {
         let mut out = Vec::new();
@@ -210,7 +184,7 @@ mod tests {
     #[test]
     fn a_free_car_speeds_up_along_its_lane_onto_the_next_one() {
         let map = MapIndex::build(&two_lane_road(), 1).unwrap();
-        let out = roll(&map, &[car(1, 90.0, 0, 10.0)], SIGNAL_GREEN);
+        let out = roll(&map, &[agent(90.0, 0, 0.0, 10.0)], SIGNAL_GREEN);
         let f = &out[0];
         assert!(f.iter().all(|s| s.is_some()));
         let last = f[H - 1].unwrap();
@@ -225,7 +199,7 @@ mod tests {
     #[test]
     fn a_car_stops_for_red_and_its_follower_stops_behind_it() {
         let map = MapIndex::build(&two_lane_road(), 1).unwrap();
-        let agents = [car(1, 88.0, 0, 6.0), car(2, 78.0, 0, 6.0)];
+        let agents = [agent(88.0, 0, 0.0, 6.0), agent(78.0, 0, 0.0, 6.0)];
         let out = roll(&map, &agents, SIGNAL_RED);
         let lead = out[0][H - 1].unwrap();
         let follow = out[1][H - 1].unwrap();
@@ -243,10 +217,10 @@ mod tests {
     #[test]
     fn a_refused_agent_has_no_future_and_does_not_move_the_others() {
         let map = MapIndex::build(&two_lane_road(), 1).unwrap();
-        let mut refused = car(2, 95.0, 0, 0.0);
+        let mut refused = agent(95.0, 0, 0.0, 0.0);
         refused.error = ErrorCode::NotFinite;
-        let alone = roll(&map, &[car(1, 50.0, 0, 8.0)], SIGNAL_GREEN);
-        let with = roll(&map, &[car(1, 50.0, 0, 8.0), refused], SIGNAL_GREEN);
+        let alone = roll(&map, &[agent(50.0, 0, 0.0, 8.0)], SIGNAL_GREEN);
+        let with = roll(&map, &[agent(50.0, 0, 0.0, 8.0), refused], SIGNAL_GREEN);
         assert!(with[1].iter().all(|s| s.is_none()));
         assert_eq!(alone[0], with[0]);
     }
@@ -254,7 +228,7 @@ mod tests {
     #[test]
     fn the_route_is_shortened_as_its_lanes_are_reached() {
         let map = MapIndex::build(&two_lane_road(), 1).unwrap();
-        let mut a = car(1, 99.9, 0, 10.0);
+        let mut a = agent(99.9, 0, 0.0, 10.0);
         a.state.x = 100.5;
         let sit = Situation::on_path(
             crate::scene::path::Path::follow(&map, 0, 99.9, &[2], 20.0),

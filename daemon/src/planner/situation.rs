@@ -99,7 +99,8 @@ pub struct Tracks {
     pub paths: Vec<Path>,
     /// Samples of each path over the agent's look-ahead.
     pub samples: Vec<Samples>,
-    /// Each path's way through its next junction, under this step's signals.
+    /// Each path's way through its next junction, under this step's signals (maps with junction
+    /// logic only).
     pub approaches: Vec<Option<Approach>>,
 }
 
@@ -116,11 +117,12 @@ impl Tracks {
             } else {
                 (Path::on(0, 0.0), 0.0)
             };
-            self.approaches.push(if a.error == ErrorCode::None {
-                Approach::of(map, &path, signals)
-            } else {
-                None
-            });
+            self.approaches
+                .push(if a.error == ErrorCode::None && map.has_junction_logic() {
+                    Approach::of(map, &path, signals)
+                } else {
+                    None
+                });
             self.paths.push(path);
             self.samples.push(Samples::of(map, &path, h));
         }
@@ -249,7 +251,7 @@ pub fn assess(scene: &Scene<'_>, i: usize, scratch: &mut Scratch) -> Situation {
     // traffic: the first point where another path crosses ours, and who goes first there.
     scratch.near.clear();
     let p = Vector2::new(me.x, me.y);
-    let mine_approach = tracks.approaches[i].filter(|_| map.has_junction_logic());
+    let mine_approach = tracks.approaches[i];
     // Vehicles arriving at a conflicting connection are looked for further out than leaders.
     let radius = if mine_approach.is_some_and(|a| !a.inside()) {
         h.max(JUNCTION_RADIUS)
@@ -445,15 +447,17 @@ const CHANGE_STANDSTILL: f32 = 2.5;
 /// Deceleration a lane change may ask of either vehicle, m/s².
 const CHANGE_DECEL: f32 = 3.0;
 
+/// Test helpers shared with the planner's other tests.
 #[cfg(test)]
-mod tests {
+pub mod tests {
     use super::*;
     use crate::scene::map::tests::two_lane_road;
     use hilo_wire::types::{
         AGENT_CONTROLLED, LANE_INTERNAL, LINK_PRIORITY, MapElement, SIGNAL_GREEN,
     };
 
-    fn agent(x: f32, lane: u32, y: f32, speed: f32) -> Agent {
+    /// A controlled car with id `x`, at (`x`, `y`) on `lane`, its route going on to lane 2.
+    pub fn agent(x: f32, lane: u32, y: f32, speed: f32) -> Agent {
         Agent {
             state: AgentState {
                 id: x as u64,
