@@ -33,6 +33,10 @@ fn python() -> PathBuf {
     std::env::var_os("HILO_PYTHON").map_or_else(|| root().join(".venv/bin/python3"), PathBuf::from)
 }
 
+/// The daemon's budget, ms: far more than a step takes, so that which rung of the fallback ladder
+/// answers never depends on the machine's speed and both runs see the model answer alike.
+const BUDGET_MS: &str = "1000";
+
 /// Runs `scenario` closed loop with its own hilod recording inputs under `out/inputs`.
 fn drive(test: &str, scenario: &Path, out: &Path) -> serde_json::Value {
     let p = prefix(test);
@@ -43,12 +47,13 @@ fn drive(test: &str, scenario: &Path, out: &Path) -> serde_json::Value {
         &shipped_model("wayformer-command.onnx"),
         &inputs,
         RECORD_EVERY,
-        &[],
+        &["--budget-ms", BUDGET_MS],
         &out.join("hilod.log"),
     );
     let run = run_with_watchdog(
         bridge(&p, scenario, STEPS, &out.join("run"))
             .arg("--no-spawn")
+            .args(["--budget-ms", BUDGET_MS])
             .args(["--log", "warn"]),
         Duration::from_secs(300),
     );
@@ -151,6 +156,7 @@ fn a_network_moved_to_utm_coordinates_gives_the_same_features_controls_and_metri
     }
     assert_eq!(home["collisions"], far["collisions"]);
     assert_eq!(home["vehicles"], far["vehicles"]);
+    assert_eq!(home["daemon"]["sources"], far["daemon"]["sources"]);
     assert_eq!(home["daemon"]["late_responses"], 0);
     assert_eq!(far["daemon"]["late_responses"], 0);
 }
