@@ -22,19 +22,24 @@ PASSIVE_MODEL := $(ONNX)/wayformer-passive.onnx
 DATA := data
 TRAIN_DATA := $(DATA)/grid-s1 $(DATA)/grid-s2 $(DATA)/ingolstadt7-s1
 HELDOUT := $(DATA)/bologna_acosta-s1
+# Co-training's round 0 (docs/cotraining.md): SUMO's drivers on the grid and four RESCO networks.
+COTRAIN_DATA := $(TRAIN_DATA) $(DATA)/cologne8-s1 $(DATA)/arterial4x4-s1 $(DATA)/grid4x4-s1
+COTRAIN_OUT := build/cotrain
+COTRAIN_ARGS ?=
 TRAIN_OUT := build/train
 # Scenarios by name (README "Scenarios"): RESCO networks from the sumo-rl package, vendored ones.
 INGOLSTADT := resco:ingolstadt7
 ACOSTA := scenarios/third_party/bologna_acosta/run.sumocfg
 RECORD := $(BIN)/hilo-sumo record --no-progress
 
-.PHONY: demo test build scenario models lint unit integration pytest clean help data train export-models eval bench benches networks
+.PHONY: demo test build scenario models lint unit integration pytest clean help data train export-models eval bench benches networks cotrain cotrain-ci
 
 help:
 	@echo "make demo   set up everything, then run the default scenario ($(STEPS) steps) with the trained model"
 	@echo "make test   set up everything, then run every test (lint, unit, integration, Python)"
 	@echo "make data   record the training and held-out data (SUMO's drivers, through hilod)"
 	@echo "make train  record the data if needed, train both shipped models, export them with cards"
+	@echo "make cotrain  hybrid co-training rounds (build/cotrain/cotraining.{md,png}); COTRAIN_ARGS=... passes flags"
 	@echo "make eval   closed- and open-loop evaluation table (out/eval/table.{md,json,png})"
 	@echo "make networks  every RESCO network, bologna_acosta and the grid, 4 controllers (out/networks/)"
 	@echo "make bench  latency benchmark (out/bench/bench.{json,png}); BENCH_ARGS=... passes flags"
@@ -75,7 +80,11 @@ $(DATA)/bologna_acosta-s1/manifest.json: | build
 	rm -rf $(DATA)/bologna_acosta-s1
 	$(RECORD) --scenario $(ACOSTA) --steps 3000 --seed 1 --out $(DATA)/bologna_acosta-s1
 
-data: $(addsuffix /manifest.json,$(TRAIN_DATA) $(HELDOUT))
+$(DATA)/cologne8-s1/manifest.json $(DATA)/arterial4x4-s1/manifest.json $(DATA)/grid4x4-s1/manifest.json: | build
+	rm -rf $(@D)
+	$(RECORD) --scenario resco:$(patsubst %-s1,%,$(notdir $(@D))) --steps 6000 --seed 1 --perturb --out $(@D)
+
+data: $(addsuffix /manifest.json,$(COTRAIN_DATA) $(HELDOUT))
 
 # Both shipped models, side by side (one core each), then held-out evaluation, export, cards.
 train: $(VENV)/.train data
@@ -104,6 +113,24 @@ export-models: $(VENV)/.train $(HELDOUT)/manifest.json
 	  ../$(PY) -m hilo_models.card --onnx ../$(ONNX)/wayformer-$$v.onnx \
 	    --out ../$(ONNX)/wayformer-$$v.md --latency || exit 1; \
 	done
+
+# Hybrid co-training (scripts/cotrain.py): round 0 imitates SUMO's drivers, each later round
+# records the previous model driving with expert labels, aggregates and fine-tunes; every round is
+# evaluated closed loop on the grid and the held-out cities. Resumes where an earlier run stopped.
+cotrain: build $(SCENARIO) $(VENV)/.train $(addsuffix /manifest.json,$(COTRAIN_DATA) $(HELDOUT))
+	$(PY) scripts/cotrain.py --out $(COTRAIN_OUT) --base-data $(COTRAIN_DATA) --heldout-data $(HELDOUT) \
+	  --grid $(SCENARIO) --bin-dir $(BIN) $(COTRAIN_ARGS)
+
+# One tiny round end to end for the tests: record (SUMO's drivers, then the round-0 model with
+# expert labels), train, export, parity, evaluate; scripts/test_cotrain.py checks its report.
+COTRAIN_CI := build/cotrain-ci
+cotrain-ci: build $(SCENARIO) $(VENV)/.train
+	rm -rf $(COTRAIN_CI)
+	$(RECORD) --log warn --scenario $(SCENARIO) --steps 300 --seed 1 --perturb --out $(COTRAIN_CI)/grid-s1
+	$(RECORD) --log warn --scenario $(ACOSTA) --steps 200 --seed 1 --out $(COTRAIN_CI)/bologna_acosta-s1
+	$(PY) scripts/cotrain.py --recipe tiny --out $(COTRAIN_CI)/run --base-data $(COTRAIN_CI)/grid-s1 \
+	  --heldout-data $(COTRAIN_CI)/bologna_acosta-s1 --grid $(SCENARIO) --bin-dir $(BIN) > $(COTRAIN_CI)/cotrain.log 2>&1 \
+	  || { tail -30 $(COTRAIN_CI)/cotrain.log; exit 1; }
 
 eval: build $(SCENARIO) $(VENV)/.train $(HELDOUT)/manifest.json
 	$(PY) scripts/eval.py --out out/eval --steps $(STEPS) --command-model $(COMMAND_MODEL) \
@@ -164,8 +191,9 @@ integration: build $(SCENARIO) models
 
 # Python tests, on the inputs and the small dataset the integration tests recorded: parity on
 # real inputs, and the tiny training configuration (loss falls, export, parity).
-pytest: $(VENV)/.train models
+pytest: $(VENV)/.train models cotrain-ci
 	HILO_RECORDED_INPUTS=$(abspath build/recorded) HILO_DATASET=$(abspath build/dataset-ci) \
+	HILO_COTRAIN_REPORT=$(abspath $(COTRAIN_CI)/run/report.json) \
 	$(PY) -m pytest models/tests scripts -q
 
 # The criterion benches with a short measurement time: they stay compiling and honest in CI

@@ -59,6 +59,9 @@ class LossConfig:
     n_discs: int = 3  # discs per vehicle footprint in L_coll
     coll_margin: float = 0.0  # m added to the sum of radii in L_coll
     dist_eps: float = 0.01  # m, ε of the smoothed distance in L_traj
+    startup_weight: float = 0.0  # extra weight of start-up rows in L_traj and L_ctrl (0 = off)
+    rest_speed: float = 0.3  # m/s: below this a row's agent is at rest now
+    startup_speed: float = 1.0  # m/s: a resting row whose target future exceeds this moves off
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -82,9 +85,25 @@ def _masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (x * mask).sum() / mask.sum().clamp(min=1.0)
 
 
+def startup_rows(speed0: torch.Tensor, fut_pose: torch.Tensor, fut_valid: torch.Tensor,
+                 cfg: LossConfig) -> torch.Tensor:
+    """(B,) bool: at rest now (speed0 (B,) below rest_speed) and moving off in the target
+    future (fut_pose (B, T_F, 4) speed above startup_speed at a valid step)."""
+    moves_off = ((fut_pose[..., 3] > cfg.startup_speed) & (fut_valid > 0)).any(dim=1)
+    return (speed0 < cfg.rest_speed) & moves_off
+
+
+def row_weights(speed0: torch.Tensor, fut_pose: torch.Tensor, fut_valid: torch.Tensor,
+                cfg: LossConfig) -> torch.Tensor:
+    """(B,) weight of each row in L_traj and L_ctrl: 1, or 1 + startup_weight for start-ups."""
+    startup = startup_rows(speed0, fut_pose, fut_valid, cfg).to(fut_pose.dtype)
+    return 1.0 + cfg.startup_weight * startup
+
+
 def trajectory_loss(poses: torch.Tensor, fut_pose: torch.Tensor, fut_valid: torch.Tensor,
                     cfg: LossConfig) -> torch.Tensor:
-    """poses (B, T_F, 4) integrated; fut_pose (B, T_F, 4) logged; fut_valid (B, T_F). Scalar, m."""
+    """poses (B, T_F, 4) integrated; fut_pose (B, T_F, 4) logged; fut_valid (B, T_F) 1 = present,
+    or a per-step weight (valid times the row's weight). Scalar, m."""
     d2 = (poses[..., :2] - fut_pose[..., :2]).square().sum(-1)  # (B, T_F)
     dist = torch.sqrt(d2 + cfg.dist_eps**2)
     heading = wrap_angle(poses[..., 2] - fut_pose[..., 2]).abs()  # (B, T_F)
@@ -139,7 +158,8 @@ def logged_accel(speed0: torch.Tensor, fut_pose: torch.Tensor, dt: float = schem
 
 def control_loss(controls: torch.Tensor, target: torch.Tensor, fut_valid: torch.Tensor,
                  cfg: LossConfig) -> torch.Tensor:
-    """controls, target (B, T_F, 2) accel, steer; fut_valid (B, T_F). Scalar (Huber, scaled)."""
+    """controls, target (B, T_F, 2) accel, steer; fut_valid (B, T_F) validity or weight.
+    Scalar (Huber, scaled)."""
     scale = controls.new_tensor([cfg.accel_scale, cfg.steer_scale])
     err = torch.nn.functional.huber_loss(controls / scale, target / scale, reduction="none")
     return _masked_mean(err.sum(-1), fut_valid)
@@ -149,12 +169,15 @@ def low_level_loss(controls: torch.Tensor, batch: dict[str, torch.Tensor], cfg: 
     """L_low of predicted controls (B, T_F, 2) on a batch of `dataset.make_batch` tensors."""
     speed0, length = rollout_inputs(batch["agent_hist"], batch["agent_attr"])
     poses = rollout(controls, speed0, length)  # (B, T_F, 4)
-    traj = trajectory_loss(poses, batch["fut_pose"], batch["fut_valid"], cfg)
+    weight = batch["fut_valid"]
+    if cfg.startup_weight:
+        weight = weight * row_weights(speed0, batch["fut_pose"], batch["fut_valid"], cfg)[:, None]
+    traj = trajectory_loss(poses, batch["fut_pose"], weight, cfg)
     smooth = smoothness_loss(controls, batch["agent_hist"][:, -1, ACCEL_INDEX], cfg)
     coll = collision_loss(poses, length, batch["agent_attr"][:, WIDTH_INDEX], batch["nbr_fut"],
                           batch["nbr_fut_valid"], batch["nbr_size"], cfg)
     target = torch.stack([logged_accel(speed0, batch["fut_pose"]), batch["fut_controls"][..., 1]], dim=-1)
-    ctrl = control_loss(controls, target, batch["fut_valid"], cfg)
+    ctrl = control_loss(controls, target, weight, cfg)
     total = traj + cfg.smooth_weight * smooth + cfg.coll_weight * coll + cfg.control_weight * ctrl
     return LossTerms(total, traj, smooth, coll, ctrl)
 

@@ -1,7 +1,8 @@
 """Train the command-conditioned or passive Wayformer on recorded data (hilo.dataset.v1).
 
     python -m hilo_models.train --variant command|passive --data DIR [DIR ...] --out CKPT.pt
-        [--config default|tiny] [--seed 0] [--threads N] [--plots DIR] [--no-progress]
+        [--config default|finetune|tiny] [--init CKPT.pt] [--steps N] [--startup-weight W]
+        [--seed 0] [--threads N] [--plots DIR] [--no-progress]
 
 Imitation of the logged futures with L_low = L_traj + λs·L_smooth + λc·L_coll (+ λu·L_ctrl;
 see losses.py), AdamW with linear warm-up and cosine decay, gradient clipping. The run
@@ -9,6 +10,11 @@ length is a fixed number of optimisation steps (not wall time), batches are whol
 (dataset.py), and everything random is seeded: with the same data, config, seed and thread
 count, a re-run writes the same weights. The command variant sees, per row, the hindsight,
 the run-time or no command (`CommandMix`); the passive variant ignores commands.
+
+`--init` starts from a checkpoint's weights instead of a fresh initialisation (its variant and
+architecture must match): the co-training rounds (scripts/cotrain.py) fine-tune the previous
+round's model on the aggregated data. `--startup-weight` weights rows that move off from rest
+(losses.py).
 
 After each epoch (one pass over the training scenes; the last one may be cut short by the
 step budget) the validation scenes are scored: ADE/FDE (m) over the 2 s horizon on rows
@@ -36,7 +42,7 @@ import torch
 from tqdm import tqdm
 
 from . import schema
-from .checkpoint import save_checkpoint
+from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from .config import WayformerConfig
 from .dataset import (
     CommandMix, Dataset, DatasetError, SceneRef, commands_from, load_datasets, make_batch,
@@ -83,6 +89,9 @@ CONFIGS = {
     # ~400k rows: ~8 epochs (3.1M rows); sized by the measured ~3.5-4.5k rows/s (forward,
     # backward, losses; 1 thread): ~15 min per variant, both side by side in about that.
     "default": TrainConfig(steps=6000, rows_per_batch=512, warmup_steps=150),
+    # A co-training round: the previous round's weights on the aggregated data, a shorter run
+    # with a lower peak rate (no fresh start to escape from).
+    "finetune": TrainConfig(steps=2000, rows_per_batch=512, lr=1e-3, warmup_steps=50),
     # CI: a few thousand rows, ~1 minute; the loss must fall.
     "tiny": TrainConfig(steps=120, rows_per_batch=256, warmup_steps=10, val_max_rows=2_000),
 }
@@ -161,9 +170,24 @@ def evaluate_batches(model: Wayformer, datasets: Sequence[Dataset], batches: Seq
     return out
 
 
+def initial_model(variant: str, cfg: TrainConfig, seed: int, init: Path | None) -> Wayformer:
+    """A fresh model (seeded), or the weights of checkpoint `init` (same variant and
+    architecture as `cfg.model`, else DatasetError naming what differs)."""
+    if init is None:
+        return build_model(variant, cfg.model, seed=seed)
+    ckpt = load_checkpoint(init)
+    if ckpt.variant != variant:
+        raise DatasetError(f"--init {init}: a {ckpt.variant} model, not {variant}")
+    if ckpt.config != cfg.model:
+        raise DatasetError(f"--init {init}: architecture {ckpt.config.to_dict()} is not the "
+                           f"recipe's {cfg.model.to_dict()}")
+    return ckpt.build()
+
+
 def train(variant: str, data: Sequence[Path], cfg: TrainConfig, seed: int = 0,
-          progress: bool = True) -> tuple[Wayformer, dict, dict]:
-    """Run training; returns (model in eval mode, history, checkpoint metrics)."""
+          progress: bool = True, init: Path | None = None) -> tuple[Wayformer, dict, dict]:
+    """Run training (from checkpoint `init` when given); returns (model in eval mode, history,
+    checkpoint metrics)."""
     setup_determinism(cfg.threads)
     datasets = load_datasets(data)
     train_scenes, val_scenes = split_scenes(datasets, cfg.val_fraction)
@@ -174,12 +198,13 @@ def train(variant: str, data: Sequence[Path], cfg: TrainConfig, seed: int = 0,
     sources = ("runtime", "hindsight", "none") if variant == "command" else ("runtime",)
 
     torch.manual_seed(seed)
-    model = build_model(variant, cfg.model, seed=seed).train()
+    model = initial_model(variant, cfg, seed, init).train()
     opt = make_optimizer(model, cfg)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, cfg))
     rng = np.random.default_rng(seed)
 
-    history: dict = {"variant": variant, "config": cfg.to_dict(), "seed": seed, "steps": [], "epochs": []}
+    history: dict = {"variant": variant, "config": cfg.to_dict(), "seed": seed,
+                     "init": str(init) if init else None, "steps": [], "epochs": []}
     train_rows = sum(scene_rows(datasets, r) for r in train_scenes)
     print(f"{variant}: {count_parameters(model)} parameters; {len(train_scenes)} training scenes "
           f"({train_rows} rows), {len(val_scenes)} validation scenes; {cfg.steps} steps of "
@@ -243,6 +268,7 @@ def checkpoint_metrics(history: dict, cfg: TrainConfig) -> dict:
         "validation": {k: v for k, v in val.items() if k not in EPOCH_BOOKKEEPING},
         "train": {
             "steps": len(history["steps"]),
+            "init": history.get("init"),
             "epochs": history["epochs"][-1]["epoch"] if history["epochs"] else 0,
             "seed": history["seed"],
             "final_losses": _final_losses(history),
@@ -309,6 +335,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--data", required=True, nargs="+", type=Path, help="recorded dataset folder(s)")
     p.add_argument("--out", required=True, type=Path, help="checkpoint to write (CKPT.pt)")
     p.add_argument("--config", default="default", choices=sorted(CONFIGS), help="training recipe")
+    p.add_argument("--init", type=Path, help="start from this checkpoint's weights (fine-tuning)")
+    p.add_argument("--steps", type=int, help="optimisation steps (default: the recipe's)")
+    p.add_argument("--startup-weight", type=float,
+                   help="extra weight of rows that move off from rest (default: the recipe's, 0)")
     p.add_argument("--seed", type=int, default=0, help="seed of init, shuffling and command mix")
     p.add_argument("--threads", type=int, help="torch threads (default: the config's, 1)")
     p.add_argument("--plots", type=Path, help="folder for the PNG curves (default: beside --out)")
@@ -321,9 +351,14 @@ def main(argv: list[str] | None = None) -> int:
     cfg = CONFIGS[args.config]
     if args.threads is not None:
         cfg = dataclasses.replace(cfg, threads=args.threads)
+    if args.steps is not None:
+        cfg = dataclasses.replace(cfg, steps=args.steps, warmup_steps=min(cfg.warmup_steps, args.steps))
+    if args.startup_weight is not None:
+        cfg = dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss, startup_weight=args.startup_weight))
     try:
-        model, history, metrics = train(args.variant, args.data, cfg, args.seed, not args.no_progress)
-    except DatasetError as err:
+        model, history, metrics = train(args.variant, args.data, cfg, args.seed, not args.no_progress,
+                                        args.init)
+    except (DatasetError, CheckpointError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     history["config_name"] = args.config

@@ -9,7 +9,7 @@ from hilo_models import schema
 from hilo_models.kinematics import rollout
 from hilo_models.losses import (
     LossConfig, collision_loss, control_loss, displacement_errors, footprint_discs, logged_accel,
-    smoothness_loss, trajectory_loss,
+    row_weights, smoothness_loss, startup_rows, trajectory_loss,
 )
 
 CFG = LossConfig()
@@ -114,3 +114,27 @@ def test_logged_acceleration_is_the_speed_change_clamped_to_the_limits():
     accel = logged_accel(torch.tensor([10.0]), fut)
     assert accel[0, :3].tolist() == pytest.approx([2.0, 2.0, -9.0], abs=1e-4)
     assert accel[0, 3:].abs().max() < 1e-4
+
+
+def test_start_up_rows_are_at_rest_now_and_move_off_in_the_target_future():
+    fut = torch.cat([straight(1, 0.0), straight(1, 2.0), straight(1, 2.0), straight(1, 0.5)])
+    valid = torch.ones(4, T)
+    valid[2, :] = 0.0  # moving, but the future is not there
+    speed0 = torch.tensor([0.0, 0.1, 0.0, 0.0])
+    assert startup_rows(speed0, fut, valid, CFG).tolist() == [False, True, False, False]
+    moving_now = torch.tensor([5.0, 5.0, 5.0, 5.0])
+    assert not startup_rows(moving_now, fut, valid, CFG).any()
+
+
+def test_start_up_weight_makes_a_start_up_row_count_more_in_the_trajectory_loss():
+    target = torch.cat([straight(1, 0.0), straight(1, 2.0)])  # row 1 moves off from rest
+    pred = torch.zeros(2, T, 4)  # both predicted to stay: row 0 is right, row 1 wrong
+    valid = torch.ones(2, T)
+    speed0 = torch.zeros(2)
+    plain = float(trajectory_loss(pred, target, valid, CFG))
+    cfg = LossConfig(startup_weight=4.0)
+    w = row_weights(speed0, target, valid, cfg)
+    assert w.tolist() == [1.0, 5.0]
+    weighted = float(trajectory_loss(pred, target, valid * w[:, None], cfg))
+    assert weighted > plain  # the wrong start-up row is now 5 of the 6 shares
+    assert row_weights(speed0, target, valid, CFG).tolist() == [1.0, 1.0]

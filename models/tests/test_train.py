@@ -55,6 +55,27 @@ def test_training_is_reproducible(training_dataset):
     assert not all(torch.equal(sa[k], sc[k]) for k in sa)
 
 
+def test_fine_tuning_starts_from_the_checkpoint_and_refuses_another_architecture(training_dataset, trained,
+                                                                                 tmp_path):
+    start = load_checkpoint(trained)
+    cfg = dataclasses.replace(train.CONFIGS["tiny"], steps=3, rows_per_batch=128)
+    tuned, history, metrics = train.train("command", [training_dataset], cfg, progress=False, init=trained)
+    assert metrics["train"]["init"] == str(trained)
+    # Three small steps move the weights, but they stay near the checkpoint's, far from a fresh init.
+    fresh = train.initial_model("command", cfg, 0, None).state_dict()
+    near = sum(float((tuned.state_dict()[k] - v).abs().sum()) for k, v in start.state_dict.items())
+    far = sum(float((fresh[k] - v).abs().sum()) for k, v in start.state_dict.items())
+    assert 0 < near < 0.5 * far
+    wide = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, d_model=64))
+    with pytest.raises(train.DatasetError, match="architecture"):
+        train.train("command", [training_dataset], wide, progress=False, init=trained)
+    with pytest.raises(train.DatasetError, match="a command model, not passive"):
+        train.train("passive", [training_dataset], cfg, progress=False, init=trained)
+    assert train.main(["--variant", "command", "--data", str(training_dataset), "--out",
+                       str(tmp_path / "x.pt"), "--config", "tiny", "--init", str(tmp_path / "none.pt"),
+                       "--no-progress"]) == 2
+
+
 def test_the_checkpoint_records_data_and_metrics(trained):
     ckpt = load_checkpoint(trained)
     data = json.loads(ckpt.trained_on)
