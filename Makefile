@@ -32,14 +32,14 @@ INGOLSTADT := resco:ingolstadt7
 ACOSTA := scenarios/third_party/bologna_acosta/run.sumocfg
 RECORD := $(BIN)/hilo-sumo record --no-progress
 
-.PHONY: demo test build scenario models lint unit integration pytest clean help data train export-models eval bench benches networks cotrain cotrain-ci
+.PHONY: demo test build scenario models lint unit integration pytest clean help data train export-models ship eval bench benches networks cotrain cotrain-ci
 
 help:
 	@echo "make demo   set up everything, then run the default scenario ($(STEPS) steps) with the trained model"
 	@echo "make test   set up everything, then run every test (lint, unit, integration, Python)"
 	@echo "make data   record the training and held-out data (SUMO's drivers, through hilod)"
-	@echo "make train  record the data if needed, train both shipped models, export them with cards"
-	@echo "make cotrain  hybrid co-training rounds (build/cotrain/cotraining.{md,png}); COTRAIN_ARGS=... passes flags"
+	@echo "make train  record the data if needed, train the passive model, export it with its card"
+	@echo "make cotrain  co-train the command model (rounds: build/cotrain/cotraining.{md,png}), ship it with its card"
 	@echo "make eval   closed- and open-loop evaluation table (out/eval/table.{md,json,png})"
 	@echo "make networks  every RESCO network, bologna_acosta and the grid, 4 controllers (out/networks/)"
 	@echo "make bench  latency benchmark (out/bench/bench.{json,png}); BENCH_ARGS=... passes flags"
@@ -86,40 +86,43 @@ $(DATA)/cologne8-s1/manifest.json $(DATA)/arterial4x4-s1/manifest.json $(DATA)/g
 
 data: $(addsuffix /manifest.json,$(COTRAIN_DATA) $(HELDOUT))
 
-# Both shipped models, side by side (one core each), then held-out evaluation, export, cards.
+# The passive model (the command model is co-trained: `make cotrain`), then held-out evaluation,
+# export, card.
 train: $(VENV)/.train data
 	mkdir -p $(TRAIN_OUT)
-	cd models && \
-	( ../$(PY) -m hilo_models.train --variant command --config default --seed 0 --threads 1 \
-	    --data $(addprefix ../,$(TRAIN_DATA)) --out ../$(TRAIN_OUT)/command.pt --plots ../$(TRAIN_OUT) \
-	    > ../$(TRAIN_OUT)/command.log 2>&1 & \
-	  ../$(PY) -m hilo_models.train --variant passive --config default --seed 0 --threads 1 \
+	cd models && ../$(PY) -m hilo_models.train --variant passive --config default --seed 0 --threads 1 \
 	    --data $(addprefix ../,$(TRAIN_DATA)) --out ../$(TRAIN_OUT)/passive.pt --plots ../$(TRAIN_OUT) \
-	    > ../$(TRAIN_OUT)/passive.log 2>&1 & \
-	  wait -n && wait -n ) || { tail -20 ../$(TRAIN_OUT)/*.log; exit 1; }
-	tail -n 1 $(TRAIN_OUT)/command.log $(TRAIN_OUT)/passive.log
+	    > ../$(TRAIN_OUT)/passive.log 2>&1 || { tail -20 ../$(TRAIN_OUT)/passive.log; exit 1; }
+	tail -n 1 $(TRAIN_OUT)/passive.log
 	$(MAKE) export-models
 
-# Export both checkpoints of build/train (with their held-out metrics) and write the model cards.
+# Export a checkpoint ($(TRAIN_OUT)/passive.pt, $(COTRAIN_OUT)/command.pt) with its held-out metrics
+# as the shipped model, and write its model card.
 export-models: $(VENV)/.train $(HELDOUT)/manifest.json
+	$(MAKE) ship VARIANT=passive CHECKPOINT=$(TRAIN_OUT)/passive.pt
+
+VARIANT ?= passive
+CHECKPOINT ?= $(TRAIN_OUT)/passive.pt
+ship: $(VENV)/.train $(HELDOUT)/manifest.json
 	mkdir -p $(ONNX)
-	cd models && for v in command passive; do \
-	  ../$(PY) -m hilo_models.export --variant $$v --checkpoint ../$(TRAIN_OUT)/$$v.pt \
-	    --out ../$(TRAIN_OUT)/$$v.onnx || exit 1; \
-	  ../$(PY) -m hilo_models.evaluate --data ../$(HELDOUT) --model $$v=../$(TRAIN_OUT)/$$v.onnx \
-	    --commands runtime,hindsight,none --json ../$(TRAIN_OUT)/$$v-heldout.json || exit 1; \
-	  ../$(PY) -m hilo_models.export --variant $$v --checkpoint ../$(TRAIN_OUT)/$$v.pt \
-	    --metrics-json ../$(TRAIN_OUT)/$$v-heldout.json --out ../$(ONNX)/wayformer-$$v.onnx || exit 1; \
-	  ../$(PY) -m hilo_models.card --onnx ../$(ONNX)/wayformer-$$v.onnx \
-	    --out ../$(ONNX)/wayformer-$$v.md --latency || exit 1; \
-	done
+	cd models && \
+	  ../$(PY) -m hilo_models.export --variant $(VARIANT) --checkpoint ../$(CHECKPOINT) \
+	    --out ../$(CHECKPOINT:.pt=.onnx) && \
+	  ../$(PY) -m hilo_models.evaluate --data ../$(HELDOUT) --model $(VARIANT)=../$(CHECKPOINT:.pt=.onnx) \
+	    --commands runtime,hindsight,none --json ../$(CHECKPOINT:.pt=-heldout.json) && \
+	  ../$(PY) -m hilo_models.export --variant $(VARIANT) --checkpoint ../$(CHECKPOINT) \
+	    --metrics-json ../$(CHECKPOINT:.pt=-heldout.json) --out ../$(ONNX)/wayformer-$(VARIANT).onnx && \
+	  ../$(PY) -m hilo_models.card --onnx ../$(ONNX)/wayformer-$(VARIANT).onnx \
+	    --out ../$(ONNX)/wayformer-$(VARIANT).md --latency
 
 # Hybrid co-training (scripts/cotrain.py): round 0 imitates SUMO's drivers, each later round
 # records the previous model driving with expert labels, aggregates and fine-tunes; every round is
 # evaluated closed loop on the grid and the held-out cities. Resumes where an earlier run stopped.
+# The last round's model is shipped as the command model, with its card.
 cotrain: build $(SCENARIO) $(VENV)/.train $(addsuffix /manifest.json,$(COTRAIN_DATA) $(HELDOUT))
 	$(PY) scripts/cotrain.py --out $(COTRAIN_OUT) --base-data $(COTRAIN_DATA) --heldout-data $(HELDOUT) \
 	  --grid $(SCENARIO) --bin-dir $(BIN) $(COTRAIN_ARGS)
+	$(MAKE) ship VARIANT=command CHECKPOINT=$(COTRAIN_OUT)/command.pt
 
 # One tiny round end to end for the tests: record (SUMO's drivers, then the round-0 model with
 # expert labels), train, export, parity, evaluate; scripts/test_cotrain.py checks its report.

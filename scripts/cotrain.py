@@ -100,6 +100,9 @@ class Recipe:
     eval_steps: int  # steps of each closed-loop evaluation
     evaluate: tuple[Scenario, ...]  # a training scenario first, then the held-out cities
     parity_scenes: int  # recorded scenes the parity check runs on
+    logged_share: float  # least share of rows with SUMO's logged futures in rounds >= 1 (without
+    #   it the expert-labelled rows crowd them out and the held-out ADE against SUMO's drivers grows
+    #   every round: measured 0.186, 0.204, 0.279, 0.363 m over rounds 0-3)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -116,11 +119,12 @@ RECIPES = {
     "default": Recipe(
         rounds=3, base_config="default", round_config="finetune", record_steps=3000,
         train=(Recording(_TRAINING[0], 1), Recording(_TRAINING[0], 2), *(Recording(s, 1) for s in _TRAINING[1:])),
-        eval_steps=3000, evaluate=_EVALUATION, parity_scenes=4),
+        eval_steps=3000, evaluate=_EVALUATION, parity_scenes=4, logged_share=0.5),
     # CI: one round end to end on the grid, a few hundred steps.
     "tiny": Recipe(
         rounds=1, base_config="tiny", round_config="tiny", record_steps=200,
-        train=(Recording(_TRAINING[0], 1),), eval_steps=200, evaluate=(_EVALUATION[0],), parity_scenes=2),
+        train=(Recording(_TRAINING[0], 1),), eval_steps=200, evaluate=(_EVALUATION[0],), parity_scenes=2,
+        logged_share=0.5),
 }
 
 
@@ -155,7 +159,7 @@ def record_argv(bin_dir: Path, rec: Recording, k: int, model: Path, steps: int, 
 
 
 def train_argv(python: str, config: str, data: list[Path], out: Path, init: Path | None,
-               startup_weight: float | None) -> list[str]:
+               startup_weight: float | None, logged_share: float | None) -> list[str]:
     """``hilo_models.train`` of one round (cwd models/, paths absolute)."""
     argv = [python, "-m", "hilo_models.train", "--variant", "command", "--config", config,
             "--seed", "0", "--threads", "1", "--no-progress",
@@ -164,6 +168,8 @@ def train_argv(python: str, config: str, data: list[Path], out: Path, init: Path
         argv += ["--init", str(init.resolve())]
     if startup_weight is not None:
         argv += ["--startup-weight", str(startup_weight)]
+    if logged_share is not None:
+        argv += ["--logged-share", str(logged_share)]
     return argv
 
 
@@ -408,8 +414,9 @@ class Cotrain:
         init = None if k == 0 else self.round_dir(k - 1) / "command.pt"
         config = self.recipe.base_config if k == 0 else self.recipe.round_config
         weight = self.startup_weight if k > 0 else None
+        share = self.recipe.logged_share if k > 0 else None
         start = time.monotonic()
-        run_logged(train_argv(self.python, config, data, ckpt.with_suffix(".tmp.pt"), init, weight),
+        run_logged(train_argv(self.python, config, data, ckpt.with_suffix(".tmp.pt"), init, weight, share),
                    self.round_dir(k) / "logs" / "train.log", f"round {k}: training", cwd=REPO / "models")
         tmp = ckpt.with_suffix(".tmp.pt")
         for suffix in (".history.json", "-loss.png", "-metrics.png"):

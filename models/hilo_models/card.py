@@ -61,6 +61,12 @@ def measure_latency(path: Path, variant: str, iters: int = 200, warmup: int = 20
     return out
 
 
+def _driver(path: str) -> str:
+    """Who drove a recording, short: `sumo`, `expert`, or a model file as its last two path parts."""
+    parts = Path(path).parts
+    return "/".join(parts[-2:]) if path.endswith((".onnx", ".pt")) else path
+
+
 def _fmt(x, digits: int = 3) -> str:
     return f"{x:.{digits}f}" if isinstance(x, (int, float)) and not isinstance(x, bool) else str(x)
 
@@ -112,18 +118,24 @@ def render_card(path: Path, meta: dict[str, str], prov: dict, latency: list[dict
     if trained is None or trained_raw == UNTRAINED:
         out.append(f"`hilo.trained_on`: {trained_raw} (no training: a seeded initialisation).")
     else:
-        out += ["Recorded by `hilo-sumo record` (SUMO's own drivers, every vehicle; docs/dataset.md):", "",
-                "| dataset | scenario | seed | sim steps | record every | scenes | rows |",
-                "|---|---|---|---|---|---|---|"]
+        out += ["Recorded by `hilo-sumo record`, every vehicle (docs/dataset.md): driven by SUMO's own "
+                "drivers with their logged futures, or driven by a model through hilod with the recovery "
+                "expert's rollouts as futures (co-training, docs/cotraining.md):", "",
+                "| dataset | scenario | seed | sim steps | record every | driven by | futures | scenes | rows |",
+                "|---|---|---|---|---|---|---|---|---|"]
         for d in trained.get("datasets", []):
             out.append(f"| {d.get('name')} | {d.get('scenario')} | {d.get('seed')} | {d.get('steps')} | "
-                       f"{d.get('record_every')} | {d.get('scenes')} | {d.get('rows')} |")
+                       f"{d.get('record_every')} | {_driver(d.get('driver', 'sumo'))} | "
+                       f"{d.get('label', 'logged')} | {d.get('scenes')} | {d.get('rows')} |")
         split = train.get("split", {})
         if split:
             out += ["", f"Split by scene: {split.get('train_scenes')} training scenes "
                     f"({split.get('train_rows')} rows); the last 10% of each dataset's scenes "
                     f"({split.get('val_scenes')}) for validation."]
     out += ["", "## Objective and hyper-parameters", ""]
+    if train.get("init"):
+        out += [f"Fine-tuned from the weights of `{_driver(train['init'])}` (the previous co-training "
+                "round), on all the data above.", ""]
     if train:
         loss = train.get("loss", {})
         out += [

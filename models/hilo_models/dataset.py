@@ -97,6 +97,8 @@ class Dataset:
             "record_every": m.get("record_every"),
             "scenes": sum(s.scenes for s in self.shards),
             "rows": self.rows,
+            "driver": m.get("driver", "sumo"),  # who drove: SUMO's drivers, or hilod's model
+            "label": m.get("label", "logged"),  # the futures: as logged, or the expert's rollout
         }
 
 

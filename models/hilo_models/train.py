@@ -2,6 +2,7 @@
 
     python -m hilo_models.train --variant command|passive --data DIR [DIR ...] --out CKPT.pt
         [--config default|finetune|tiny] [--init CKPT.pt] [--steps N] [--startup-weight W]
+        [--logged-share S]
         [--seed 0] [--threads N] [--plots DIR] [--no-progress]
 
 Imitation of the logged futures with L_low = L_traj + λs·L_smooth + λc·L_coll (+ λu·L_ctrl;
@@ -14,7 +15,9 @@ the run-time or no command (`CommandMix`); the passive variant ignores commands.
 `--init` starts from a checkpoint's weights instead of a fresh initialisation (its variant and
 architecture must match): the co-training rounds (scripts/cotrain.py) fine-tune the previous
 round's model on the aggregated data. `--startup-weight` weights rows that move off from rest
-(losses.py).
+(losses.py). `--logged-share S` repeats the scenes whose futures are logged (SUMO's drivers) until
+they are at least a share S of the training rows, however many expert-labelled rows the rounds
+have added.
 
 After each epoch (one pass over the training scenes; the last one may be cut short by the
 step budget) the validation scenes are scored: ADE/FDE (m) over the 2 s horizon on rows
@@ -77,6 +80,8 @@ class TrainConfig:
     #   2-core machine a second thread gains little for this small model and collapses (5-7x
     #   slower, measured) when another process competes for a core; train the two variants
     #   side by side instead, one core each
+    logged_share: float | None = None  # least share of training rows with logged futures (None:
+    #   as the data comes); the logged scenes are repeated to reach it
     commands: CommandMix = field(default_factory=CommandMix)  # command sources (command variant)
     loss: LossConfig = field(default_factory=LossConfig)  # weights of L_low
     model: WayformerConfig = field(default_factory=WayformerConfig)  # architecture
@@ -170,6 +175,21 @@ def evaluate_batches(model: Wayformer, datasets: Sequence[Dataset], batches: Seq
     return out
 
 
+def balance_logged(datasets: Sequence[Dataset], scenes: list[SceneRef], share: float | None
+                   ) -> tuple[list[SceneRef], int]:
+    """`scenes` with those of logged-future datasets repeated until they hold at least `share` of
+    the rows (never fewer scenes than given); and the repeat count (1: unchanged)."""
+    if share is None:
+        return scenes, 1
+    logged = [r for r in scenes if datasets[r.dataset].manifest.get("label", "logged") == "logged"]
+    rows_logged = sum(scene_rows(datasets, r) for r in logged)
+    rows_other = sum(scene_rows(datasets, r) for r in scenes) - rows_logged
+    if rows_logged == 0 or rows_other == 0:
+        return scenes, 1
+    repeat = max(1, math.ceil(share * rows_other / ((1.0 - share) * rows_logged)))
+    return scenes + logged * (repeat - 1), repeat
+
+
 def initial_model(variant: str, cfg: TrainConfig, seed: int, init: Path | None) -> Wayformer:
     """A fresh model (seeded), or the weights of checkpoint `init` (same variant and
     architecture as `cfg.model`, else DatasetError naming what differs)."""
@@ -195,6 +215,7 @@ def train(variant: str, data: Sequence[Path], cfg: TrainConfig, seed: int = 0,
         raise DatasetError("no training scenes (the datasets are too small to split)")
     val_batches = pack_batches(datasets, validation_scenes(datasets, val_scenes, cfg.val_max_rows),
                                cfg.rows_per_batch)
+    train_scenes, logged_repeat = balance_logged(datasets, train_scenes, cfg.logged_share)
     sources = ("runtime", "hindsight", "none") if variant == "command" else ("runtime",)
 
     torch.manual_seed(seed)
@@ -204,7 +225,8 @@ def train(variant: str, data: Sequence[Path], cfg: TrainConfig, seed: int = 0,
     rng = np.random.default_rng(seed)
 
     history: dict = {"variant": variant, "config": cfg.to_dict(), "seed": seed,
-                     "init": str(init) if init else None, "steps": [], "epochs": []}
+                     "init": str(init) if init else None, "logged_repeat": logged_repeat,
+                     "steps": [], "epochs": []}
     train_rows = sum(scene_rows(datasets, r) for r in train_scenes)
     print(f"{variant}: {count_parameters(model)} parameters; {len(train_scenes)} training scenes "
           f"({train_rows} rows), {len(val_scenes)} validation scenes; {cfg.steps} steps of "
@@ -269,6 +291,7 @@ def checkpoint_metrics(history: dict, cfg: TrainConfig) -> dict:
         "train": {
             "steps": len(history["steps"]),
             "init": history.get("init"),
+            "logged_share": cfg.logged_share, "logged_repeat": history.get("logged_repeat"),
             "epochs": history["epochs"][-1]["epoch"] if history["epochs"] else 0,
             "seed": history["seed"],
             "final_losses": _final_losses(history),
@@ -339,6 +362,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, help="optimisation steps (default: the recipe's)")
     p.add_argument("--startup-weight", type=float,
                    help="extra weight of rows that move off from rest (default: the recipe's, 0)")
+    p.add_argument("--logged-share", type=float,
+                   help="least share of training rows with logged futures (SUMO's drivers); their "
+                        "scenes are repeated to reach it")
     p.add_argument("--seed", type=int, default=0, help="seed of init, shuffling and command mix")
     p.add_argument("--threads", type=int, help="torch threads (default: the config's, 1)")
     p.add_argument("--plots", type=Path, help="folder for the PNG curves (default: beside --out)")
@@ -353,6 +379,11 @@ def main(argv: list[str] | None = None) -> int:
         cfg = dataclasses.replace(cfg, threads=args.threads)
     if args.steps is not None:
         cfg = dataclasses.replace(cfg, steps=args.steps, warmup_steps=min(cfg.warmup_steps, args.steps))
+    if args.logged_share is not None:
+        if not 0.0 < args.logged_share < 1.0:
+            print(f"error: --logged-share {args.logged_share} is not in (0, 1)", file=sys.stderr)
+            return 2
+        cfg = dataclasses.replace(cfg, logged_share=args.logged_share)
     if args.startup_weight is not None:
         cfg = dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss, startup_weight=args.startup_weight))
     try:

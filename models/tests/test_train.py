@@ -196,3 +196,22 @@ def test_tiny_training_on_the_recorded_dataset(recorded_dataset, tmp_path):
     shard = sorted((recorded_dataset / "shards").iterdir())[-1]
     results = parity.run_parity(onnx_path, parity.rebuild_torch_model(onnx_path, ckpt, None), shard)
     assert max(r.torch_vs_ort for r in results) <= parity.DEFAULT_TOL
+
+
+def test_logged_scenes_are_repeated_to_keep_their_share_of_the_rows(tmp_path):
+    from hilo_models.dataset import Dataset, SceneRef, Shard
+
+    def dataset(label, rows_per_scene):
+        offsets = np.cumsum([0, *rows_per_scene])
+        shard = Shard(tmp_path, {}, {}, offsets)
+        return Dataset(tmp_path, {"label": label} if label else {}, (shard,))
+
+    datasets = [dataset(None, [10, 10]), dataset("expert", [30, 30, 40])]  # 20 logged, 100 expert rows
+    scenes = [SceneRef(0, 0, 0), SceneRef(0, 0, 1), SceneRef(1, 0, 0), SceneRef(1, 0, 1), SceneRef(1, 0, 2)]
+    balanced, repeat = train.balance_logged(datasets, scenes, 0.5)
+    assert repeat == 5 and len(balanced) == 5 + 2 * 4
+    logged = sum(10 for r in balanced if r.dataset == 0)
+    assert logged == 100  # as many logged rows as expert ones
+    assert train.balance_logged(datasets, scenes, None) == (scenes, 1)
+    assert train.balance_logged(datasets, scenes[:2], 0.5) == (scenes[:2], 1)  # nothing to balance
+    assert train.balance_logged(datasets, scenes, 0.1)[1] == 1  # already above the share
