@@ -100,6 +100,8 @@ class Recipe:
     eval_steps: int  # steps of each closed-loop evaluation
     evaluate: tuple[Scenario, ...]  # a training scenario first, then the held-out cities
     parity_scenes: int  # recorded scenes the parity check runs on
+    startup_weight: float  # extra weight of rows that move off from rest in rounds >= 1 (measured at
+    #   round 1 against 0: faster on four of the five evaluation scenarios, the same ADE)
     logged_share: float  # least share of rows with SUMO's logged futures in rounds >= 1 (without
     #   it the expert-labelled rows crowd them out and the held-out ADE against SUMO's drivers grows
     #   every round: measured 0.186, 0.204, 0.279, 0.363 m over rounds 0-3)
@@ -119,12 +121,13 @@ RECIPES = {
     "default": Recipe(
         rounds=3, base_config="default", round_config="finetune", record_steps=3000,
         train=(Recording(_TRAINING[0], 1), Recording(_TRAINING[0], 2), *(Recording(s, 1) for s in _TRAINING[1:])),
-        eval_steps=3000, evaluate=_EVALUATION, parity_scenes=4, logged_share=0.5),
+        eval_steps=3000, evaluate=_EVALUATION, parity_scenes=4, startup_weight=4.0,
+        logged_share=0.5),
     # CI: one round end to end on the grid, a few hundred steps.
     "tiny": Recipe(
         rounds=1, base_config="tiny", round_config="tiny", record_steps=200,
         train=(Recording(_TRAINING[0], 1),), eval_steps=200, evaluate=(_EVALUATION[0],), parity_scenes=2,
-        logged_share=0.5),
+        startup_weight=4.0, logged_share=0.5),
 }
 
 
@@ -413,7 +416,8 @@ class Cotrain:
         data = [*self.base_data, *self.recorded(k)]
         init = None if k == 0 else self.round_dir(k - 1) / "command.pt"
         config = self.recipe.base_config if k == 0 else self.recipe.round_config
-        weight = self.startup_weight if k > 0 else None
+        weight = (self.recipe.startup_weight if self.startup_weight is None else self.startup_weight
+                  ) if k > 0 else None
         share = self.recipe.logged_share if k > 0 else None
         start = time.monotonic()
         run_logged(train_argv(self.python, config, data, ckpt.with_suffix(".tmp.pt"), init, weight, share),
@@ -551,7 +555,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--grid", type=Path, default=Path("build/scenarios/grid/grid.sumocfg"),
                    help="the default scenario")
     p.add_argument("--startup-weight", type=float,
-                   help="extra weight of rows that move off from rest in rounds >= 1 (default 0)")
+                   help="extra weight of rows that move off from rest in rounds >= 1 (default: the "
+                        "recipe's)")
     p.add_argument("--bin-dir", type=Path, default=Path("target/release"), help="hilo-sumo and hilod")
     p.add_argument("--fresh", action="store_true", help="delete --out first")
     return p

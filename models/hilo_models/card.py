@@ -153,6 +153,14 @@ def render_card(path: Path, meta: dict[str, str], prov: dict, latency: list[dict
             f"{train.get('rows_per_batch')} rows (whole scenes), {train.get('epochs')} epochs, seed "
             f"{train.get('seed')}.",
         ]
+        if loss.get("startup_weight"):
+            out += ["", f"Rows that move off from rest (speed now below {loss.get('rest_speed')} m/s, "
+                    f"the target above {loss.get('startup_speed')} m/s) count 1 + "
+                    f"{loss.get('startup_weight')} times in L_traj and L_ctrl."]
+        if train.get("logged_share"):
+            out += ["", f"Rows with SUMO's logged futures kept at no less than "
+                    f"{train['logged_share']:.0%} of the training rows (their scenes repeated "
+                    f"{train.get('logged_repeat')} times)."]
         if variant == "command" and "commands" in train:
             c = train["commands"]
             out += ["", f"Commands per training row: hindsight {c.get('hindsight')}, run-time rule-based "
@@ -194,10 +202,20 @@ def render_card(path: Path, meta: dict[str, str], prov: dict, latency: list[dict
         "",
         "## Limitations",
         "",
-        "- Imitates SUMO's own driver models in the recorded scenarios only; the ADE above is open "
-        "loop, and closed-loop behaviour (compounding errors) is measured by the closed-loop runs, not here.",
-        "- No recovery supervision or PPO co-training yet (the paper's hybrid scheme): pure imitation "
-        "with smoothness and collision regularisers.",
+    ]
+    recorded = trained.get("datasets", []) if isinstance(trained, dict) else []
+    if any(d.get("label") == "expert" for d in recorded):
+        out += ["- Imitates SUMO's own drivers and, on the states its earlier rounds drove into, the "
+                "rule-based recovery expert (co-training, docs/cotraining.md), with that expert's gaps "
+                "(docs/expert.md). No learned high level (PPO) yet. The ADE above is open loop; "
+                "closed-loop behaviour is measured in docs/cotraining.md, not here."]
+    else:
+        out += ["- Imitates SUMO's own driver models in the recorded scenarios only; the ADE above is "
+                "open loop, and closed-loop behaviour (compounding errors) is measured by the "
+                "closed-loop runs, not here.",
+                "- No recovery supervision or PPO co-training (the paper's hybrid scheme): pure "
+                "imitation with smoothness and collision regularisers."]
+    out += [
         "- The collision term uses the neighbours' logged futures, not their reactions.",
         "- Fixed shapes of `hilo.features.v1` (8 neighbours, 16 polylines); do not call with B = 0.",
     ]
