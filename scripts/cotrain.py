@@ -391,13 +391,16 @@ class Cotrain:
         self.out.mkdir(parents=True, exist_ok=True)
         plan_path.write_text(json.dumps(self.plan(), indent=1) + "\n")
 
+    def recordings(self, k: int) -> list[Path]:
+        """The expert-labelled recordings of round k."""
+        return [self.round_dir(k) / "data" / rec.name for rec in self.recipe.train] if k > 0 else []
+
     def recorded(self, k: int) -> list[Path]:
         """The expert-labelled recordings of rounds 1..k."""
-        return [self.round_dir(j) / "data" / rec.name for j in range(1, k + 1) for rec in self.recipe.train]
+        return [d for j in range(1, k + 1) for d in self.recordings(j)]
 
     def record(self, k: int, model: Path) -> None:
-        for rec in self.recipe.train:
-            folder = self.round_dir(k) / "data" / rec.name
+        for rec, folder in zip(self.recipe.train, self.recordings(k)):
             if (folder / "manifest.json").is_file():
                 continue
             shutil.rmtree(folder, ignore_errors=True)
@@ -476,7 +479,7 @@ class Cotrain:
             rows[scenario.name] = closed_loop_row(spec, summary)
         return rows
 
-    def round(self, k: int) -> dict[str, Any]:
+    def run_round(self, k: int) -> dict[str, Any]:
         path = self.round_dir(k) / "round.json"
         if path.is_file():
             return json.loads(path.read_text())
@@ -494,7 +497,7 @@ class Cotrain:
             "round": k,
             "init": None if k == 0 else f"round {k - 1}",
             "model": str(onnx),
-            "rows_recorded": sum(dataset_rows(d) for d in self.recorded(k) if d.parent.parent == self.round_dir(k)),
+            "rows_recorded": sum(dataset_rows(d) for d in self.recordings(k)),
             "rows_trained": history["split"]["train_rows"],
             "train_steps": len(history["steps"]),
             "train_seconds": history["train_seconds"],
@@ -518,7 +521,7 @@ class Cotrain:
         results = []
         for k in range(rounds + 1):
             _log(f"round {k} of {rounds}")
-            results.append(self.round(k))
+            results.append(self.run_round(k))
         commit, dirty = harness.git_commit()
         report = {
             **self.plan(), "format": FORMAT, "commit": commit, "dirty": dirty,

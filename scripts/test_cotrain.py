@@ -39,30 +39,28 @@ def test_no_recipe_trains_or_evaluates_wrongly_on_the_held_out_cities():
     assert ct.Scenario("a", ct.ACOSTA).city == "bologna_acosta"
 
 
-def test_a_run_refuses_base_data_from_a_held_out_city(tmp_path):
-    data = tmp_path / "cologne3-s1"
-    data.mkdir()
+def _run(tmp_path: Path, data_name: str, startup_weight: float | None) -> "ct.Cotrain":
+    """A tiny-recipe run on one (empty) dataset folder `data_name`, with stand-in tool files."""
+    data = tmp_path / data_name
+    data.mkdir(exist_ok=True)
     (data / "manifest.json").write_text("{}")
     bins = tmp_path / "bin"
-    bins.mkdir()
+    bins.mkdir(exist_ok=True)
     for tool in ("hilo-sumo", "hilod"):
         (bins / tool).write_text("")
-    run = ct.Cotrain(ct.RECIPES["tiny"], "tiny", tmp_path / "out", [data], data, Path("g.sumocfg"), bins, None)
+    return ct.Cotrain(ct.RECIPES["tiny"], "tiny", tmp_path / "out", [data], data, Path("g.sumocfg"), bins,
+                      startup_weight)
+
+
+def test_a_run_refuses_base_data_from_a_held_out_city(tmp_path):
+    run = _run(tmp_path, "cologne3-s1", None)
     with pytest.raises(ct.CotrainError, match="held-out cities among the training data: \\['cologne3-s1'\\]"):
         run.check()
 
 
 def test_a_run_with_another_plan_in_the_same_folder_is_refused(tmp_path):
-    data = tmp_path / "grid-s1"
-    data.mkdir()
-    (data / "manifest.json").write_text("{}")
-    bins = tmp_path / "bin"
-    bins.mkdir()
-    for tool in ("hilo-sumo", "hilod"):
-        (bins / tool).write_text("")
-    first = ct.Cotrain(ct.RECIPES["tiny"], "tiny", tmp_path / "out", [data], data, Path("g.sumocfg"), bins, None)
-    first.check()
-    again = ct.Cotrain(ct.RECIPES["tiny"], "tiny", tmp_path / "out", [data], data, Path("g.sumocfg"), bins, 4.0)
+    _run(tmp_path, "grid-s1", None).check()
+    again = _run(tmp_path, "grid-s1", 4.0)
     with pytest.raises(ct.CotrainError, match="another plan"):
         again.check()
 
@@ -133,7 +131,9 @@ def test_markdown_has_a_row_per_round_and_the_speed_share_of_sumos_drivers():
     assert "| 1 | round 0 | 50 | 150 | 10 | 0.300 |" in md
 
 
-@pytest.mark.skipif(not REPORT, reason="HILO_COTRAIN_REPORT not set (make test runs make cotrain-ci)")
+@pytest.mark.skipif(not REPORT, reason="needs the report of a real co-training round, which takes SUMO, "
+                    "hilod and a minute: `make cotrain-ci` writes it and `make test` passes it in "
+                    "HILO_COTRAIN_REPORT")
 def test_the_tiny_round_ran_end_to_end():
     report = json.loads(Path(REPORT).read_text())
     assert report["format"] == ct.FORMAT
