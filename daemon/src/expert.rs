@@ -22,20 +22,29 @@ const CURVATURE_BASE: f32 = 2.0;
 /// Largest change of yaw rate in one step, rad/s.
 const MAX_YAW_CHANGE: f32 = 0.08;
 
-/// IDM parameters.
+/// The longitudinal driver: how hard it accelerates and brakes, and the gaps it keeps.
+///
+/// Three limits, of which the lowest applies:
+/// - **free road**: the speed to keep (the lane's limit lowered for the curves ahead, or the
+///   command's target) is tracked with a time constant of [`FREE_TAU`], at most `a_max`;
+/// - **behind a vehicle**: Gipps' (and SUMO's Krauss model's) safe speed — the fastest speed from
+///   which the vehicle still stops behind its leader if the leader brakes at `b`, reacting after
+///   `headway` — reached within one control step, so that a queue moves off as its head does;
+/// - **before a line** (a stop line, a give-way point, the end of a lane): IDM, which approaches
+///   a standing line smoothly.
 #[derive(Debug, Clone, Copy)]
-pub struct Idm {
+pub struct CarFollowing {
     /// Maximum acceleration, m/s².
     pub a_max: f32,
     /// Comfortable deceleration, m/s².
     pub b: f32,
     /// Standstill gap behind a vehicle, m.
     pub s0: f32,
-    /// Time headway, s.
+    /// Time headway (the reaction time of the safe speed), s.
     pub headway: f32,
 }
 
-impl Default for Idm {
+impl Default for CarFollowing {
     fn default() -> Self {
         Self {
             a_max: 2.6,
@@ -46,6 +55,12 @@ impl Default for Idm {
     }
 }
 
+/// Time constant with which the free-road speed is tracked, s.
+pub const FREE_TAU: f32 = 0.5;
+
+/// Time within which the safe speed behind a vehicle is reached: one control step, s.
+pub const FOLLOW_TAU: f32 = 0.1;
+
 /// Speed up to which a vehicle drives up to where it is to stop, m/s.
 const STOP_APPROACH: f32 = 5.0;
 
@@ -54,6 +69,18 @@ const STOP_TARGET: f32 = 0.5;
 
 /// Standstill gap before a line (a stop line, a give-way point, the end of a lane), m.
 pub const LINE_STANDSTILL: f32 = 1.0;
+
+/// Below this speed an obstacle stands, m/s.
+const STANDING: f32 = 0.3;
+
+/// What an obstacle is: it decides the law the vehicle keeps behind it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ObstacleKind {
+    /// A vehicle: its safe speed.
+    Vehicle,
+    /// A line to stop at: IDM.
+    Line,
+}
 
 /// Something to stay behind: a vehicle, or a line to stop at.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -64,6 +91,8 @@ pub struct Obstacle {
     pub speed: f32,
     /// The gap to keep when standing behind it, m.
     pub standstill: f32,
+    /// Vehicle or line.
+    pub kind: ObstacleKind,
 }
 
 impl Obstacle {
@@ -73,52 +102,75 @@ impl Obstacle {
             gap: d.max(0.0),
             speed: 0.0,
             standstill: LINE_STANDSTILL,
+            kind: ObstacleKind::Line,
         }
     }
 
-    /// A vehicle ahead, kept `idm.s0` behind.
-    pub fn vehicle(l: &Leader, idm: &Idm) -> Self {
+    /// A vehicle ahead, kept `follow.s0` behind.
+    pub fn vehicle(l: &Leader, follow: &CarFollowing) -> Self {
         Self {
             gap: l.gap,
             speed: l.speed,
-            standstill: idm.s0,
+            standstill: follow.s0,
+            kind: ObstacleKind::Vehicle,
         }
     }
 
-    /// Room left before the standstill gap, m: what makes one obstacle nearer than another.
-    fn room(&self) -> f32 {
-        self.gap - self.standstill
+    /// Whether a vehicle standing behind it waits rather than creeps up: it stands itself, and
+    /// the vehicle is within a metre of its standstill gap.
+    fn holds(&self) -> bool {
+        self.speed < STANDING && self.gap < self.standstill + 1.0
     }
 }
 
-/// The nearer of `current` and `other`.
-fn nearer(current: Option<Obstacle>, other: Obstacle) -> Option<Obstacle> {
-    match current {
-        Some(o) if o.room() <= other.room() => Some(o),
-        _ => Some(other),
+impl CarFollowing {
+    /// Acceleration at speed `v` towards `v0` on a free road.
+    pub fn free(&self, v: f32, v0: f32) -> f32 {
+        ((v0.max(0.0) - v) / FREE_TAU).clamp(-self.b, self.a_max)
     }
-}
 
-impl Idm {
-    /// Acceleration at speed `v` towards `v0`, behind `obstacle`.
-    pub fn accel(&self, v: f32, v0: f32, obstacle: Option<Obstacle>) -> f32 {
-        let v0 = v0.max(0.1);
-        // Above the desired speed (a lower limit or a curve ahead) slow down comfortably, not with
-        // the free-road term's runaway braking.
-        let free = (1.0 - (v / v0).powi(4)).max(-self.b / self.a_max);
-        let interaction = match obstacle {
-            Some(o) => {
+    /// Gipps' safe speed at `gap` metres beyond the standstill gap behind a leader at `v_lead`,
+    /// m/s.
+    pub fn safe_speed(&self, gap: f32, v_lead: f32) -> f32 {
+        let tb = self.headway * self.b;
+        -tb + (tb * tb + v_lead * v_lead + 2.0 * self.b * gap.max(0.0)).sqrt()
+    }
+
+    /// Acceleration at speed `v` behind one obstacle, with `v0` the speed to keep.
+    pub fn behind(&self, v: f32, v0: f32, o: &Obstacle) -> f32 {
+        match o.kind {
+            ObstacleKind::Vehicle => {
+                (self.safe_speed(o.gap - o.standstill, o.speed) - v) / FOLLOW_TAU
+            }
+            ObstacleKind::Line => {
+                let v0 = v0.max(0.1);
+                // Above the desired speed slow down comfortably, not with the free-road term's
+                // runaway braking.
+                let free = (1.0 - (v / v0).powi(4)).max(-self.b / self.a_max);
                 let s_star = o.standstill
                     + (v * self.headway + v * (v - o.speed) / (2.0 * (self.a_max * self.b).sqrt()))
                         .max(0.0);
-                (s_star / o.gap.max(0.1)).powi(2)
+                self.a_max * (free - (s_star / o.gap.max(0.1)).powi(2))
             }
-            None => 0.0,
-        };
-        self.a_max * (free - interaction)
+        }
     }
 
-    /// The shield's IDM: the expert's acceleration and braking, a shorter gap and headway.
+    /// Acceleration at speed `v` towards `v0`, behind every obstacle of `obstacles`: the lowest
+    /// of the limits. Standing within a metre of a standing obstacle's standstill gap, it does not
+    /// creep.
+    pub fn accel(&self, v: f32, v0: f32, obstacles: &[Obstacle]) -> f32 {
+        let mut a = self.free(v, v0);
+        for o in obstacles {
+            a = a.min(self.behind(v, v0, o));
+            if v < 0.2 && o.holds() {
+                a = a.min(0.0);
+            }
+        }
+        a.max(hilo_wire::kinematics::MIN_ACCEL)
+    }
+
+    /// The shield's car following: the expert's acceleration and braking, a shorter gap and
+    /// headway.
     pub fn shield() -> Self {
         Self {
             s0: 1.0,
@@ -128,26 +180,67 @@ impl Idm {
     }
 }
 
-/// The nearest obstacle ahead: the leader, or a line — a stop line at red, a give-way point
-/// (traffic with right of way first), the end of a lane whose needed lane change has no gap yet —
-/// whichever is nearer.
-fn obstacle(map: &MapIndex, sit: &Situation, idm: &Idm) -> Option<Obstacle> {
+/// The obstacles ahead: the leader, and the lines — a stop line at red, a give-way point
+/// (traffic with right of way first), the end of a lane whose needed lane change has no gap yet.
+fn obstacles(map: &MapIndex, sit: &Situation, follow: &CarFollowing) -> Obstacles {
     let lane_end = (sit.change.is_some() && sit.change_blocked).then(|| sit.path.end_of(map, 0));
-    [sit.stop, sit.yield_at, lane_end]
-        .into_iter()
-        .flatten()
-        .map(Obstacle::line)
-        .fold(sit.leader.map(|l| Obstacle::vehicle(&l, idm)), nearer)
+    let mut out = Obstacles::default();
+    for d in [sit.stop, sit.yield_at, lane_end].into_iter().flatten() {
+        out.push(Obstacle::line(d));
+    }
+    if let Some(l) = sit.leader {
+        out.push(Obstacle::vehicle(&l, follow));
+    }
+    out
+}
+
+/// The few obstacles of one agent, kept on the stack.
+#[derive(Debug, Clone, Copy)]
+struct Obstacles {
+    items: [Obstacle; 5],
+    len: usize,
+}
+
+impl Default for Obstacles {
+    fn default() -> Self {
+        Self {
+            items: [Obstacle::line(f32::INFINITY); 5],
+            len: 0,
+        }
+    }
+}
+
+impl Obstacles {
+    fn push(&mut self, o: Obstacle) {
+        self.items[self.len] = o;
+        self.len += 1;
+    }
+
+    fn as_slice(&self) -> &[Obstacle] {
+        &self.items[..self.len]
+    }
 }
 
 /// The safety shield over a learned controller: the most acceleration allowed for an agent, when
-/// the obstacle ahead (leader, red stop line, give-way point) demands braking by the shield's IDM
-/// (a short headway: it intervenes only where a careful driver would already be braking), else
-/// `None`. The model's acceleration is capped at this; its steering is kept.
-pub fn shield(map: &MapIndex, me: &AgentState, sit: &Situation, idm: &Idm) -> Option<f32> {
-    let obstacle = obstacle(map, sit, idm)?;
-    let a = idm.accel(me.speed, sit.speed_limit.max(me.speed), Some(obstacle));
-    (a < 0.0).then_some(a.max(hilo_wire::kinematics::MIN_ACCEL))
+/// the obstacles ahead (leader, red stop line, give-way point) demand braking by the shield's car
+/// following (a short headway: it intervenes only where a careful driver would already be
+/// braking), else `None`. The model's acceleration is capped at this; its steering is kept.
+pub fn shield(
+    map: &MapIndex,
+    me: &AgentState,
+    sit: &Situation,
+    follow: &CarFollowing,
+) -> Option<f32> {
+    let obstacles = obstacles(map, sit, follow);
+    if obstacles.len == 0 {
+        return None;
+    }
+    let a = follow.accel(
+        me.speed,
+        sit.speed_limit.max(me.speed),
+        obstacles.as_slice(),
+    );
+    (a < 0.0).then_some(a)
 }
 
 /// Where a stop command stops: just past its last waypoint along its path, m ahead of `s_here`
@@ -164,44 +257,42 @@ pub fn control(
     me: &AgentState,
     sit: &Situation,
     cmd: &Command,
-    idm: &Idm,
+    follow: &CarFollowing,
 ) -> (f32, f32) {
     let v = me.speed;
     // Where the agent is on the path it follows (the command's, else its own).
     let path = if cmd.valid { &cmd.path } else { &sit.path };
     let p = Vector2::new(me.x, me.y);
     let (s_here, lat) = path.locate(map, p, 20.0).unwrap_or((0.0, 0.0));
-    let mut obstacle = obstacle(map, sit, idm);
+    let mut obstacles = obstacles(map, sit, follow);
     // Changing lanes: the vehicle ahead on the target lane is a leader too.
     if cmd.valid
         && matches!(cmd.maneuver, Maneuver::ChangeLeft | Maneuver::ChangeRight)
         && let Some(l) = sit.change_leader
     {
-        obstacle = nearer(obstacle, Obstacle::vehicle(&l, idm));
+        obstacles.push(Obstacle::vehicle(&l, follow));
     }
     // A stop command stops behind what the situation has ahead, or, with nothing ahead, at the
     // command's own stopping point: without speeding up towards it, but driving up to it from a
     // standstill short of it. Any other command sets the speed to keep.
     let approach = sit.speed_limit.min(v.max(STOP_APPROACH));
     let v0 = if cmd.valid && cmd.maneuver == Maneuver::Stop {
-        if obstacle.is_none() {
-            obstacle = stop_point(map, s_here, cmd).map(Obstacle::line);
+        if obstacles.len == 0
+            && let Some(d) = stop_point(map, s_here, cmd)
+        {
+            obstacles.push(Obstacle::line(d));
         }
         approach
-    } else if cmd.valid && cmd.target_speed < STOP_TARGET && obstacle.is_some() {
+    } else if cmd.valid && cmd.target_speed < STOP_TARGET && obstacles.len > 0 {
         // A stop plan under another manoeuvre (a lane change while slowing for a red light):
-        // the obstacle ahead stops it.
+        // the obstacles ahead stop it.
         approach
     } else if cmd.valid {
         cmd.target_speed.min(sit.speed_limit).max(0.5)
     } else {
         sit.speed_limit
     };
-    let mut accel = idm.accel(v, v0, obstacle);
-    // Stand still rather than creep when stopped at an obstacle.
-    if v < 0.2 && obstacle.is_some_and(|o| o.gap < o.standstill + 1.0) {
-        accel = accel.min(0.0);
-    }
+    let accel = follow.accel(v, v0, obstacles.as_slice());
 
     // Stanley steering for the front-bumper reference: the path's heading a little ahead plus a
     // cross-track term that brings the front point back onto the path.
@@ -268,7 +359,7 @@ mod tests {
     #[test]
     fn free_road_accelerates_and_holds_the_lane() {
         let (map, me, sit) = setup(0.0, 0.0, 5.0);
-        let (a, d) = control(&map, &me, &sit, &Command::none(), &Idm::default());
+        let (a, d) = control(&map, &me, &sit, &Command::none(), &CarFollowing::default());
         assert!(a > 1.0, "accel {a}");
         assert!(d.abs() < 1e-3, "steer {d}");
     }
@@ -281,15 +372,70 @@ mod tests {
             gap: 6.0,
             speed: 2.0,
         });
-        let (a, _) = control(&map, &me, &sit, &Command::none(), &Idm::default());
+        let (a, _) = control(&map, &me, &sit, &Command::none(), &CarFollowing::default());
         assert!(a < -3.0, "accel {a}");
     }
 
     #[test]
     fn a_lower_speed_limit_ahead_slows_down_comfortably() {
-        let idm = Idm::default();
-        let a = idm.accel(12.0, 5.0, None);
-        assert!((-idm.b - 1e-3..0.0).contains(&a), "accel {a}");
+        let follow = CarFollowing::default();
+        let a = follow.accel(12.0, 5.0, &[]);
+        assert!((-follow.b - 1e-3..0.0).contains(&a), "accel {a}");
+    }
+
+    #[test]
+    fn free_road_speeds_up_at_full_acceleration_and_eases_into_the_target() {
+        let follow = CarFollowing::default();
+        assert_eq!(follow.accel(2.0, 13.9, &[]), follow.a_max);
+        let near = follow.accel(13.5, 13.9, &[]);
+        assert!(near > 0.0 && near < 1.0, "accel {near}");
+        assert_eq!(follow.accel(13.9, 13.9, &[]), 0.0);
+    }
+
+    #[test]
+    fn the_safe_speed_stops_behind_a_leader_that_brakes() {
+        let follow = CarFollowing::default();
+        for (gap, v_lead) in [
+            (0.0, 0.0),
+            (5.0, 0.0),
+            (10.0, 5.0),
+            (30.0, 13.9),
+            (2.0, 8.0),
+        ] {
+            let v = follow.safe_speed(gap, v_lead);
+            // Reacting after the headway, then braking at b, it stops no further than the leader
+            // braking at b from where it is.
+            let own = v * follow.headway + v * v / (2.0 * follow.b);
+            let leader = gap + v_lead * v_lead / (2.0 * follow.b);
+            assert!(
+                v >= 0.0 && own <= leader + 1e-3,
+                "gap {gap}, leader {v_lead}: {v}"
+            );
+            // And it is the fastest such speed.
+            let faster = v + 0.1;
+            assert!(faster * follow.headway + faster * faster / (2.0 * follow.b) > leader);
+        }
+    }
+
+    #[test]
+    fn a_queue_moves_off_as_its_head_does() {
+        let follow = CarFollowing::default();
+        let standing = |gap: f32, speed: f32| Obstacle {
+            gap,
+            speed,
+            standstill: follow.s0,
+            kind: ObstacleKind::Vehicle,
+        };
+        // Its leader stands: it waits at the standstill gap.
+        assert!(follow.accel(0.0, 13.9, &[standing(follow.s0 + 0.3, 0.0)]) <= 0.0);
+        // Its leader has moved off: it follows at once.
+        let a = follow.accel(0.0, 13.9, &[standing(follow.s0 + 0.3, 1.0)]);
+        assert!(a > 0.5, "accel {a}");
+        // Close behind a leader slower than itself, it brakes.
+        assert!(follow.accel(6.0, 13.9, &[standing(follow.s0 + 1.0, 2.0)]) < -3.0);
+        // The nearest limit applies: a red line before the leader stops it.
+        let line = Obstacle::line(3.0);
+        assert!(follow.accel(8.0, 13.9, &[standing(30.0, 8.0), line]) < -4.0);
     }
 
     #[test]
@@ -297,38 +443,38 @@ mod tests {
         let (map, mut me, mut sit) = setup(0.0, 0.0, 0.0);
         sit.stop = Some(1.5);
         me.speed = 0.0;
-        let (a, _) = control(&map, &me, &sit, &Command::none(), &Idm::default());
+        let (a, _) = control(&map, &me, &sit, &Command::none(), &CarFollowing::default());
         assert!(a <= 0.0, "accel {a}");
     }
 
     #[test]
     fn the_shield_caps_only_where_braking_is_due() {
-        let idm = Idm::shield();
+        let follow = CarFollowing::shield();
         // Free road, or a leader far ahead: no cap.
         let (map, me, mut sit) = setup(0.0, 0.0, 10.0);
-        assert_eq!(shield(&map, &me, &sit, &idm), None);
+        assert_eq!(shield(&map, &me, &sit, &follow), None);
         sit.leader = Some(Leader {
             agent: 1,
             gap: 40.0,
             speed: 10.0,
         });
-        assert_eq!(shield(&map, &me, &sit, &idm), None);
+        assert_eq!(shield(&map, &me, &sit, &follow), None);
         // Closing fast on a stopped leader: a hard cap.
         sit.leader = Some(Leader {
             agent: 1,
             gap: 8.0,
             speed: 0.0,
         });
-        let cap = shield(&map, &me, &sit, &idm).expect("must brake");
+        let cap = shield(&map, &me, &sit, &follow).expect("must brake");
         assert!(cap < -4.0, "cap {cap}");
         // A red stop line close ahead caps too; a stopped car at it (within the standstill gap
         // kept before a line) may not creep on.
         let (map, mut me, mut sit) = setup(0.0, 0.0, 6.0);
         sit.stop = Some(6.0);
-        assert!(shield(&map, &me, &sit, &idm).is_some_and(|a| a < -1.0));
+        assert!(shield(&map, &me, &sit, &follow).is_some_and(|a| a < -1.0));
         me.speed = 0.0;
         sit.stop = Some(0.9 * LINE_STANDSTILL);
-        assert!(shield(&map, &me, &sit, &idm).is_some_and(|a| a <= 0.0));
+        assert!(shield(&map, &me, &sit, &follow).is_some_and(|a| a <= 0.0));
     }
 
     fn command(map: &MapIndex, me: &AgentState, sit: &Situation, maneuver: Maneuver) -> Command {
@@ -351,11 +497,11 @@ mod tests {
         let (map, me, mut sit) = setup(0.0, 0.0, 0.0);
         sit.stop = Some(30.0);
         let cmd = command(&map, &me, &sit, Maneuver::Stop);
-        let (a, _) = control(&map, &me, &sit, &cmd, &Idm::default());
+        let (a, _) = control(&map, &me, &sit, &cmd, &CarFollowing::default());
         assert!(a > 1.0, "moves up towards the line 30 m ahead: accel {a}");
         // Close to the line it stops.
         sit.stop = Some(0.5 * LINE_STANDSTILL);
-        let (a, _) = control(&map, &me, &sit, &cmd, &Idm::default());
+        let (a, _) = control(&map, &me, &sit, &cmd, &CarFollowing::default());
         assert!(a <= 0.0, "accel {a}");
     }
 
@@ -363,7 +509,7 @@ mod tests {
     fn a_stop_command_with_nothing_ahead_stops_at_its_own_stopping_point() {
         let (map, me, sit) = setup(0.0, 0.0, 8.0);
         let cmd = command(&map, &me, &sit, Maneuver::Stop);
-        let (a, _) = control(&map, &me, &sit, &cmd, &Idm::default());
+        let (a, _) = control(&map, &me, &sit, &cmd, &CarFollowing::default());
         assert!(a < -2.0, "brakes towards the waypoints' end: accel {a}");
     }
 
@@ -373,7 +519,7 @@ mod tests {
         sit.stop = Some(60.0);
         let mut cmd = command(&map, &me, &sit, Maneuver::ChangeLeft);
         cmd.target_speed = 0.0;
-        let (a, _) = control(&map, &me, &sit, &cmd, &Idm::default());
+        let (a, _) = control(&map, &me, &sit, &cmd, &CarFollowing::default());
         assert!(a > -2.0, "no hard braking 60 m before the line: accel {a}");
     }
 
@@ -381,17 +527,17 @@ mod tests {
     fn a_slow_vehicle_on_the_target_lane_is_a_leader_during_the_change() {
         let (map, me, mut sit) = setup(0.0, 0.0, 10.0);
         let cmd = command(&map, &me, &sit, Maneuver::ChangeLeft);
-        let (free, _) = control(&map, &me, &sit, &cmd, &Idm::default());
+        let (free, _) = control(&map, &me, &sit, &cmd, &CarFollowing::default());
         sit.change_leader = Some(Leader {
             agent: 1,
             gap: 6.0,
             speed: 2.0,
         });
-        let (a, _) = control(&map, &me, &sit, &cmd, &Idm::default());
+        let (a, _) = control(&map, &me, &sit, &cmd, &CarFollowing::default());
         assert!(free > 0.0 && a < -3.0, "free {free}, behind it {a}");
         // Keeping the lane, the vehicle beside is not in the way.
         let keep = command(&map, &me, &sit, Maneuver::Keep);
-        let (a, _) = control(&map, &me, &sit, &keep, &Idm::default());
+        let (a, _) = control(&map, &me, &sit, &keep, &CarFollowing::default());
         assert!(a > 0.0, "accel {a}");
     }
 
@@ -420,7 +566,7 @@ mod tests {
             path: Path::follow(&map, 0, 11.0, &[], 40.0),
             ..Situation::on_path(Path::follow(&map, 0, 11.0, &[], 40.0), 13.9)
         };
-        let (_, steer) = control(&map, &me, &sit, &Command::none(), &Idm::default());
+        let (_, steer) = control(&map, &me, &sit, &Command::none(), &CarFollowing::default());
         let yaw = v * steer.sin() / wheelbase(me.length);
         // Far more than one step's change from going straight: most of v / r.
         assert!(
@@ -433,7 +579,7 @@ mod tests {
     #[test]
     fn steers_back_towards_the_centreline() {
         let (map, me, sit) = setup(1.0, 0.0, 8.0); // 1 m left of the lane centre
-        let (_, d) = control(&map, &me, &sit, &Command::none(), &Idm::default());
+        let (_, d) = control(&map, &me, &sit, &Command::none(), &CarFollowing::default());
         assert!(d < -0.01, "should steer right, got {d}");
     }
 }

@@ -7,7 +7,7 @@
 
 use crate::config::Config;
 use crate::dataset::{Dataset, Label, Perturbed};
-use crate::expert::{self, Idm};
+use crate::expert::{self, CarFollowing};
 use crate::motion::MotionModel;
 use crate::motion::mailbox::Mailbox;
 use crate::motion::onnx::{ModelError, OnnxMotion, OrtSettings, init_runtime};
@@ -158,7 +158,7 @@ pub struct Server {
     next_session: u64,
     planner: Planner,
     policy: Box<dyn CommandPolicy>,
-    idm: Idm,
+    follow: CarFollowing,
     /// The expert's rollouts for expert-labelled recording.
     rollout: Rollout,
     featurizer: Featurizer,
@@ -171,7 +171,7 @@ pub struct Server {
     batch_order: Vec<usize>,
     dataset: Option<Dataset>,
     dataset_batch: FeatureBatch,
-    shield: Option<Idm>,
+    shield: Option<CarFollowing>,
     swap: Option<PendingSwap>,
     late_log: LateLog,
     /// Keeps the real-time serving thread clear of the kernel's throttle (`None`: not real
@@ -332,7 +332,7 @@ impl Server {
         info!(prefix = %cfg.prefix, budget_ms = cfg.budget.as_secs_f64() * 1e3, "hilod serving");
         Ok(Self {
             stats: Stats::new(cfg.budget),
-            shield: cfg.shield.then(Idm::shield),
+            shield: cfg.shield.then(CarFollowing::shield),
             cfg,
             node,
             control,
@@ -342,7 +342,7 @@ impl Server {
             next_session: 1,
             planner: Planner::default(),
             policy,
-            idm: Idm::default(),
+            follow: CarFollowing::default(),
             rollout: Rollout::default(),
             featurizer: Featurizer::default(),
             worker,
@@ -1041,8 +1041,13 @@ impl Server {
                     ..AgentControl::default()
                 };
                 if a.error == ErrorCode::None && a.controlled {
-                    let (acc, steer) =
-                        expert::control(&sess.map, &a.state, &slot.situations[i], cmd, &self.idm);
+                    let (acc, steer) = expert::control(
+                        &sess.map,
+                        &a.state,
+                        &slot.situations[i],
+                        cmd,
+                        &self.follow,
+                    );
                     // Unassessed: it steers along its path and brakes, leader or not.
                     c.accel = if slot.unassessed[i] {
                         acc.min(UNASSESSED_BRAKE)
@@ -1120,7 +1125,7 @@ impl Server {
                         commands: &slot.commands,
                     };
                     self.rollout
-                        .run(&from, &self.idm, slot.session.dt, &mut out);
+                        .run(&from, &self.follow, slot.session.dt, &mut out);
                 }
                 out
             })

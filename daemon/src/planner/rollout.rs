@@ -6,7 +6,7 @@
 
 use super::Command;
 use super::situation::{self, Scene, Scratch, Situation, Tracks};
-use crate::expert::{self, Idm};
+use crate::expert::{self, CarFollowing};
 use crate::planner::hindsight::FutureState;
 use crate::scene::map::MapIndex;
 use crate::scene::neighbors::AgentGrid;
@@ -52,7 +52,7 @@ impl Rollout {
     pub fn run<const H: usize>(
         &mut self,
         from: &Start<'_>,
-        idm: &Idm,
+        follow: &CarFollowing,
         dt: f32,
         out: &mut Vec<[Option<FutureState>; H]>,
     ) {
@@ -61,14 +61,21 @@ impl Rollout {
         out.clear();
         out.resize(from.agents.len(), [None; H]);
         for k in 0..H {
-            self.step(from.map, from.signals, from.commands, idm, dt);
+            self.step(from.map, from.signals, from.commands, follow, dt);
             self.record(k, out);
         }
     }
 
     /// One step of every agent: each situation assessed from the same view of the others, then
     /// everyone moved at once.
-    fn step(&mut self, map: &MapIndex, signals: &[u8], commands: &[Command], idm: &Idm, dt: f32) {
+    fn step(
+        &mut self,
+        map: &MapIndex,
+        signals: &[u8],
+        commands: &[Command],
+        follow: &CarFollowing,
+        dt: f32,
+    ) {
         self.grid.rebuild(
             self.agents
                 .iter()
@@ -100,7 +107,7 @@ impl Rollout {
             }
             let sit = situation::assess(&scene, i, &mut self.scratch);
             let cmd = commands.get(i).filter(|c| c.valid).unwrap_or(&none);
-            let (accel, steer) = expert::control(map, s, &sit, cmd, idm);
+            let (accel, steer) = expert::control(map, s, &sit, cmd, follow);
             let wb = kinematics::wheelbase(s.length);
             self.next.push(kinematics::step(pose, accel, steer, wb, dt));
             self.situations.push(sit);
@@ -177,7 +184,7 @@ mod tests {
             signals: &[signal],
             commands: &commands,
         };
-        Rollout::default().run(&from, &Idm::default(), 0.1, &mut out);
+        Rollout::default().run(&from, &CarFollowing::default(), 0.1, &mut out);
         out
     }
 
