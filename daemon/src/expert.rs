@@ -27,9 +27,10 @@ const MAX_YAW_CHANGE: f32 = 0.08;
 /// Three limits, of which the lowest applies:
 /// - **free road**: the speed to keep (the lane's limit lowered for the curves ahead, or the
 ///   command's target) is tracked with a time constant of [`FREE_TAU`], at most `a_max`;
-/// - **behind a vehicle**: Gipps' (and SUMO's Krauss model's) safe speed — the fastest speed from
-///   which the vehicle still stops behind its leader if the leader brakes at `b`, reacting after
-///   `headway` — reached within one control step, so that a queue moves off as its head does;
+/// - **behind a vehicle**, by its [`VehicleLaw`]: the expert keeps Gipps' (and SUMO's Krauss
+///   model's) safe speed — the fastest speed from which the vehicle still stops behind its leader
+///   if the leader brakes at `b`, reacting after `headway` — reached within one control step, so
+///   that a queue moves off as its head does;
 /// - **before a line** (a stop line, a give-way point, the end of a lane): IDM, which approaches
 ///   a standing line smoothly.
 #[derive(Debug, Clone, Copy)]
@@ -42,6 +43,17 @@ pub struct CarFollowing {
     pub s0: f32,
     /// Time headway (the reaction time of the safe speed), s.
     pub headway: f32,
+    /// The law kept behind a vehicle.
+    pub vehicles: VehicleLaw,
+}
+
+/// The law kept behind a vehicle ahead.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum VehicleLaw {
+    /// Gipps' safe speed, reached within one control step.
+    SafeSpeed,
+    /// IDM, as before a line: it brakes earlier and more gently when closing in.
+    Idm,
 }
 
 impl Default for CarFollowing {
@@ -51,6 +63,7 @@ impl Default for CarFollowing {
             b: 4.5,
             s0: 2.5,
             headway: 0.8,
+            vehicles: VehicleLaw::SafeSpeed,
         }
     }
 }
@@ -138,11 +151,11 @@ impl CarFollowing {
 
     /// Acceleration at speed `v` behind one obstacle, with `v0` the speed to keep.
     pub fn behind(&self, v: f32, v0: f32, o: &Obstacle) -> f32 {
-        match o.kind {
-            ObstacleKind::Vehicle => {
+        match (o.kind, self.vehicles) {
+            (ObstacleKind::Vehicle, VehicleLaw::SafeSpeed) => {
                 (self.safe_speed(o.gap - o.standstill, o.speed) - v) / FOLLOW_TAU
             }
-            ObstacleKind::Line => {
+            (ObstacleKind::Line, _) | (ObstacleKind::Vehicle, VehicleLaw::Idm) => {
                 let v0 = v0.max(0.1);
                 // Above the desired speed slow down comfortably, not with the free-road term's
                 // runaway braking.
@@ -156,25 +169,22 @@ impl CarFollowing {
     }
 
     /// Acceleration at speed `v` towards `v0`, behind every obstacle of `obstacles`: the lowest
-    /// of the limits. Standing within a metre of a standing obstacle's standstill gap, it does not
-    /// creep.
+    /// of the limits.
     pub fn accel(&self, v: f32, v0: f32, obstacles: &[Obstacle]) -> f32 {
-        let mut a = self.free(v, v0);
-        for o in obstacles {
-            a = a.min(self.behind(v, v0, o));
-            if v < 0.2 && o.holds() {
-                a = a.min(0.0);
-            }
-        }
-        a.max(hilo_wire::kinematics::MIN_ACCEL)
+        obstacles
+            .iter()
+            .fold(self.free(v, v0), |a, o| a.min(self.behind(v, v0, o)))
+            .max(hilo_wire::kinematics::MIN_ACCEL)
     }
 
     /// The shield's car following: the expert's acceleration and braking, a shorter gap and
-    /// headway.
+    /// headway, and IDM behind vehicles (it caps a learned controller before the gap is gone, not
+    /// at the last safe moment).
     pub fn shield() -> Self {
         Self {
             s0: 1.0,
             headway: 0.5,
+            vehicles: VehicleLaw::Idm,
             ..Self::default()
         }
     }
@@ -219,27 +229,29 @@ impl Obstacles {
     fn as_slice(&self) -> &[Obstacle] {
         &self.items[..self.len]
     }
+
+    /// The one with the least room before its standstill gap.
+    fn nearest(&self) -> Option<Obstacle> {
+        self.as_slice()
+            .iter()
+            .copied()
+            .min_by(|a, b| (a.gap - a.standstill).total_cmp(&(b.gap - b.standstill)))
+    }
 }
 
 /// The safety shield over a learned controller: the most acceleration allowed for an agent, when
-/// the obstacles ahead (leader, red stop line, give-way point) demand braking by the shield's car
-/// following (a short headway: it intervenes only where a careful driver would already be
-/// braking), else `None`. The model's acceleration is capped at this; its steering is kept.
+/// the nearest obstacle ahead (leader, red stop line, give-way point) demands braking by the
+/// shield's car following (a short headway: it intervenes only where a careful driver would
+/// already be braking), else `None`. The model's acceleration is
+/// capped at this; its steering is kept.
 pub fn shield(
     map: &MapIndex,
     me: &AgentState,
     sit: &Situation,
     follow: &CarFollowing,
 ) -> Option<f32> {
-    let obstacles = obstacles(map, sit, follow);
-    if obstacles.len == 0 {
-        return None;
-    }
-    let a = follow.accel(
-        me.speed,
-        sit.speed_limit.max(me.speed),
-        obstacles.as_slice(),
-    );
+    let nearest = obstacles(map, sit, follow).nearest()?;
+    let a = follow.accel(me.speed, sit.speed_limit.max(me.speed), &[nearest]);
     (a < 0.0).then_some(a)
 }
 
@@ -292,7 +304,11 @@ pub fn control(
     } else {
         sit.speed_limit
     };
-    let accel = follow.accel(v, v0, obstacles.as_slice());
+    let mut accel = follow.accel(v, v0, obstacles.as_slice());
+    // Stand still rather than creep when stopped close behind a standing obstacle.
+    if v < 0.2 && obstacles.as_slice().iter().any(Obstacle::holds) {
+        accel = accel.min(0.0);
+    }
 
     // Stanley steering for the front-bumper reference: the path's heading a little ahead plus a
     // cross-track term that brings the front point back onto the path.
@@ -418,6 +434,23 @@ mod tests {
     }
 
     #[test]
+    fn standing_close_behind_a_standing_leader_it_waits_and_moves_off_with_it() {
+        let (map, me, mut sit) = setup(0.0, 0.0, 0.0);
+        let follow = CarFollowing::default();
+        let leader = |speed| Leader {
+            agent: 1,
+            gap: follow.s0 + 0.3,
+            speed,
+        };
+        sit.leader = Some(leader(0.0));
+        let (a, _) = control(&map, &me, &sit, &Command::none(), &follow);
+        assert!(a <= 0.0, "creeps: accel {a}");
+        sit.leader = Some(leader(1.0));
+        let (a, _) = control(&map, &me, &sit, &Command::none(), &follow);
+        assert!(a > 0.5, "accel {a}");
+    }
+
+    #[test]
     fn a_queue_moves_off_as_its_head_does() {
         let follow = CarFollowing::default();
         let standing = |gap: f32, speed: f32| Obstacle {
@@ -426,8 +459,6 @@ mod tests {
             standstill: follow.s0,
             kind: ObstacleKind::Vehicle,
         };
-        // Its leader stands: it waits at the standstill gap.
-        assert!(follow.accel(0.0, 13.9, &[standing(follow.s0 + 0.3, 0.0)]) <= 0.0);
         // Its leader has moved off: it follows at once.
         let a = follow.accel(0.0, 13.9, &[standing(follow.s0 + 0.3, 1.0)]);
         assert!(a > 0.5, "accel {a}");
