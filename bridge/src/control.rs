@@ -162,7 +162,7 @@ mod tests {
             })
             .collect();
         // 1 and 2 controlled, 3 context only
-        s.update(&reads, &[], |a| (a != 3, 5.0, 2.0));
+        s.update(&reads, &[], |a| (a != 3, 5.0, 2.0), |_, _| false);
         s
     }
 

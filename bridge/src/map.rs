@@ -222,6 +222,23 @@ impl RoadMap {
     pub fn via(&self, from: u32, to: u32) -> Option<u32> {
         self.vias.get(&(from, to)).copied()
     }
+
+    /// Whether `a` and `b` are two lanes of one internal edge: ways through a junction between the
+    /// same two edges, which start side by side where a lane forks.
+    pub fn same_internal_edge(&self, a: u32, b: u32) -> bool {
+        let edge = |l: u32| {
+            let l = l as usize;
+            (self.internal.get(l) == Some(&true))
+                .then(|| {
+                    self.names
+                        .get(l)
+                        .and_then(|n| n.rsplit_once('_'))
+                        .map(|(e, _)| e)
+                })
+                .flatten()
+        };
+        a != b && edge(a).is_some() && edge(a) == edge(b)
+    }
 }
 
 /// SUMO's index of a lane within its edge (the number after the last `_`).

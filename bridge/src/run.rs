@@ -359,10 +359,15 @@ impl Loop {
             for &g in sumo.gone() {
                 metrics.forget(g);
             }
-            scene.update(&reads, sumo.gone(), |agent| match sumo.info(agent) {
-                Some(i) => (drive && selector.controls(&i.sumo_id), i.length, i.width),
-                None => (false, 4.5, 1.8),
-            });
+            scene.update(
+                &reads,
+                sumo.gone(),
+                |agent| match sumo.info(agent) {
+                    Some(i) => (drive && selector.controls(&i.sumo_id), i.length, i.width),
+                    None => (false, 4.5, 1.8),
+                },
+                |a, b| map.same_internal_edge(a, b),
+            );
             for i in 0..scene.stale_routes().len() {
                 let agent = scene.stale_routes()[i];
                 let lane = scene.track(agent).map_or(NONE_U32, |t| t.state.lane);

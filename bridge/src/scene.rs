@@ -50,6 +50,9 @@ pub struct Track {
     off_lane_steps: u32,
     /// Whether the bridge placed the vehicle for this step (else SUMO drove it).
     placed: bool,
+    /// The way through a fork the vehicle's route takes, while SUMO maps the placed vehicle onto
+    /// another lane of the same internal edge (the lanes of a fork overlap where they start).
+    fork: Option<u32>,
 }
 
 /// A control applied by the bridge: the pose it leads to and the implied accel and yaw rate.
@@ -111,11 +114,18 @@ impl Scene {
     }
 
     /// Takes this step's reads. `describe(agent)` gives a new vehicle's (controlled, length, width).
+    ///
+    /// `same_way(a, b)`: whether lanes `a` and `b` are two lanes of one internal edge. A placed
+    /// vehicle that SUMO maps onto such a sibling of the next lane of its route stays on its
+    /// route's lane (with the rest of its route) until SUMO's mapping agrees or it has left the
+    /// junction: otherwise the route would be read again from the sibling, and the vehicle would
+    /// take the wrong way through the fork.
     pub fn update(
         &mut self,
         reads: &[VehicleRead],
         gone: &[u64],
         mut describe: impl FnMut(u64) -> (bool, f32, f32),
+        same_way: impl Fn(u32, u32) -> bool,
     ) {
         for agent in gone {
             self.tracks.remove(agent);
@@ -143,6 +153,7 @@ impl Scene {
                     seen_before: false,
                     off_lane_steps: 0,
                     placed: false,
+                    fork: None,
                 }
             });
             let prev = track.state;
@@ -177,6 +188,23 @@ impl Scene {
             }
             s.lane = r.lane;
             s.lane_pos = r.lane_pos as f32;
+            track.fork = track.fork.filter(|&f| track.placed && same_way(r.lane, f));
+            let next_on_route = (prev.route_len > 0).then_some(prev.route[0]);
+            if track.fork.is_none()
+                && track.placed
+                && r.lane != prev.lane
+                && let Some(want) = next_on_route.filter(|&w| same_way(r.lane, w))
+            {
+                track.fork = Some(want);
+                let n = prev.route_len as usize;
+                s.route.copy_within(1..n, 0);
+                s.route[n - 1] = NONE_U32;
+                s.route_len -= 1;
+                track.route_lane = want;
+            }
+            if let Some(f) = track.fork {
+                s.lane = f;
+            }
             track.off_lane_steps = if r.lane == NONE_U32 {
                 track.off_lane_steps + 1
             } else {
@@ -184,7 +212,7 @@ impl Scene {
             };
             track.seen_before = true;
             // Off the network the last route is kept (and the final-edge mark with it).
-            if r.lane != track.route_lane && r.lane != NONE_U32 {
+            if s.lane != track.route_lane && r.lane != NONE_U32 {
                 self.stale_routes.push(r.agent);
             }
         }
@@ -351,24 +379,44 @@ mod tests {
     #[test]
     fn a_sumo_driven_vehicle_gets_differences_after_its_first_step() {
         let mut s = Scene::new(0.1);
-        s.update(&[read(1, 0.0, 90.0, 10.0)], &[], |_| (false, 5.0, 2.0));
+        s.update(
+            &[read(1, 0.0, 90.0, 10.0)],
+            &[],
+            |_| (false, 5.0, 2.0),
+            |_, _| false,
+        );
         let t = s.track(1).unwrap();
         assert_eq!(t.state.accel, 0.7); // SUMO's own on the first step
         assert!(!t.dynamics_valid);
-        s.update(&[read(1, 1.0, 89.0, 10.5)], &[], |_| (false, 5.0, 2.0));
+        s.update(
+            &[read(1, 1.0, 89.0, 10.5)],
+            &[],
+            |_| (false, 5.0, 2.0),
+            |_, _| false,
+        );
         let t = s.track(1).unwrap();
         assert!((t.state.accel - 5.0).abs() < 1e-4);
         assert!((t.state.yaw_rate - 1f32.to_radians() / 0.1).abs() < 1e-4);
         assert!(t.dynamics_valid);
         // a teleport: dynamics invalid
-        s.update(&[read(1, 500.0, 89.0, 10.5)], &[], |_| (false, 5.0, 2.0));
+        s.update(
+            &[read(1, 500.0, 89.0, 10.5)],
+            &[],
+            |_| (false, 5.0, 2.0),
+            |_, _| false,
+        );
         assert!(!s.track(1).unwrap().dynamics_valid);
     }
 
     #[test]
     fn a_driven_vehicle_reports_the_bridge_pose_not_sumo_s() {
         let mut s = Scene::new(0.1);
-        s.update(&[read(1, 0.0, 90.0, 10.0)], &[], |_| (true, 5.0, 2.0));
+        s.update(
+            &[read(1, 0.0, 90.0, 10.0)],
+            &[],
+            |_| (true, 5.0, 2.0),
+            |_, _| false,
+        );
         let applied = Applied {
             pose: Pose {
                 x: 1.0,
@@ -380,7 +428,12 @@ mod tests {
             yaw_rate: 0.5,
         };
         s.track_mut(1).unwrap().drive(applied);
-        s.update(&[read(1, 1.0, 87.0, 3.0)], &[], |_| unreachable!());
+        s.update(
+            &[read(1, 1.0, 87.0, 3.0)],
+            &[],
+            |_| unreachable!(),
+            |_, _| false,
+        );
         let st = s.track(1).unwrap().state;
         assert_eq!(
             (st.x, st.y, st.heading, st.speed, st.accel, st.yaw_rate),
@@ -388,8 +441,80 @@ mod tests {
         );
         assert_eq!(st.flags, AGENT_CONTROLLED);
         // without a control for the next step the pose is re-synced from SUMO
-        s.update(&[read(1, 2.0, 90.0, 10.0)], &[], |_| unreachable!());
+        s.update(
+            &[read(1, 2.0, 90.0, 10.0)],
+            &[],
+            |_| unreachable!(),
+            |_, _| false,
+        );
         assert_eq!(s.track(1).unwrap().state.x, 2.0);
+    }
+
+    #[test]
+    fn a_placed_vehicle_mapped_onto_the_other_lane_of_a_fork_keeps_its_route_through_it() {
+        // Lane 3 forks into internal lanes 10 and 11 (one internal edge); the route takes 11,
+        // then lane 20. SUMO maps the placed vehicle onto 10 where the two still overlap.
+        let same_way = |a: u32, b: u32| a != b && (10..12).contains(&a) && (10..12).contains(&b);
+        let mut s = Scene::new(0.1);
+        s.update(
+            &[read(1, 0.0, 90.0, 10.0)],
+            &[],
+            |_| (true, 5.0, 2.0),
+            same_way,
+        );
+        let route = [11, 20, 21, NONE_U32, NONE_U32, NONE_U32];
+        s.set_route(1, &route, 3, false);
+        let step = |s: &mut Scene, lane: u32| {
+            s.track_mut(1).unwrap().drive(Applied {
+                pose: Pose {
+                    x: 1.0,
+                    y: 0.0,
+                    heading: 0.0,
+                    speed: 10.0,
+                },
+                accel: 0.0,
+                yaw_rate: 0.0,
+            });
+            s.update(
+                &[VehicleRead {
+                    lane,
+                    ..read(1, 1.0, 90.0, 10.0)
+                }],
+                &[],
+                |_| unreachable!(),
+                same_way,
+            );
+        };
+        for _ in 0..3 {
+            step(&mut s, 10);
+            let st = s.track(1).unwrap().state;
+            assert_eq!(st.lane, 11, "stays on its route's way through the fork");
+            assert_eq!(&st.route[..2], &[20, 21]);
+            assert_eq!(st.route_len, 2);
+            assert!(s.stale_routes().is_empty());
+        }
+        // SUMO agrees, then the vehicle leaves the junction: its route is read again.
+        step(&mut s, 11);
+        assert_eq!(s.track(1).unwrap().state.lane, 11);
+        step(&mut s, 20);
+        assert_eq!(s.track(1).unwrap().state.lane, 20);
+        assert_eq!(s.stale_routes(), &[1]);
+        // A vehicle SUMO drives is taken as SUMO maps it.
+        let mut s = Scene::new(0.1);
+        s.update(
+            &[read(1, 0.0, 90.0, 10.0)],
+            &[],
+            |_| (false, 5.0, 2.0),
+            same_way,
+        );
+        s.set_route(1, &route, 3, false);
+        let sumo_read = VehicleRead {
+            lane: 10,
+            ..read(1, 1.0, 90.0, 10.0)
+        };
+        s.update(&[sumo_read], &[], |_| unreachable!(), same_way);
+        assert_eq!(s.track(1).unwrap().state.lane, 10);
+        assert_eq!(s.stale_routes(), &[1]);
     }
 
     #[test]
@@ -399,11 +524,17 @@ mod tests {
             &[read(1, 0.0, 90.0, 10.0), read(2, 50.0, 90.0, 10.0)],
             &[],
             |_| (false, 5.0, 2.0),
+            |_, _| false,
         );
         assert_eq!(s.stale_routes(), &[1, 2]);
         s.set_route(1, &[4, 5, NONE_U32, NONE_U32, NONE_U32, NONE_U32], 2, false);
         s.set_route(2, &[4; ROUTE_LANES], 6, false);
-        s.update(&[read(1, 1.0, 90.0, 10.0)], &[2], |_| (false, 5.0, 2.0));
+        s.update(
+            &[read(1, 1.0, 90.0, 10.0)],
+            &[2],
+            |_| (false, 5.0, 2.0),
+            |_, _| false,
+        );
         assert!(s.stale_routes().is_empty());
         assert!(s.track(2).is_none());
         assert_eq!(s.track(1).unwrap().state.route_len, 2);
@@ -413,7 +544,12 @@ mod tests {
     fn a_controlled_vehicle_arrives_at_the_end_of_its_last_edge_or_past_it() {
         let mut s = Scene::new(0.1);
         let mut r = read(1, 95.0, 90.0, 10.0); // lane 3, lane_pos 95
-        s.update(&[r, read(2, 95.0, 90.0, 10.0)], &[], |a| (a == 1, 5.0, 2.0));
+        s.update(
+            &[r, read(2, 95.0, 90.0, 10.0)],
+            &[],
+            |a| (a == 1, 5.0, 2.0),
+            |_, _| false,
+        );
         let none = [NONE_U32; ROUTE_LANES];
         s.set_route(1, &none, 0, true);
         s.set_route(2, &none, 0, true); // not controlled: SUMO ends its trip
@@ -437,18 +573,18 @@ mod tests {
         r.lane_pos = 99.5;
         r.x = 99.5;
         // SUMO drove it to the end: SUMO ends the trip
-        s.update(&[r], &[2], |_| unreachable!());
+        s.update(&[r], &[2], |_| unreachable!(), |_, _| false);
         s.arrivals(len, 1.0, &mut out);
         assert!(out.is_empty());
         // the bridge placed it there: the bridge ends the trip
         place(&mut s, 99.5);
-        s.update(&[r], &[], |_| unreachable!());
+        s.update(&[r], &[], |_| unreachable!(), |_, _| false);
         s.arrivals(len, 1.0, &mut out);
         assert_eq!(out, [1]);
         // off the network past the end of the last edge
         r.lane = NONE_U32;
         place(&mut s, 101.0);
-        s.update(&[r], &[], |_| unreachable!());
+        s.update(&[r], &[], |_| unreachable!(), |_, _| false);
         assert!(s.stale_routes().is_empty());
         s.arrivals(len, 1.0, &mut out);
         assert_eq!(out, [1]);
@@ -462,7 +598,7 @@ mod tests {
         let reads: Vec<VehicleRead> = (1..=4)
             .map(|a| read(a, a as f64 * 10.0, 90.0, 5.0))
             .collect();
-        s.update(&reads, &[], |a| (a % 2 == 0, 5.0, 2.0));
+        s.update(&reads, &[], |a| (a % 2 == 0, 5.0, 2.0), |_, _| false);
         let mut order = Vec::new();
         s.request_order(3, &mut order);
         assert_eq!(order, [2, 4, 1]);

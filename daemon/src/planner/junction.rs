@@ -14,7 +14,7 @@ pub const MARGIN_S: f32 = 1.0;
 /// Below this speed an approaching vehicle is standing (it waits for something itself), m/s.
 pub const STANDING: f32 = 0.3;
 /// Acceleration assumed for a vehicle crossing from where it is, m/s².
-const CROSSING_ACCEL: f32 = 2.0;
+const CROSSING_ACCEL: f32 = 2.6;
 
 /// An agent's way through the next junction on its path.
 #[derive(Debug, Clone, Copy, PartialEq)]
