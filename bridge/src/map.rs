@@ -207,6 +207,8 @@ pub struct RoadMap {
     pub lengths: Vec<f32>,
     /// Map index → whether the lane is internal (inside a junction).
     pub internal: Vec<bool>,
+    /// Map index → the first point of the lane's centreline, m.
+    starts: Vec<(f64, f64)>,
     /// Signal slot numbering.
     pub slots: SignalSlots,
     /// (lane, approached lane) → the internal lane of their connection.
@@ -223,9 +225,9 @@ impl RoadMap {
         self.vias.get(&(from, to)).copied()
     }
 
-    /// Whether `a` and `b` are two lanes of one internal edge: ways through a junction between the
-    /// same two edges, which start side by side where a lane forks.
-    pub fn same_internal_edge(&self, a: u32, b: u32) -> bool {
+    /// Whether `a` and `b` are the two ways of a fork: two lanes of one internal edge (between the
+    /// same two edges) that start at the same point, where one lane feeds two.
+    pub fn fork(&self, a: u32, b: u32) -> bool {
         let edge = |l: u32| {
             let l = l as usize;
             (self.internal.get(l) == Some(&true))
@@ -237,9 +239,17 @@ impl RoadMap {
                 })
                 .flatten()
         };
-        a != b && edge(a).is_some() && edge(a) == edge(b)
+        let start = |l: u32| self.starts.get(l as usize).copied();
+        let together = match (start(a), start(b)) {
+            (Some(p), Some(q)) => (p.0 - q.0).hypot(p.1 - q.1) < FORK_START_M,
+            _ => false,
+        };
+        a != b && together && edge(a).is_some() && edge(a) == edge(b)
     }
 }
+
+/// Distance within which two lanes start at the same point, m.
+const FORK_START_M: f64 = 0.5;
 
 /// SUMO's index of a lane within its edge (the number after the last `_`).
 pub fn lane_number(id: &str) -> Option<u32> {
@@ -337,6 +347,10 @@ impl RoadMap {
             names: lanes.iter().map(|l| l.id.clone()).collect(),
             lengths: lanes.iter().map(|l| l.length as f32).collect(),
             internal: lanes.iter().map(|l| l.id.starts_with(':')).collect(),
+            starts: lanes
+                .iter()
+                .map(|l| l.shape.first().copied().unwrap_or((f64::NAN, f64::NAN)))
+                .collect(),
             slots,
             vias,
             elements,
@@ -401,6 +415,29 @@ mod tests {
         assert_eq!(s.slot("a_0", "q_0"), 1);
         assert_eq!(s.slot("b_1", "y_0"), 4);
         assert_eq!(s.slot("a_0", "y_0"), NONE_U32);
+    }
+
+    #[test]
+    fn two_internal_lanes_of_one_edge_are_a_fork_only_where_they_start_together() {
+        let at = |id: &str, start: (f64, f64)| LaneRaw {
+            shape: vec![start, (start.0 + 20.0, start.1)],
+            ..lane(id, id.rsplit_once('_').unwrap().0, &[])
+        };
+        let lanes = vec![
+            at("in_0", (-100.0, 0.0)),
+            at(":J_0_0", (0.0, 0.0)),
+            at(":J_0_1", (0.0, 0.0)), // forks off :J_0_0
+            at(":J_0_2", (0.0, 3.2)), // beside them: a parallel lane of the same edge
+            at(":K_0_0", (0.0, 0.0)), // another junction's lane at the same point
+        ];
+        let map = RoadMap::build(&lanes, &[]).unwrap();
+        let i = |id: &str| map.index[id];
+        assert!(map.fork(i(":J_0_0"), i(":J_0_1")));
+        assert!(map.fork(i(":J_0_1"), i(":J_0_0")));
+        assert!(!map.fork(i(":J_0_0"), i(":J_0_0")));
+        assert!(!map.fork(i(":J_0_0"), i(":J_0_2")));
+        assert!(!map.fork(i(":J_0_0"), i(":K_0_0")));
+        assert!(!map.fork(i("in_0"), i(":J_0_0")));
     }
 
     #[test]

@@ -366,7 +366,7 @@ impl Loop {
                     Some(i) => (drive && selector.controls(&i.sumo_id), i.length, i.width),
                     None => (false, 4.5, 1.8),
                 },
-                |a, b| map.same_internal_edge(a, b),
+                |a, b| map.fork(a, b),
             );
             for i in 0..scene.stale_routes().len() {
                 let agent = scene.stale_routes()[i];

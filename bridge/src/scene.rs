@@ -115,9 +115,9 @@ impl Scene {
 
     /// Takes this step's reads. `describe(agent)` gives a new vehicle's (controlled, length, width).
     ///
-    /// `same_way(a, b)`: whether lanes `a` and `b` are two lanes of one internal edge. A placed
-    /// vehicle that SUMO maps onto such a sibling of the next lane of its route stays on its
-    /// route's lane (with the rest of its route) until SUMO's mapping agrees or it has left the
+    /// `fork(a, b)`: whether lanes `a` and `b` are the two ways of a fork (internal lanes that
+    /// start at the same point). A placed vehicle that SUMO maps onto the other way of the fork
+    /// its route takes stays on its route's lane (with the rest of its route) until SUMO's mapping agrees or it has left the
     /// junction: otherwise the route would be read again from the sibling, and the vehicle would
     /// take the wrong way through the fork.
     pub fn update(
@@ -125,7 +125,7 @@ impl Scene {
         reads: &[VehicleRead],
         gone: &[u64],
         mut describe: impl FnMut(u64) -> (bool, f32, f32),
-        same_way: impl Fn(u32, u32) -> bool,
+        fork: impl Fn(u32, u32) -> bool,
     ) {
         for agent in gone {
             self.tracks.remove(agent);
@@ -188,12 +188,12 @@ impl Scene {
             }
             s.lane = r.lane;
             s.lane_pos = r.lane_pos as f32;
-            track.fork = track.fork.filter(|&f| track.placed && same_way(r.lane, f));
+            track.fork = track.fork.filter(|&f| track.placed && fork(r.lane, f));
             let next_on_route = (prev.route_len > 0).then_some(prev.route[0]);
             if track.fork.is_none()
                 && track.placed
                 && r.lane != prev.lane
-                && let Some(want) = next_on_route.filter(|&w| same_way(r.lane, w))
+                && let Some(want) = next_on_route.filter(|&w| fork(r.lane, w))
             {
                 track.fork = Some(want);
                 let n = prev.route_len as usize;
@@ -454,14 +454,9 @@ mod tests {
     fn a_placed_vehicle_mapped_onto_the_other_lane_of_a_fork_keeps_its_route_through_it() {
         // Lane 3 forks into internal lanes 10 and 11 (one internal edge); the route takes 11,
         // then lane 20. SUMO maps the placed vehicle onto 10 where the two still overlap.
-        let same_way = |a: u32, b: u32| a != b && (10..12).contains(&a) && (10..12).contains(&b);
+        let fork = |a: u32, b: u32| a != b && (10..12).contains(&a) && (10..12).contains(&b);
         let mut s = Scene::new(0.1);
-        s.update(
-            &[read(1, 0.0, 90.0, 10.0)],
-            &[],
-            |_| (true, 5.0, 2.0),
-            same_way,
-        );
+        s.update(&[read(1, 0.0, 90.0, 10.0)], &[], |_| (true, 5.0, 2.0), fork);
         let route = [11, 20, 21, NONE_U32, NONE_U32, NONE_U32];
         s.set_route(1, &route, 3, false);
         let step = |s: &mut Scene, lane: u32| {
@@ -482,7 +477,7 @@ mod tests {
                 }],
                 &[],
                 |_| unreachable!(),
-                same_way,
+                fork,
             );
         };
         for _ in 0..3 {
@@ -505,14 +500,14 @@ mod tests {
             &[read(1, 0.0, 90.0, 10.0)],
             &[],
             |_| (false, 5.0, 2.0),
-            same_way,
+            fork,
         );
         s.set_route(1, &route, 3, false);
         let sumo_read = VehicleRead {
             lane: 10,
             ..read(1, 1.0, 90.0, 10.0)
         };
-        s.update(&[sumo_read], &[], |_| unreachable!(), same_way);
+        s.update(&[sumo_read], &[], |_| unreachable!(), fork);
         assert_eq!(s.track(1).unwrap().state.lane, 10);
         assert_eq!(s.stale_routes(), &[1]);
     }
