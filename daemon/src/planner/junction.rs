@@ -179,14 +179,14 @@ pub fn judge(map: &MapIndex, me: &Party, other: &Party, speed_limit: f32) -> Ver
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use hilo_wire::types::{FOE_YIELD, LANE_INTERNAL, MapElement, SIGNAL_GREEN_MINOR};
 
     /// A crossroads: `w_0` runs east into internal lane 2 (`:j_0_0`), `s_0` runs north into
     /// internal lane 3 (`:j_1_0`), both on to `e_0` / `n_0`. The northbound connection gives way
     /// to the eastbound one; `slot` is the signal slot of both connections (or none).
-    fn crossroads(slot: u32) -> MapIndex {
+    pub(crate) fn crossroads(slot: u32) -> MapIndex {
         let lane = |i, name, x0: f32, y0: f32, x1: f32, y1: f32, flags| {
             let len = ((x1 - x0).powi(2) + (y1 - y0).powi(2)).sqrt();
             [

@@ -313,6 +313,20 @@ pub fn assess(scene: &Scene<'_>, i: usize, scratch: &mut Scratch) -> Situation {
                 length: o.length,
                 id: o.id,
             };
+            // A vehicle driving inside the junction whose way ahead no longer comes near ours
+            // has passed the point where they cross: it holds nobody up.
+            if oa.inside()
+                && !ma.inside()
+                && o.speed >= junction::STANDING
+                && mine
+                    .crossing(
+                        &tracks.samples[j as usize],
+                        0.5 * (me.width + o.width) + 0.3,
+                    )
+                    .is_none()
+            {
+                continue;
+            }
             match junction::judge(map, &me_party, &other, lane.speed_limit) {
                 Verdict::GiveWay => {
                     let at = ma.entry;
@@ -564,6 +578,29 @@ pub mod tests {
         assert!(s.leader.is_none());
         // The car already in the junction does not wait for the one approaching.
         assert!(run(&map, &agents, &[], 1).yield_at.is_none());
+    }
+
+    #[test]
+    fn a_vehicle_inside_the_junction_past_the_crossing_point_holds_nobody_up() {
+        // The junction logic's crossroads: the northbound connection (lane 1 into internal lane
+        // 3) gives way to the eastbound one (lane 0 into internal lane 2); they cross at (100, 0).
+        let map = super::junction::tests::crossroads(NONE_U32);
+        let mut north = agent(100.0, 1, -15.0, 5.0);
+        north.state.heading = core::f32::consts::FRAC_PI_2;
+        north.state.route = [3, 5, NONE_U32, NONE_U32, NONE_U32, NONE_U32];
+        north.state.route_len = 2;
+        let inside_at = |x: f32| {
+            let mut east = agent(x, 2, 0.0, 8.0);
+            east.state.id = 7;
+            east.state.route = [4, NONE_U32, NONE_U32, NONE_U32, NONE_U32, NONE_U32];
+            east
+        };
+        // Short of the crossing point it is committed: the northbound car waits at its line.
+        let s = run(&map, &[north, inside_at(95.0)], &[], 0);
+        assert!(s.yield_at.is_some_and(|y| y < 6.0), "{:?}", s.yield_at);
+        // Past it, the way north is free.
+        let s = run(&map, &[north, inside_at(108.0)], &[], 0);
+        assert_eq!(s.yield_at, None);
     }
 
     #[test]
