@@ -450,6 +450,7 @@ impl BenchScene {
             tracks: &self.tracks,
             grid: &self.grid,
             signals: &sess.signals,
+            wait_until_left: false,
         };
         for (i, a) in sess.agents.iter().enumerate() {
             let sit = if a.error != ErrorCode::None {

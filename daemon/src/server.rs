@@ -983,6 +983,7 @@ impl Server {
                 tracks: &slot.tracks,
                 grid: &slot.grid,
                 signals: &sess.signals,
+                wait_until_left: self.worker.is_some(),
             };
             // Each step starts at another agent, so that when the budget cuts the pass short it
             // is not always the same agents that go unassessed.

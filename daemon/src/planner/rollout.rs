@@ -88,6 +88,8 @@ impl Rollout {
             tracks: &self.tracks,
             grid: &self.grid,
             signals,
+            // The expert's own rollout: its judgement, whoever drives.
+            wait_until_left: false,
         };
         self.situations.clear();
         self.next.clear();

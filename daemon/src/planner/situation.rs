@@ -141,6 +141,10 @@ pub struct Scene<'a> {
     pub grid: &'a AgentGrid,
     /// Signal states.
     pub signals: &'a [u8],
+    /// Whether an approaching vehicle waits for a conflicting one driving inside the junction
+    /// until it has left the junction, rather than until it has passed the point where their
+    /// ways cross: the caution kept under a learned driver, whose way through is its own.
+    pub wait_until_left: bool,
 }
 
 /// Whether the agent is inside a junction, and whether its way into (or through) the next
@@ -185,6 +189,7 @@ pub fn assess(scene: &Scene<'_>, i: usize, scratch: &mut Scratch) -> Situation {
         tracks,
         grid,
         signals,
+        wait_until_left,
     } = *scene;
     let me = &agents[i].state;
     let h = horizon(me.speed);
@@ -315,7 +320,8 @@ pub fn assess(scene: &Scene<'_>, i: usize, scratch: &mut Scratch) -> Situation {
             };
             // A vehicle driving inside the junction whose way ahead no longer comes near ours
             // has passed the point where they cross: it holds nobody up.
-            if oa.inside()
+            if !wait_until_left
+                && oa.inside()
                 && !ma.inside()
                 && o.speed >= junction::STANDING
                 && mine
@@ -491,6 +497,16 @@ pub mod tests {
     }
 
     fn run(map: &MapIndex, agents: &[Agent], signals: &[u8], i: usize) -> Situation {
+        run_with(map, agents, signals, i, false)
+    }
+
+    fn run_with(
+        map: &MapIndex,
+        agents: &[Agent],
+        signals: &[u8],
+        i: usize,
+        wait_until_left: bool,
+    ) -> Situation {
         let mut tracks = Tracks::default();
         tracks.build(map, agents, signals);
         let g = grid(agents);
@@ -500,6 +516,7 @@ pub mod tests {
             tracks: &tracks,
             grid: &g,
             signals,
+            wait_until_left,
         };
         assess(&scene, i, &mut Scratch::default())
     }
@@ -598,9 +615,11 @@ pub mod tests {
         // Short of the crossing point it is committed: the northbound car waits at its line.
         let s = run(&map, &[north, inside_at(95.0)], &[], 0);
         assert!(s.yield_at.is_some_and(|y| y < 6.0), "{:?}", s.yield_at);
-        // Past it, the way north is free.
+        // Past it, the way north is free; under a learned driver's caution it still waits.
         let s = run(&map, &[north, inside_at(108.0)], &[], 0);
         assert_eq!(s.yield_at, None);
+        let s = run_with(&map, &[north, inside_at(108.0)], &[], 0, true);
+        assert!(s.yield_at.is_some());
     }
 
     #[test]
