@@ -51,7 +51,7 @@ pub struct Track {
     /// Whether the bridge placed the vehicle for this step (else SUMO drove it).
     placed: bool,
     /// The way through a fork the vehicle's route takes, while SUMO maps the placed vehicle onto
-    /// another lane of the same internal edge (the lanes of a fork overlap where they start).
+    /// the fork's other way (the two overlap where they start).
     fork: Option<u32>,
 }
 
@@ -117,9 +117,9 @@ impl Scene {
     ///
     /// `fork(a, b)`: whether lanes `a` and `b` are the two ways of a fork (internal lanes that
     /// start at the same point). A placed vehicle that SUMO maps onto the other way of the fork
-    /// its route takes stays on its route's lane (with the rest of its route) until SUMO's mapping agrees or it has left the
-    /// junction: otherwise the route would be read again from the sibling, and the vehicle would
-    /// take the wrong way through the fork.
+    /// its route takes stays on its route's lane, with the rest of its route, until SUMO's mapping
+    /// agrees or it has left the junction: otherwise the route would be read again from the other
+    /// way, and the vehicle would take it.
     pub fn update(
         &mut self,
         reads: &[VehicleRead],

@@ -3,6 +3,7 @@
 //! the command's path (the route centreline, or the target lane of a lane change).
 
 use crate::planner::Command;
+use crate::planner::junction::STANDING;
 use crate::planner::situation::{Leader, Situation};
 use crate::scene::map::MapIndex;
 use hilo_wire::kinematics::{MAX_STEER, clamp_control, wheelbase, wrap_angle};
@@ -83,13 +84,10 @@ const STOP_TARGET: f32 = 0.5;
 /// Standstill gap before a line (a stop line, a give-way point, the end of a lane), m.
 pub const LINE_STANDSTILL: f32 = 1.0;
 
-/// Below this speed an obstacle stands, m/s.
-const STANDING: f32 = 0.3;
-
 /// What an obstacle is: it decides the law the vehicle keeps behind it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ObstacleKind {
-    /// A vehicle: its safe speed.
+    /// A vehicle: the law of [`VehicleLaw`].
     Vehicle,
     /// A line to stop at: IDM.
     Line,
@@ -242,8 +240,8 @@ impl Obstacles {
 /// The safety shield over a learned controller: the most acceleration allowed for an agent, when
 /// the nearest obstacle ahead (leader, red stop line, give-way point) demands braking by the
 /// shield's car following (a short headway: it intervenes only where a careful driver would
-/// already be braking), else `None`. The model's acceleration is
-/// capped at this; its steering is kept.
+/// already be braking), else `None`. The model's acceleration is capped at this; its steering is
+/// kept.
 pub fn shield(
     map: &MapIndex,
     me: &AgentState,

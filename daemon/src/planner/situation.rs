@@ -279,6 +279,8 @@ pub fn assess(scene: &Scene<'_>, i: usize, scratch: &mut Scratch) -> Situation {
         let front = Vector2::new(o.x, o.y);
         let rear = front - Vector2::new(o.heading.cos(), o.heading.sin()) * o.length;
         let corridor = 0.5 * (me.width + o.width) + 0.2;
+        // Two paths closer than this cross.
+        let clearance = 0.5 * (me.width + o.width) + 0.3;
         let on_front = mine
             .locate_within(front, corridor)
             .filter(|&(s, _)| s >= 0.5);
@@ -318,17 +320,15 @@ pub fn assess(scene: &Scene<'_>, i: usize, scratch: &mut Scratch) -> Situation {
                 length: o.length,
                 id: o.id,
             };
-            // A vehicle driving inside the junction whose way ahead no longer comes near ours
-            // has passed the point where they cross: it holds nobody up.
+            // A vehicle driving inside the junction on a conflicting way whose way ahead no
+            // longer comes near ours has passed the point where they cross: it holds nobody up.
             if !wait_until_left
                 && oa.inside()
                 && !ma.inside()
                 && o.speed >= junction::STANDING
+                && map.lane(ma.lane).foe(oa.lane).is_some()
                 && mine
-                    .crossing(
-                        &tracks.samples[j as usize],
-                        0.5 * (me.width + o.width) + 0.3,
-                    )
+                    .crossing(&tracks.samples[j as usize], clearance)
                     .is_none()
             {
                 continue;
@@ -344,7 +344,6 @@ pub fn assess(scene: &Scene<'_>, i: usize, scratch: &mut Scratch) -> Situation {
                 Verdict::GiveWayInside => {
                     // Wait before the crossing point; ways that only merge are sorted out by
                     // following whoever gets ahead.
-                    let clearance = 0.5 * (me.width + o.width) + 0.3;
                     if let Some((s_me, _)) = mine.crossing(&tracks.samples[j as usize], clearance)
                         && s_me >= 0.0
                     {
@@ -371,7 +370,6 @@ pub fn assess(scene: &Scene<'_>, i: usize, scratch: &mut Scratch) -> Situation {
         {
             continue;
         }
-        let clearance = 0.5 * (me.width + o.width) + 0.3;
         let hb = (o.speed * 4.0 + 10.0).clamp(10.0, CONFLICT_HORIZON);
         let Some((s_me, s_o)) = mine.crossing(&tracks.samples[j as usize], clearance) else {
             continue;
