@@ -28,8 +28,7 @@ const MAX_YAW_CHANGE: f32 = 0.08;
 /// Three limits, of which the lowest applies:
 /// - **free road**: the speed to keep (the lane's limit lowered for the curves ahead, or the
 ///   command's target) is tracked with a time constant of [`FREE_TAU`], at most `a_max`;
-/// - **behind a vehicle**, by its [`VehicleLaw`]: the expert keeps Gipps' (and SUMO's Krauss
-///   model's) safe speed — the fastest speed from which the vehicle still stops behind its leader
+/// - **behind a vehicle**: Gipps' (and SUMO's Krauss model's) safe speed — the fastest speed from which the vehicle still stops behind its leader
 ///   if the leader brakes at `b`, reacting after `headway` — reached within one control step, so
 ///   that a queue moves off as its head does;
 /// - **before a line** (a stop line, a give-way point, the end of a lane): IDM, which approaches
@@ -44,17 +43,6 @@ pub struct CarFollowing {
     pub s0: f32,
     /// Time headway (the reaction time of the safe speed), s.
     pub headway: f32,
-    /// The law kept behind a vehicle.
-    pub vehicles: VehicleLaw,
-}
-
-/// The law kept behind a vehicle ahead.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum VehicleLaw {
-    /// Gipps' safe speed, reached within one control step.
-    SafeSpeed,
-    /// IDM, as before a line: it brakes earlier and more gently when closing in.
-    Idm,
 }
 
 impl Default for CarFollowing {
@@ -64,7 +52,6 @@ impl Default for CarFollowing {
             b: 4.5,
             s0: 2.5,
             headway: 0.8,
-            vehicles: VehicleLaw::SafeSpeed,
         }
     }
 }
@@ -87,7 +74,7 @@ pub const LINE_STANDSTILL: f32 = 1.0;
 /// What an obstacle is: it decides the law the vehicle keeps behind it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ObstacleKind {
-    /// A vehicle: the law of [`VehicleLaw`].
+    /// A vehicle: the safe speed.
     Vehicle,
     /// A line to stop at: IDM.
     Line,
@@ -149,11 +136,11 @@ impl CarFollowing {
 
     /// Acceleration at speed `v` behind one obstacle, with `v0` the speed to keep.
     pub fn behind(&self, v: f32, v0: f32, o: &Obstacle) -> f32 {
-        match (o.kind, self.vehicles) {
-            (ObstacleKind::Vehicle, VehicleLaw::SafeSpeed) => {
+        match o.kind {
+            ObstacleKind::Vehicle => {
                 (self.safe_speed(o.gap - o.standstill, o.speed) - v) / FOLLOW_TAU
             }
-            (ObstacleKind::Line, _) | (ObstacleKind::Vehicle, VehicleLaw::Idm) => {
+            ObstacleKind::Line => {
                 let v0 = v0.max(0.1);
                 // Above the desired speed slow down comfortably, not with the free-road term's
                 // runaway braking.
@@ -175,16 +162,37 @@ impl CarFollowing {
             .max(hilo_wire::kinematics::MIN_ACCEL)
     }
 
-    /// The shield's car following: the expert's acceleration and braking, a shorter gap and
-    /// headway, and IDM behind vehicles (it caps a learned controller before the gap is gone, not
-    /// at the last safe moment).
+    /// The shield's margins: the expert's braking, a shorter standstill gap and reaction time.
+    /// The shield uses only [`CarFollowing::safe_speed`], so every controller at least as careful
+    /// as the expert passes it uncapped.
     pub fn shield() -> Self {
         Self {
             s0: 1.0,
             headway: 0.5,
-            vehicles: VehicleLaw::Idm,
             ..Self::default()
         }
+    }
+
+    /// The shield's cap at speed `v` behind `obstacles`: when `v` is above the safe speed behind
+    /// one of them, the acceleration that brings it back within one control step, else `None`.
+    /// A line does not brake: before one the reaction time is a single control step.
+    pub fn cap(&self, v: f32, obstacles: &[Obstacle]) -> Option<f32> {
+        let line = Self {
+            headway: FOLLOW_TAU,
+            ..*self
+        };
+        let safe = obstacles
+            .iter()
+            .map(|o| {
+                let law = if o.kind == ObstacleKind::Line {
+                    &line
+                } else {
+                    self
+                };
+                law.safe_speed(o.gap - o.standstill, o.speed)
+            })
+            .min_by(f32::total_cmp)?;
+        (safe <= v).then(|| ((safe - v) / FOLLOW_TAU).max(hilo_wire::kinematics::MIN_ACCEL))
     }
 }
 
@@ -227,30 +235,21 @@ impl Obstacles {
     fn as_slice(&self) -> &[Obstacle] {
         &self.items[..self.len]
     }
-
-    /// The one with the least room before its standstill gap.
-    fn nearest(&self) -> Option<Obstacle> {
-        self.as_slice()
-            .iter()
-            .copied()
-            .min_by(|a, b| (a.gap - a.standstill).total_cmp(&(b.gap - b.standstill)))
-    }
 }
 
 /// The safety shield over a learned controller: the most acceleration allowed for an agent, when
-/// the nearest obstacle ahead (leader, red stop line, give-way point) demands braking by the
-/// shield's car following (a short headway: it intervenes only where a careful driver would
-/// already be braking), else `None`. The model's acceleration is capped at this; its steering is
-/// kept.
+/// it is faster than it may be to still stop behind every obstacle ahead (leader, red stop line,
+/// give-way point, the end of a lane it must leave) should that obstacle brake at `follow.b`, by
+/// Gipps' safe speed with the shield's short margins, else `None`. The cap brings the agent back to
+/// that speed within one control step. The model's acceleration is capped at this; its steering
+/// is kept. Keeping to a speed (the lane's limit, a curve) is the driver's task, not the shield's.
 pub fn shield(
     map: &MapIndex,
     me: &AgentState,
     sit: &Situation,
     follow: &CarFollowing,
 ) -> Option<f32> {
-    let nearest = obstacles(map, sit, follow).nearest()?;
-    let a = follow.accel(me.speed, sit.speed_limit.max(me.speed), &[nearest]);
-    (a < 0.0).then_some(a)
+    follow.cap(me.speed, obstacles(map, sit, follow).as_slice())
 }
 
 /// Where a stop command stops: just past its last waypoint along its path, m ahead of `s_here`
@@ -496,14 +495,103 @@ mod tests {
         });
         let cap = shield(&map, &me, &sit, &follow).expect("must brake");
         assert!(cap < -4.0, "cap {cap}");
-        // A red stop line close ahead caps too; a stopped car at it (within the standstill gap
+        // A red stop line ahead caps once the car could not stop before it braking at `b` (6 m/s
+        // stops within 4 m, 10 m/s needs 11 m); a stopped car at it (within the standstill gap
         // kept before a line) may not creep on.
         let (map, mut me, mut sit) = setup(0.0, 0.0, 6.0);
         sit.stop = Some(6.0);
-        assert!(shield(&map, &me, &sit, &follow).is_some_and(|a| a < -1.0));
+        assert_eq!(shield(&map, &me, &sit, &follow), None);
+        me.speed = 10.0;
+        assert!(shield(&map, &me, &sit, &follow).is_some_and(|a| a < -4.0));
         me.speed = 0.0;
         sit.stop = Some(0.9 * LINE_STANDSTILL);
         assert!(shield(&map, &me, &sit, &follow).is_some_and(|a| a <= 0.0));
+    }
+
+    /// A lane with one car ahead (gap and speed) or one line, driven by the expert for `steps`
+    /// control steps; at every step the shield's cap must not lie below the expert's choice.
+    struct Drive {
+        v: f32,
+        ahead: Option<(f32, f32)>,
+        line: Option<f32>,
+        lead_accel: f32,
+    }
+
+    impl Drive {
+        fn check(mut self, steps: usize) {
+            let (expert, guard) = (CarFollowing::default(), CarFollowing::shield());
+            let dt = 0.1;
+            for step in 0..steps {
+                let seen = |f: &CarFollowing| -> Vec<Obstacle> {
+                    let car = self.ahead.map(|(gap, speed)| Obstacle {
+                        gap,
+                        speed,
+                        standstill: f.s0,
+                        kind: ObstacleKind::Vehicle,
+                    });
+                    car.into_iter()
+                        .chain(self.line.map(Obstacle::line))
+                        .collect()
+                };
+                let a = expert.accel(self.v, 13.9, &seen(&expert));
+                if let Some(cap) = guard.cap(self.v, &seen(&guard)) {
+                    assert!(
+                        a <= cap + 1e-3,
+                        "step {step}: expert {a} at {} m/s, cap {cap}",
+                        self.v
+                    );
+                }
+                let v = (self.v + a * dt).max(0.0);
+                let moved = 0.5 * (self.v + v) * dt;
+                self.v = v;
+                if let Some((gap, speed)) = &mut self.ahead {
+                    let lead = (*speed + self.lead_accel * dt).clamp(0.0, 13.9);
+                    *gap += 0.5 * (*speed + lead) * dt - moved;
+                    *speed = lead;
+                }
+                if let Some(d) = &mut self.line {
+                    *d = (*d - moved).max(0.0);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_shield_never_caps_the_expert_it_guards_a_model_by() {
+        let b = CarFollowing::default().b;
+        // Up to a red line from far away, and to a standing queue.
+        Drive {
+            v: 13.9,
+            ahead: None,
+            line: Some(150.0),
+            lead_accel: 0.0,
+        }
+        .check(300);
+        Drive {
+            v: 13.9,
+            ahead: Some((120.0, 0.0)),
+            line: None,
+            lead_accel: 0.0,
+        }
+        .check(300);
+        // Behind a leader that brakes to a stop as hard as the expert's comfortable limit.
+        let v = 13.9;
+        let gap = CarFollowing::default().s0 + v * 1.2;
+        Drive {
+            v,
+            ahead: Some((gap, v)),
+            line: None,
+            lead_accel: -b,
+        }
+        .check(200);
+        // A queue moving off: the leader speeds up from standing, the expert follows.
+        Drive {
+            v: 0.0,
+            ahead: Some((2.8, 0.0)),
+            line: None,
+            lead_accel: 2.0,
+        }
+        .check(200);
     }
 
     fn command(map: &MapIndex, me: &AgentState, sit: &Situation, maneuver: Maneuver) -> Command {
