@@ -326,7 +326,7 @@ def format_markdown(table: dict[str, Any]) -> str:
         "`--control all`, seed 42; the metrics of Table 1 (`docs/architecture.md`) over the controlled vehicles "
         "(events per km driven by them). Rows: **SUMO drivers** — SUMO's own car-following and "
         "lane-change models (no daemon); **rule-based expert** — hilod without a motion model "
-        "(IDM + steering along the route, stops at red); **passive Wayformer** — hilod with the "
+        "(safe-speed car following + steering along the route, stops at red); **passive Wayformer** — hilod with the "
         f"passive model {model_line('passive')}; **command Wayformer** — hilod with the "
         f"command-conditioned model {model_line('command')}, fed the run-time rule-based commands. "
         "The last row is the paper's (\"ours\", quoted from Table 1 of \"Beyond Self-Play\"; its scenarios differ).",

@@ -275,7 +275,7 @@ impl Loop {
             );
             controller = if s.motion_model.is_empty() || s.motion_model == "expert" {
                 tracing::info!(
-                    "controller: the rule-based expert (IDM + Stanley steering along the route, stops at red); \
+                    "controller: the rule-based expert (safe-speed car following + Stanley steering along the route, stops at red); \
                      hilod has no motion model (pass --model PATH.onnx to drive with one)"
                 );
                 "expert".to_string()

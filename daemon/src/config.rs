@@ -61,7 +61,8 @@ pub struct Args {
     #[arg(long, default_value_t = 0)]
     pub record_every: u64,
     /// No safety shield over the motion model (by default its acceleration is capped where the
-    /// shield's IDM brakes for a leader, a red light or a give-way point; see `expert::shield`).
+    /// vehicle is faster than it may be to still stop behind a leader, a red light or a give-way
+    /// point; see `expert::shield`).
     #[arg(long)]
     pub no_shield: bool,
     /// Record mode: write training data (`docs/dataset.md`) under this folder: the features of

@@ -1,6 +1,7 @@
-//! The rule-based expert, the last rung of the fallback ladder: IDM longitudinally (towards the
-//! command's target speed, behind the leader, stopping at red) and Stanley steering laterally along
-//! the command's path (the route centreline, or the target lane of a lane change).
+//! The rule-based expert, the last rung of the fallback ladder: car following longitudinally
+//! (towards the command's target speed, the safe speed behind the leader, IDM up to a red line)
+//! and Stanley steering laterally along the command's path (the route centreline, or the target
+//! lane of a lane change); and the safety shield over a learned controller.
 
 use crate::planner::Command;
 use crate::planner::junction::STANDING;

@@ -4,7 +4,7 @@
 //! - [`scene`]: per-session map index, history rings and the featurizer (`hilo.features.v1`);
 //! - [`planner`]: ordering H, dependency levels and the command policy (rule-based for now);
 //! - [`motion`]: the ONNX motion model behind the [`motion::MotionModel`] seam, on its own thread;
-//! - [`expert`]: the rule-based expert (IDM + pure pursuit), last rung of the fallback ladder;
+//! - [`expert`]: the rule-based expert (car following + Stanley steering) and the safety shield, last rung of the fallback ladder;
 //! - [`server`]: the serving loop, batching and the budget guard;
 //! - [`dataset`]: record mode, the training data written by the daemon itself;
 //! - [`priority`]: the serving thread's real-time policy, so that the guard gets a core on time.

@@ -196,7 +196,7 @@ pub struct Server {
 const PROBE_EVERY: u64 = 50;
 
 /// Acceleration of a controlled agent the planner had no time to assess, m/s²: a firm, not an
-/// emergency, brake (the expert's IDM brakes comfortably at -3).
+/// emergency, brake.
 const UNASSESSED_BRAKE: f32 = -2.0;
 
 /// How often the serving thread looks for the model's result, and takes in new requests, while it
