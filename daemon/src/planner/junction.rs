@@ -21,7 +21,8 @@ const CROSSING_ACCEL: f32 = 2.6;
 pub struct Approach {
     /// The first internal lane of the path.
     pub lane: u32,
-    /// Distance to its start (the stop line), m; 0 when on it already.
+    /// Distance to where it gives way: its start (the stop line), or the wait point inside the
+    /// junction where the connection has one; 0 when past it.
     pub entry: f32,
     /// Distance to the end of the path's internal lanes there (where it leaves the junction), m.
     pub exit: f32,
@@ -30,6 +31,8 @@ pub struct Approach {
     pub major_green: bool,
     /// The connection into it is open: not red.
     pub open: bool,
+    /// It gives way at a wait point inside the junction, not at the stop line.
+    pub waits_inside: bool,
 }
 
 impl Approach {
@@ -43,7 +46,22 @@ impl Approach {
             .count()
             + k
             - 1;
-        let entry = if k == 0 {
+        // A connection whose first internal lane leads on into the junction through a link that
+        // gives way (SUMO's internal junction) has its wait point there, where its way first
+        // crosses those it yields to: when every way it gives way to is crossed beyond that point,
+        // it is entered on an open signal and given way at that point.
+        let waits_inside = last > k && {
+            let (first, second) = (map.lane(lanes[k]), map.lane(lanes[k + 1]));
+            !first.link_to(lanes[k + 1]).is_some_and(|l| l.priority)
+                && first
+                    .foes
+                    .iter()
+                    .filter(|f| f.yields)
+                    .all(|f| second.foe(f.lane).is_some())
+        };
+        let entry = if waits_inside {
+            path.end_of(map, k).max(0.0)
+        } else if k == 0 {
             0.0
         } else {
             path.end_of(map, k - 1).max(0.0)
@@ -62,10 +80,11 @@ impl Approach {
             exit: path.end_of(map, last).max(entry),
             major_green: signal == Some(SIGNAL_GREEN),
             open: signal != Some(SIGNAL_RED),
+            waits_inside,
         })
     }
 
-    /// Whether the agent is inside the junction (committed to its way through).
+    /// Whether the agent is past where it gives way (committed to its way through).
     pub fn inside(&self) -> bool {
         self.entry <= 0.0
     }
@@ -299,6 +318,66 @@ pub(crate) mod tests {
         let held = party(&map, 0, 50.0, &[4], 12.0, &[SIGNAL_RED]);
         assert!(!held.approach.open);
         assert_eq!(judge(&map, &minor, &held, 13.9), Verdict::Go);
+    }
+
+    /// [`crossroads`] with the northbound connection split where it crosses the eastbound one, as
+    /// SUMO builds a left turn that waits inside: `:j_1_0` runs to 8 m before the crossing, then
+    /// `:j_1_1` (lane 6) continues through a link that gives way.
+    pub(crate) fn crossroads_with_wait_point(slot: u32) -> MapIndex {
+        let lane = |i, name, x0: f32, y0: f32, x1: f32, y1: f32, flags| {
+            let len = ((x1 - x0).powi(2) + (y1 - y0).powi(2)).sqrt();
+            [
+                MapElement::lane(i, name, 13.9, 3.2, len, flags),
+                MapElement::point(x0, y0),
+                MapElement::point(x1, y1),
+            ]
+        };
+        let mut m = Vec::new();
+        m.extend(lane(0, "w_0", 0.0, 0.0, 90.0, 0.0, 0));
+        m.push(MapElement::successor(2, slot, 1));
+        m.extend(lane(1, "s_0", 100.0, -100.0, 100.0, -10.0, 0));
+        m.push(MapElement::successor(3, slot, 0));
+        m.extend(lane(2, ":j_0_0", 90.0, 0.0, 110.0, 0.0, LANE_INTERNAL));
+        m.push(MapElement::successor(4, NONE_U32, 1));
+        m.push(MapElement::foe(3, 0));
+        m.push(MapElement::foe(6, 0));
+        m.extend(lane(3, ":j_1_0", 100.0, -10.0, 100.0, -2.0, LANE_INTERNAL));
+        m.push(MapElement::successor(6, NONE_U32, 0));
+        m.push(MapElement::foe(2, FOE_YIELD));
+        m.extend(lane(4, "e_0", 110.0, 0.0, 200.0, 0.0, 0));
+        m.extend(lane(5, "n_0", 100.0, 10.0, 100.0, 100.0, 0));
+        m.extend(lane(6, ":j_1_1", 100.0, -2.0, 100.0, 10.0, LANE_INTERNAL));
+        m.push(MapElement::successor(5, NONE_U32, 1));
+        m.push(MapElement::foe(2, FOE_YIELD));
+        let slots = if slot == NONE_U32 { 0 } else { slot + 1 };
+        MapIndex::build(&m, slots).unwrap()
+    }
+
+    #[test]
+    fn a_connection_with_a_wait_point_inside_gives_way_there() {
+        let map = crossroads_with_wait_point(0);
+        let signals = [SIGNAL_GREEN_MINOR];
+        // 5 m before the stop line: it gives way at the wait point, 8 m into the junction.
+        let minor = party(&map, 1, 85.0, &[5], 2.0, &signals);
+        assert!(
+            (minor.approach.entry - 13.0).abs() < 1e-3,
+            "{:?}",
+            minor.approach
+        );
+        let major = party(&map, 0, 50.0, &[4], 12.0, &signals);
+        assert_eq!(judge(&map, &minor, &major, 13.9), Verdict::GiveWay);
+        // Driving up to the wait point it is not yet committed: the major vehicle goes on.
+        let creeping = party(&map, 3, 3.0, &[5], 2.0, &signals);
+        assert!(!creeping.approach.inside());
+        assert_eq!(judge(&map, &major, &creeping, 13.9), Verdict::Go);
+        assert_eq!(judge(&map, &creeping, &major, 13.9), Verdict::GiveWay);
+        // Once the major traffic is held by red, the waiting vehicle clears the junction.
+        let held = party(&map, 0, 50.0, &[4], 12.0, &[SIGNAL_RED]);
+        assert_eq!(judge(&map, &creeping, &held, 13.9), Verdict::Go);
+        // Past the wait point it is committed: arriving traffic lets it through.
+        let through = party(&map, 6, 1.0, &[5], 4.0, &signals);
+        assert!(through.approach.inside());
+        assert_eq!(judge(&map, &major, &through, 13.9), Verdict::GiveWay);
     }
 
     #[test]

@@ -335,7 +335,14 @@ pub fn assess(scene: &Scene<'_>, i: usize, scratch: &mut Scratch) -> Situation {
             }
             match junction::judge(map, &me_party, &other, lane.speed_limit) {
                 Verdict::GiveWay => {
-                    let at = ma.entry;
+                    // At a wait point inside the junction: before the other's way, which the
+                    // end of the first internal lane may already touch.
+                    let before_crossing = ma
+                        .waits_inside
+                        .then(|| mine.crossing(&tracks.samples[j as usize], clearance))
+                        .flatten()
+                        .map(|(s_me, _)| (s_me - 0.5 * o.width - 1.0).max(0.0));
+                    let at = before_crossing.map_or(ma.entry, |c| c.min(ma.entry));
                     if yield_at.is_none_or(|y| at < y) {
                         yield_at = Some(at);
                     }
@@ -618,6 +625,26 @@ pub mod tests {
         assert_eq!(s.yield_at, None);
         let s = run_with(&map, &[north, inside_at(108.0)], &[], 0, true);
         assert!(s.yield_at.is_some());
+    }
+
+    #[test]
+    fn a_connection_that_waits_inside_drives_into_the_junction_and_stops_short_of_the_way_it_yields_to()
+     {
+        // The northbound connection waits inside, 8 m past its stop line (y = -10); the eastbound
+        // way it gives way to runs along y = 0.
+        let map = super::junction::tests::crossroads_with_wait_point(NONE_U32);
+        let mut north = agent(100.0, 1, -15.0, 5.0);
+        north.state.heading = core::f32::consts::FRAC_PI_2;
+        north.state.route = [3, 6, 5, NONE_U32, NONE_U32, NONE_U32];
+        north.state.route_len = 3;
+        let mut east = agent(60.0, 0, 0.0, 12.0);
+        east.state.id = 7;
+        east.state.route = [2, 4, NONE_U32, NONE_U32, NONE_U32, NONE_U32];
+        east.state.route_len = 2;
+        let s = run(&map, &[north, east], &[], 0);
+        let y = s.yield_at.expect("gives way to the eastbound car");
+        let front_clear = 15.0 - 0.5 * (north.state.width + east.state.width);
+        assert!(y > 5.0 && y <= 13.0 && y < front_clear, "{y}");
     }
 
     #[test]
