@@ -442,7 +442,8 @@ impl BenchScene {
                 .iter()
                 .map(|a| (a.error == ErrorCode::None).then(|| Vector2::new(a.state.x, a.state.y))),
         );
-        self.tracks.build(&sess.map, &sess.agents, &sess.signals);
+        self.tracks
+            .build(&sess.map, &sess.agents, &sess.signals, true);
         self.situations.clear();
         let scene = situation::Scene {
             map: &sess.map,

@@ -970,7 +970,14 @@ impl Server {
             slot.grid.rebuild(sess.agents.iter().map(|a| {
                 (a.error == ErrorCode::None).then(|| nalgebra::Vector2::new(a.state.x, a.state.y))
             }));
-            slot.tracks.build(&sess.map, &sess.agents, &sess.signals);
+            // Under a learned driver, connections give way at their stop lines, as the driver
+            // was taught.
+            slot.tracks.build(
+                &sess.map,
+                &sess.agents,
+                &sess.signals,
+                self.worker.is_none(),
+            );
             let t_paths = Instant::now();
             let n = sess.agents.len();
             slot.situations.clear();

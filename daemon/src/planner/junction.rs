@@ -36,8 +36,9 @@ pub struct Approach {
 }
 
 impl Approach {
-    /// The approach of `path` to its first junction, if the path reaches one.
-    pub fn of(map: &MapIndex, path: &Path, signals: &[u8]) -> Option<Self> {
+    /// The approach of `path` to its first junction, if the path reaches one; with
+    /// `wait_points`, a connection that waits inside the junction gives way there.
+    pub fn of(map: &MapIndex, path: &Path, signals: &[u8], wait_points: bool) -> Option<Self> {
         let lanes = path.lanes();
         let k = lanes.iter().position(|&l| map.lane(l).internal)?;
         let last = lanes[k..]
@@ -50,7 +51,7 @@ impl Approach {
         // gives way (SUMO's internal junction) has its wait point there, where its way first
         // crosses those it yields to: when every way it gives way to is crossed beyond that point,
         // it is entered on an open signal and given way at that point.
-        let waits_inside = last > k && {
+        let waits_inside = wait_points && last > k && {
             let (first, second) = (map.lane(lanes[k]), map.lane(lanes[k + 1]));
             !first.link_to(lanes[k + 1]).is_some_and(|l| l.priority)
                 && first
@@ -241,7 +242,7 @@ pub(crate) mod tests {
     ) -> Party {
         let path = Path::follow(map, lane, s, route, 120.0);
         Party {
-            approach: Approach::of(map, &path, signals).expect("reaches the junction"),
+            approach: Approach::of(map, &path, signals, true).expect("reaches the junction"),
             speed,
             length: 4.5,
             id: lane as u64,
@@ -364,6 +365,10 @@ pub(crate) mod tests {
             "{:?}",
             minor.approach
         );
+        // Without wait points (the caution under a learned driver) it gives way at the line.
+        let path = Path::follow(&map, 1, 85.0, &[5], 120.0);
+        let at_line = Approach::of(&map, &path, &signals, false).unwrap();
+        assert!((at_line.entry - 5.0).abs() < 1e-3 && !at_line.waits_inside);
         let major = party(&map, 0, 50.0, &[4], 12.0, &signals);
         assert_eq!(judge(&map, &minor, &major, 13.9), Verdict::GiveWay);
         // Driving up to the wait point it is not yet committed: the major vehicle goes on.

@@ -81,7 +81,7 @@ impl Rollout {
                 .iter()
                 .map(|a| (a.error == ErrorCode::None).then(|| Vector2::new(a.state.x, a.state.y))),
         );
-        self.tracks.build(map, &self.agents, signals);
+        self.tracks.build(map, &self.agents, signals, true);
         let scene = Scene {
             map,
             agents: &self.agents,

@@ -105,8 +105,10 @@ pub struct Tracks {
 }
 
 impl Tracks {
-    /// Recomputes the tracks of `agents` under this step's `signals`.
-    pub fn build(&mut self, map: &MapIndex, agents: &[Agent], signals: &[u8]) {
+    /// Recomputes the tracks of `agents` under this step's `signals`; `wait_points`: whether
+    /// connections that wait inside a junction give way there (the expert's judgement) or at
+    /// their stop line (the caution kept under a learned driver).
+    pub fn build(&mut self, map: &MapIndex, agents: &[Agent], signals: &[u8], wait_points: bool) {
         self.paths.clear();
         self.samples.clear();
         self.approaches.clear();
@@ -119,7 +121,7 @@ impl Tracks {
             };
             self.approaches
                 .push(if a.error == ErrorCode::None && map.has_junction_logic() {
-                    Approach::of(map, &path, signals)
+                    Approach::of(map, &path, signals, wait_points)
                 } else {
                     None
                 });
@@ -513,7 +515,7 @@ pub mod tests {
         wait_until_left: bool,
     ) -> Situation {
         let mut tracks = Tracks::default();
-        tracks.build(map, agents, signals);
+        tracks.build(map, agents, signals, !wait_until_left);
         let g = grid(agents);
         let scene = Scene {
             map,
