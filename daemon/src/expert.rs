@@ -29,9 +29,10 @@ const MAX_YAW_CHANGE: f32 = 0.08;
 /// Three limits, of which the lowest applies:
 /// - **free road**: the speed to keep (the lane's limit lowered for the curves ahead, or the
 ///   command's target) is tracked with a time constant of [`FREE_TAU`], at most `a_max`;
-/// - **behind a vehicle**: Gipps' (and SUMO's Krauss model's) safe speed — the fastest speed from which the vehicle still stops behind its leader
-///   if the leader brakes at `b`, reacting after `headway` — reached within one control step, so
-///   that a queue moves off as its head does;
+/// - **behind a vehicle**: Gipps' (and SUMO's Krauss model's) safe speed — the fastest speed
+///   from which the vehicle still stops behind its leader if the leader brakes at `b`, reacting
+///   after `headway` — reached within one control step, so that a queue moves off as its head
+///   does;
 /// - **before a line** (a stop line, a give-way point, the end of a lane): IDM, which approaches
 ///   a standing line smoothly.
 #[derive(Debug, Clone, Copy)]

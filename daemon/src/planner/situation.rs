@@ -630,8 +630,7 @@ pub mod tests {
     }
 
     #[test]
-    fn a_connection_that_waits_inside_drives_into_the_junction_and_stops_short_of_the_way_it_yields_to()
-     {
+    fn a_connection_that_waits_inside_stops_short_of_the_way_it_yields_to() {
         // The northbound connection waits inside, 8 m past its stop line (y = -10); the eastbound
         // way it gives way to runs along y = 0.
         let map = super::junction::tests::crossroads_with_wait_point(NONE_U32);
