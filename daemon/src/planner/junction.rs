@@ -5,7 +5,7 @@
 
 use crate::scene::map::MapIndex;
 use crate::scene::path::Path;
-use hilo_wire::types::{NONE_U32, SIGNAL_GREEN, SIGNAL_RED};
+use hilo_wire::types::{NONE_U32, SIGNAL_GREEN, SIGNAL_RED, SIGNAL_YELLOW};
 
 /// Look-ahead for vehicles approaching a conflicting connection, s.
 pub const LOOKAHEAD_S: f32 = 8.0;
@@ -15,6 +15,14 @@ pub const MARGIN_S: f32 = 1.0;
 pub const STANDING: f32 = 0.3;
 /// Acceleration assumed for a vehicle crossing from where it is, m/s².
 const CROSSING_ACCEL: f32 = 2.6;
+/// Braking with which a vehicle stops for amber, m/s².
+const AMBER_DECEL: f32 = 3.0;
+
+/// Whether a vehicle at `speed`, `dist` metres before an amber light, stops for it: it has room
+/// to stop comfortably.
+pub fn stops_for_amber(speed: f32, dist: f32) -> bool {
+    speed * speed / (2.0 * AMBER_DECEL) < dist
+}
 
 /// An agent's way through the next junction on its path.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -31,6 +39,8 @@ pub struct Approach {
     pub major_green: bool,
     /// The connection into it is open: not red.
     pub open: bool,
+    /// The connection into it is amber.
+    pub amber: bool,
     /// It gives way at a wait point inside the junction, not at the stop line.
     pub waits_inside: bool,
 }
@@ -81,6 +91,7 @@ impl Approach {
             exit: path.end_of(map, last).max(entry),
             major_green: signal == Some(SIGNAL_GREEN),
             open: signal != Some(SIGNAL_RED),
+            amber: signal == Some(SIGNAL_YELLOW),
             waits_inside,
         })
     }
@@ -180,7 +191,10 @@ pub fn judge(map: &MapIndex, me: &Party, other: &Party, speed_limit: f32) -> Ver
     if other.approach.inside() {
         return Verdict::Go;
     }
-    if !foe.yields || me.approach.major_green || !other.approach.open {
+    // A foe held by red, or by amber it has room to stop for, is not coming.
+    let held = !other.approach.open
+        || (other.approach.amber && stops_for_amber(other.speed, other.approach.entry));
+    if !foe.yields || me.approach.major_green || held {
         return Verdict::Go;
     }
     if other.speed < STANDING {
@@ -319,6 +333,13 @@ pub(crate) mod tests {
         let held = party(&map, 0, 50.0, &[4], 12.0, &[SIGNAL_RED]);
         assert!(!held.approach.open);
         assert_eq!(judge(&map, &minor, &held, 13.9), Verdict::Go);
+        // Nor is one at amber with room to stop (12 m/s stops within 24 m); one too close to stop
+        // for it comes on.
+        let stopping = party(&map, 0, 50.0, &[4], 12.0, &[SIGNAL_YELLOW]);
+        assert!(stopping.approach.amber);
+        assert_eq!(judge(&map, &minor, &stopping, 13.9), Verdict::Go);
+        let through = party(&map, 0, 75.0, &[4], 12.0, &[SIGNAL_YELLOW]);
+        assert_eq!(judge(&map, &minor, &through, 13.9), Verdict::GiveWay);
     }
 
     /// [`crossroads`] with the northbound connection split where it crosses the eastbound one, as

@@ -246,8 +246,7 @@ pub fn assess(scene: &Scene<'_>, i: usize, scratch: &mut Scratch) -> Situation {
             && link.slot != NONE_U32
         {
             let s = signals.get(link.slot as usize).copied().unwrap_or(0);
-            let comfortable = me.speed * me.speed / (2.0 * 3.0) < end;
-            if s == SIGNAL_RED || (s == SIGNAL_YELLOW && comfortable) {
+            if s == SIGNAL_RED || (s == SIGNAL_YELLOW && junction::stops_for_amber(me.speed, end)) {
                 stop = Some(end.max(0.0));
                 break;
             }
