@@ -57,19 +57,11 @@ impl Approach {
             .count()
             + k
             - 1;
-        // A connection whose first internal lane leads on into the junction through a link that
-        // gives way (SUMO's internal junction) has its wait point there, where its way first
-        // crosses those it yields to: when every way it gives way to is crossed beyond that point,
-        // it is entered on an open signal and given way at that point.
-        let waits_inside = wait_points && last > k && {
-            let (first, second) = (map.lane(lanes[k]), map.lane(lanes[k + 1]));
-            !first.link_to(lanes[k + 1]).is_some_and(|l| l.priority)
-                && first
-                    .foes
-                    .iter()
-                    .filter(|f| f.yields)
-                    .all(|f| second.foe(f.lane).is_some())
-        };
+        // A connection with a wait point inside the junction (`Lane::wait_into`: SUMO's internal
+        // junction, where its way first crosses those it yields to) is entered on an open signal
+        // and given way at that point.
+        let waits_inside =
+            wait_points && last > k && map.lane(lanes[k]).wait_into == Some(lanes[k + 1]);
         let entry = if waits_inside {
             path.end_of(map, k).max(0.0)
         } else if k == 0 {
@@ -221,6 +213,17 @@ pub(crate) mod tests {
     /// internal lane 3 (`:j_1_0`), both on to `e_0` / `n_0`. The northbound connection gives way
     /// to the eastbound one; `slot` is the signal slot of both connections (or none).
     pub(crate) fn crossroads(slot: u32) -> MapIndex {
+        crossroads_built(slot, false)
+    }
+
+    /// [`crossroads`] with the northbound connection split where it crosses the eastbound one, as
+    /// SUMO builds a left turn that waits inside: `:j_1_0` runs to 8 m before the crossing, then
+    /// `:j_1_1` (lane 6) continues through a link that gives way.
+    pub(crate) fn crossroads_with_wait_point(slot: u32) -> MapIndex {
+        crossroads_built(slot, true)
+    }
+
+    fn crossroads_built(slot: u32, wait_point: bool) -> MapIndex {
         let lane = |i, name, x0: f32, y0: f32, x1: f32, y1: f32, flags| {
             let len = ((x1 - x0).powi(2) + (y1 - y0).powi(2)).sqrt();
             [
@@ -237,11 +240,22 @@ pub(crate) mod tests {
         m.extend(lane(2, ":j_0_0", 90.0, 0.0, 110.0, 0.0, LANE_INTERNAL));
         m.push(MapElement::successor(4, NONE_U32, 1));
         m.push(MapElement::foe(3, 0));
-        m.extend(lane(3, ":j_1_0", 100.0, -10.0, 100.0, 10.0, LANE_INTERNAL));
-        m.push(MapElement::successor(5, NONE_U32, 1));
+        if wait_point {
+            m.push(MapElement::foe(6, 0));
+            m.extend(lane(3, ":j_1_0", 100.0, -10.0, 100.0, -2.0, LANE_INTERNAL));
+            m.push(MapElement::successor(6, NONE_U32, 0));
+        } else {
+            m.extend(lane(3, ":j_1_0", 100.0, -10.0, 100.0, 10.0, LANE_INTERNAL));
+            m.push(MapElement::successor(5, NONE_U32, 1));
+        }
         m.push(MapElement::foe(2, FOE_YIELD));
         m.extend(lane(4, "e_0", 110.0, 0.0, 200.0, 0.0, 0));
         m.extend(lane(5, "n_0", 100.0, 10.0, 100.0, 100.0, 0));
+        if wait_point {
+            m.extend(lane(6, ":j_1_1", 100.0, -2.0, 100.0, 10.0, LANE_INTERNAL));
+            m.push(MapElement::successor(5, NONE_U32, 1));
+            m.push(MapElement::foe(2, FOE_YIELD));
+        }
         let slots = if slot == NONE_U32 { 0 } else { slot + 1 };
         MapIndex::build(&m, slots).unwrap()
     }
@@ -340,39 +354,6 @@ pub(crate) mod tests {
         assert_eq!(judge(&map, &minor, &stopping, 13.9), Verdict::Go);
         let through = party(&map, 0, 75.0, &[4], 12.0, &[SIGNAL_YELLOW]);
         assert_eq!(judge(&map, &minor, &through, 13.9), Verdict::GiveWay);
-    }
-
-    /// [`crossroads`] with the northbound connection split where it crosses the eastbound one, as
-    /// SUMO builds a left turn that waits inside: `:j_1_0` runs to 8 m before the crossing, then
-    /// `:j_1_1` (lane 6) continues through a link that gives way.
-    pub(crate) fn crossroads_with_wait_point(slot: u32) -> MapIndex {
-        let lane = |i, name, x0: f32, y0: f32, x1: f32, y1: f32, flags| {
-            let len = ((x1 - x0).powi(2) + (y1 - y0).powi(2)).sqrt();
-            [
-                MapElement::lane(i, name, 13.9, 3.2, len, flags),
-                MapElement::point(x0, y0),
-                MapElement::point(x1, y1),
-            ]
-        };
-        let mut m = Vec::new();
-        m.extend(lane(0, "w_0", 0.0, 0.0, 90.0, 0.0, 0));
-        m.push(MapElement::successor(2, slot, 1));
-        m.extend(lane(1, "s_0", 100.0, -100.0, 100.0, -10.0, 0));
-        m.push(MapElement::successor(3, slot, 0));
-        m.extend(lane(2, ":j_0_0", 90.0, 0.0, 110.0, 0.0, LANE_INTERNAL));
-        m.push(MapElement::successor(4, NONE_U32, 1));
-        m.push(MapElement::foe(3, 0));
-        m.push(MapElement::foe(6, 0));
-        m.extend(lane(3, ":j_1_0", 100.0, -10.0, 100.0, -2.0, LANE_INTERNAL));
-        m.push(MapElement::successor(6, NONE_U32, 0));
-        m.push(MapElement::foe(2, FOE_YIELD));
-        m.extend(lane(4, "e_0", 110.0, 0.0, 200.0, 0.0, 0));
-        m.extend(lane(5, "n_0", 100.0, 10.0, 100.0, 100.0, 0));
-        m.extend(lane(6, ":j_1_1", 100.0, -2.0, 100.0, 10.0, LANE_INTERNAL));
-        m.push(MapElement::successor(5, NONE_U32, 1));
-        m.push(MapElement::foe(2, FOE_YIELD));
-        let slots = if slot == NONE_U32 { 0 } else { slot + 1 };
-        MapIndex::build(&m, slots).unwrap()
     }
 
     #[test]

@@ -334,16 +334,21 @@ pub fn assess(scene: &Scene<'_>, i: usize, scratch: &mut Scratch) -> Situation {
             {
                 continue;
             }
+            // Where to wait short of the point where the other's way crosses ours, if it is ahead.
+            let short_of_crossing = || {
+                mine.crossing(&tracks.samples[j as usize], clearance)
+                    .filter(|&(s_me, _)| s_me >= 0.0)
+                    .map(|(s_me, _)| (s_me - 0.5 * o.width - 1.0).max(0.0))
+            };
             match junction::judge(map, &me_party, &other, lane.speed_limit) {
                 Verdict::GiveWay => {
                     // At a wait point inside the junction: before the other's way, which the
                     // end of the first internal lane may already touch.
-                    let before_crossing = ma
-                        .waits_inside
-                        .then(|| mine.crossing(&tracks.samples[j as usize], clearance))
-                        .flatten()
-                        .map(|(s_me, _)| (s_me - 0.5 * o.width - 1.0).max(0.0));
-                    let at = before_crossing.map_or(ma.entry, |c| c.min(ma.entry));
+                    let at = if ma.waits_inside {
+                        short_of_crossing().map_or(ma.entry, |c| c.min(ma.entry))
+                    } else {
+                        ma.entry
+                    };
                     if yield_at.is_none_or(|y| at < y) {
                         yield_at = Some(at);
                     }
@@ -352,13 +357,10 @@ pub fn assess(scene: &Scene<'_>, i: usize, scratch: &mut Scratch) -> Situation {
                 Verdict::GiveWayInside => {
                     // Wait before the crossing point; ways that only merge are sorted out by
                     // following whoever gets ahead.
-                    if let Some((s_me, _)) = mine.crossing(&tracks.samples[j as usize], clearance)
-                        && s_me >= 0.0
+                    if let Some(at) = short_of_crossing()
+                        && yield_at.is_none_or(|y| at < y)
                     {
-                        let at = (s_me - 0.5 * o.width - 1.0).max(0.0);
-                        if yield_at.is_none_or(|y| at < y) {
-                            yield_at = Some(at);
-                        }
+                        yield_at = Some(at);
                     }
                     continue;
                 }

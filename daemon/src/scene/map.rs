@@ -60,6 +60,10 @@ pub struct Lane {
     pub left: Option<u32>,
     /// Lane to the right, if any.
     pub right: Option<u32>,
+    /// The internal successor at whose start this internal lane waits (SUMO's internal junction:
+    /// the link into it gives way, and every way this lane gives way to is crossed beyond that
+    /// point), if any.
+    pub wait_into: Option<u32>,
 }
 
 impl Lane {
@@ -120,6 +124,25 @@ impl Lane {
     pub fn foe(&self, other: u32) -> Option<&Foe> {
         self.foes.iter().find(|f| f.lane == other)
     }
+}
+
+/// The internal successor at whose start internal lane `lane` waits, if any (see
+/// [`Lane::wait_into`]); `lanes` holds every lane, references checked.
+fn wait_into(lane: &Lane, lanes: &[Lane]) -> Option<u32> {
+    if !lane.internal {
+        return None;
+    }
+    let next = lane
+        .succ
+        .iter()
+        .find(|s| !s.priority && lanes[s.lane as usize].internal)?
+        .lane;
+    let second = &lanes[next as usize];
+    lane.foes
+        .iter()
+        .filter(|f| f.yields)
+        .all(|f| second.foe(f.lane).is_some())
+        .then_some(next)
 }
 
 /// Why a map upload was refused.
@@ -261,6 +284,7 @@ impl MapIndex {
                     foes: Vec::new(),
                     left: None,
                     right: None,
+                    wait_into: None,
                 });
                 continue;
             }
@@ -340,6 +364,10 @@ impl MapIndex {
                     });
                 }
             }
+        }
+        let waits: Vec<Option<u32>> = lanes.iter().map(|l| wait_into(l, &lanes)).collect();
+        for (lane, w) in lanes.iter_mut().zip(waits) {
+            lane.wait_into = w;
         }
         let repairs =
             repair_degenerate(&mut lanes, &stated_length).map_err(|i| MapError::NoShape {
