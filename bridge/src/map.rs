@@ -207,8 +207,8 @@ pub struct RoadMap {
     pub lengths: Vec<f32>,
     /// Map index → whether the lane is internal (inside a junction).
     pub internal: Vec<bool>,
-    /// Map index → the first point of the lane's centreline, m.
-    starts: Vec<(f64, f64)>,
+    /// Map index → the lane's centreline, m (the local frame).
+    shapes: Vec<Vec<(f64, f64)>>,
     /// Signal slot numbering.
     pub slots: SignalSlots,
     /// (lane, approached lane) → the internal lane of their connection.
@@ -239,7 +239,7 @@ impl RoadMap {
                 })
                 .flatten()
         };
-        let start = |l: u32| self.starts.get(l as usize).copied();
+        let start = |l: u32| self.shapes.get(l as usize).and_then(|s| s.first()).copied();
         let together = match (start(a), start(b)) {
             (Some(p), Some(q)) => (p.0 - q.0).hypot(p.1 - q.1) < FORK_START_M,
             _ => false,
@@ -247,6 +247,43 @@ impl RoadMap {
         a != b && together && edge(a).is_some() && edge(a) == edge(b)
     }
 }
+
+impl RoadMap {
+    /// The lane nearest to `(x, y)` (the local frame) within `max_dist` m whose centreline there
+    /// runs within [`GOING_ITS_WAY_DEG`] of `heading` (rad): not against the vehicle.
+    pub fn lane_going(&self, x: f64, y: f64, heading: f64, max_dist: f64) -> Option<u32> {
+        let (hx, hy) = (heading.cos(), heading.sin());
+        let min_cos = GOING_ITS_WAY_DEG.to_radians().cos();
+        let mut best: Option<(f64, u32)> = None;
+        for (l, shape) in self.shapes.iter().enumerate() {
+            for w in shape.windows(2) {
+                let ((ax, ay), (bx, by)) = (w[0], w[1]);
+                let (dx, dy) = (bx - ax, by - ay);
+                let len = dx.hypot(dy);
+                if len < 1e-6 || (dx * hx + dy * hy) / len < min_cos {
+                    continue;
+                }
+                let t = (((x - ax) * dx + (y - ay) * dy) / (len * len)).clamp(0.0, 1.0);
+                let d = (x - ax - t * dx).hypot(y - ay - t * dy);
+                if d <= max_dist && best.is_none_or(|(b, _)| d < b) {
+                    best = Some((d, l as u32));
+                }
+            }
+        }
+        best.map(|(_, l)| l)
+    }
+
+    /// SUMO's edge id and index within it of lane `l`.
+    pub fn sumo_lane(&self, l: u32) -> Option<(&str, i32)> {
+        let name = self.names.get(l as usize)?;
+        let (edge, _) = name.rsplit_once('_')?;
+        Some((edge, lane_number(name)? as i32))
+    }
+}
+
+/// Largest angle between a vehicle's heading and a lane that runs its way, degrees. Wide, since a
+/// vehicle that swung out of a turn is still turning.
+pub const GOING_ITS_WAY_DEG: f64 = 85.0;
 
 /// Distance within which two lanes start at the same point, m.
 const FORK_START_M: f64 = 0.5;
@@ -347,10 +384,7 @@ impl RoadMap {
             names: lanes.iter().map(|l| l.id.clone()).collect(),
             lengths: lanes.iter().map(|l| l.length as f32).collect(),
             internal: lanes.iter().map(|l| l.id.starts_with(':')).collect(),
-            starts: lanes
-                .iter()
-                .map(|l| l.shape.first().copied().unwrap_or((f64::NAN, f64::NAN)))
-                .collect(),
+            shapes: lanes.iter().map(|l| l.shape.clone()).collect(),
             slots,
             vias,
             elements,
@@ -415,6 +449,28 @@ mod tests {
         assert_eq!(s.slot("a_0", "q_0"), 1);
         assert_eq!(s.slot("b_1", "y_0"), 4);
         assert_eq!(s.slot("a_0", "y_0"), NONE_U32);
+    }
+
+    #[test]
+    fn a_remapped_vehicle_is_pointed_to_the_nearest_lane_running_its_way() {
+        let road = |id: &str, shape: Vec<(f64, f64)>| LaneRaw {
+            shape,
+            ..lane(id, id.rsplit_once('_').unwrap().0, &[])
+        };
+        // A two-way road along x: "e" eastbound at y = 0, "w" westbound at y = 3.2.
+        let lanes = vec![
+            road("e_0", vec![(0.0, 0.0), (100.0, 0.0)]),
+            road("w_0", vec![(100.0, 3.2), (0.0, 3.2)]),
+        ];
+        let map = RoadMap::build(&lanes, &[]).unwrap();
+        // Swung out to 2.4 m: nearer the westbound lane, but heading east.
+        let east = map.lane_going(50.0, 2.4, 0.1, 6.0);
+        assert_eq!(east.and_then(|l| map.sumo_lane(l)), Some(("e", 0)));
+        let west = map.lane_going(50.0, 0.5, std::f64::consts::PI, 6.0);
+        assert_eq!(west.and_then(|l| map.sumo_lane(l)), Some(("w", 0)));
+        // Crossing the road at right angles runs neither way; too far runs none.
+        assert_eq!(map.lane_going(50.0, 1.6, 1.57, 6.0), None);
+        assert_eq!(map.lane_going(50.0, 20.0, 0.0, 6.0), None);
     }
 
     #[test]

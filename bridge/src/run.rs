@@ -32,6 +32,8 @@ use std::time::{Duration, Instant};
 
 /// A controlled vehicle this close (m) to the end of its last edge has arrived.
 const ARRIVAL_SLACK_M: f32 = 1.0;
+/// How far from a remapped vehicle a lane running its way is looked for, m.
+const REMAP_HINT_RADIUS_M: f64 = 6.0;
 
 /// Why a run failed.
 #[derive(Debug, thiserror::Error)]
@@ -484,12 +486,24 @@ impl Loop {
                             remap,
                         } => {
                             let p = applied.pose;
+                            let lane_hint = remap
+                                .then(|| {
+                                    map.lane_going(
+                                        p.x as f64,
+                                        p.y as f64,
+                                        p.heading as f64,
+                                        REMAP_HINT_RADIUS_M,
+                                    )
+                                })
+                                .flatten()
+                                .and_then(|l| map.sumo_lane(l));
                             let placement = Placement {
                                 x: p.x as f64,
                                 y: p.y as f64,
                                 angle_deg: sumo_angle(p.heading),
                                 speed: p.speed as f64,
                                 remap,
+                                lane_hint,
                             };
                             remaps += remap as u64;
                             if let Err(e) = sumo.place(py, agent, &placement) {

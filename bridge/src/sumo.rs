@@ -194,7 +194,7 @@ pub fn output_prefix(out: &Path) -> String {
 
 /// Where to put a vehicle hilo drives.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Placement {
+pub struct Placement<'a> {
     /// Front bumper centre x, m (local frame).
     pub x: f64,
     /// Front bumper centre y, m (local frame).
@@ -207,6 +207,11 @@ pub struct Placement {
     /// recomputed to the old destination after the step. Otherwise the vehicle is mapped onto its
     /// own route, which is kept.
     pub remap: bool,
+    /// When remapping: the lane (SUMO's edge id and index) to prefer, the nearest one running the
+    /// vehicle's way. Left to itself, SUMO ranks distance above direction and may map a vehicle
+    /// that swung wide onto the opposite lane, where it would drive against the traffic. SUMO
+    /// heeds the hint only while the vehicle is within half the lane's width of it.
+    pub lane_hint: Option<(&'a str, i32)>,
 }
 
 /// One vehicle as read from SUMO this step.
@@ -750,7 +755,12 @@ impl Sumo {
     }
 
     /// Places `agent` at the exact pose and sets its speed (see [`Placement`]).
-    pub fn place(&mut self, py: Python<'_>, agent: u64, p: &Placement) -> Result<(), SumoError> {
+    pub fn place(
+        &mut self,
+        py: Python<'_>,
+        agent: u64,
+        p: &Placement<'_>,
+    ) -> Result<(), SumoError> {
         let Some(v) = self.vehicles.get_mut(&agent) else {
             return Ok(());
         };
@@ -785,10 +795,20 @@ impl Sumo {
             KEEP_ROUTE_EXACT_ON_ROUTE
         };
         let (x, y) = self.origin.world(p.x, p.y);
+        let (edge, lane) = p.lane_hint.filter(|_| p.remap).unwrap_or(("", -1));
         self.f
             .move_to_xy
             .bind(py)
-            .call1((id, "", -1, x, y, p.angle_deg, keep_route, MATCH_THRESHOLD_M))
+            .call1((
+                id,
+                edge,
+                lane,
+                x,
+                y,
+                p.angle_deg,
+                keep_route,
+                MATCH_THRESHOLD_M,
+            ))
             .ctx("moveToXY")?;
         self.f
             .set_speed
