@@ -86,6 +86,11 @@ class Dataset:
     def rows(self) -> int:
         return sum(s.rows for s in self.shards)
 
+    @property
+    def logged(self) -> bool:
+        """Whether the futures are as logged (SUMO's drivers), not the expert's rollouts."""
+        return self.manifest.get("label", "logged") == "logged"
+
     def summary(self) -> dict:
         """What `hilo.trained_on` records about this dataset."""
         m = self.manifest
@@ -98,7 +103,8 @@ class Dataset:
             "scenes": sum(s.scenes for s in self.shards),
             "rows": self.rows,
             "driver": m.get("driver", "sumo"),  # who drove: SUMO's drivers, or hilod's model
-            "label": m.get("label", "logged"),  # the futures: as logged, or the expert's rollout
+            "label": "logged" if self.logged else m["label"],  # the futures: as logged, or the
+            #   expert's rollout
         }
 
 
@@ -378,12 +384,17 @@ def commands_from(batch: dict[str, np.ndarray], source: str) -> dict[str, np.nda
     raise ValueError(f"unknown command source {source!r}; expected one of {COMMAND_SOURCES}")
 
 
-def mix_commands(batch: dict[str, np.ndarray], mix: CommandMix, rng: np.random.Generator) -> np.ndarray:
-    """Replace the batch's cmd_* in place by a per-row draw from `mix`; returns the source
-    index per row (B,) into COMMAND_SOURCES (hindsight drawn without a valid hindsight
-    command falls back to the run-time command)."""
+def mix_commands(batch: dict[str, np.ndarray], mix: CommandMix, rng: np.random.Generator,
+                 logged: tuple[CommandMix, np.ndarray] | None = None) -> np.ndarray:
+    """Replace the batch's cmd_* in place by a per-row draw from `mix` (rows flagged in
+    `logged`'s mask (B,) draw from its own mix instead); returns the source index per row (B,)
+    into COMMAND_SOURCES (hindsight drawn without a valid hindsight command falls back to the
+    run-time command)."""
     b = len(batch["cmd_maneuver"])
     src = rng.choice(3, size=b, p=mix.probabilities)  # (B,)
+    if logged is not None:
+        logged_mix, rows = logged
+        src = np.where(rows, rng.choice(3, size=b, p=logged_mix.probabilities), src)
     hs_ok = batch["hs_attr"][:, schema.CMD_VALID] > 0
     src = np.where((src == 0) & ~hs_ok, 1, src)
     options = [commands_from(batch, s) for s in COMMAND_SOURCES]

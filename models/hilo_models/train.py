@@ -2,7 +2,7 @@
 
     python -m hilo_models.train --variant command|passive --data DIR [DIR ...] --out CKPT.pt
         [--config default|finetune|tiny] [--init CKPT.pt] [--steps N] [--startup-weight W]
-        [--logged-share S]
+        [--logged-share S] [--logged-commands H,R,N]
         [--seed 0] [--threads N] [--plots DIR] [--no-progress]
 
 Imitation of the logged futures with L_low = L_traj + λs·L_smooth + λc·L_coll (+ λu·L_ctrl;
@@ -17,7 +17,8 @@ architecture must match): the co-training rounds (scripts/cotrain.py) fine-tune 
 round's model on the aggregated data. `--startup-weight` weights rows that move off from rest
 (losses.py). `--logged-share S` repeats the scenes whose futures are logged (SUMO's drivers) until
 they are at least a share S of the training rows, however many expert-labelled rows the rounds
-have added.
+have added. `--logged-commands H,R,N` gives those rows their own command mix (hindsight, run-time,
+none) when expert-labelled rows are in the data too.
 
 After each epoch (one pass over the training scenes; the last one may be cut short by the
 step budget) the validation scenes are scored: ADE/FDE (m) over the 2 s horizon on rows
@@ -83,6 +84,11 @@ class TrainConfig:
     logged_share: float | None = None  # least share of training rows with logged futures (None:
     #   as the data comes); the logged scenes are repeated to reach it
     commands: CommandMix = field(default_factory=CommandMix)  # command sources (command variant)
+    logged_commands: CommandMix | None = None  # command sources of the rows with logged futures
+    #   when the data also holds the expert's (None: `commands`). SUMO's drivers keep speeds of
+    #   their own below the run-time target speed (the lane's limit); fed the run-time command,
+    #   their rows teach the model to hold such a speed where the expert's rows, fed the same
+    #   command, accelerate to it. Their hindsight command names the speed they kept.
     loss: LossConfig = field(default_factory=LossConfig)  # weights of L_low
     model: WayformerConfig = field(default_factory=WayformerConfig)  # architecture
 
@@ -96,7 +102,8 @@ CONFIGS = {
     "default": TrainConfig(steps=6000, rows_per_batch=512, warmup_steps=150),
     # A co-training round: the previous round's weights on the aggregated data, a shorter run
     # with a lower peak rate (no fresh start to escape from).
-    "finetune": TrainConfig(steps=2000, rows_per_batch=512, lr=1e-3, warmup_steps=50),
+    "finetune": TrainConfig(steps=2000, rows_per_batch=512, lr=1e-3, warmup_steps=50,
+                            logged_commands=CommandMix(hindsight=0.7, runtime=0.15, none=0.15)),
     # CI: a few thousand rows, ~1 minute; the loss must fall.
     "tiny": TrainConfig(steps=120, rows_per_batch=256, warmup_steps=10, val_max_rows=2_000),
 }
@@ -181,13 +188,23 @@ def balance_logged(datasets: Sequence[Dataset], scenes: list[SceneRef], share: f
     the rows (never fewer scenes than given); and the repeat count (1: unchanged)."""
     if share is None:
         return scenes, 1
-    logged = [r for r in scenes if datasets[r.dataset].manifest.get("label", "logged") == "logged"]
+    logged = [r for r in scenes if datasets[r.dataset].logged]
     rows_logged = sum(scene_rows(datasets, r) for r in logged)
     rows_other = sum(scene_rows(datasets, r) for r in scenes) - rows_logged
     if rows_logged == 0 or rows_other == 0:
         return scenes, 1
     repeat = max(1, math.ceil(share * rows_other / ((1.0 - share) * rows_logged)))
     return scenes + logged * (repeat - 1), repeat
+
+
+def logged_rows(datasets: Sequence[Dataset], scenes: Sequence[SceneRef], batch: dict[str, np.ndarray],
+                cfg: TrainConfig) -> tuple[CommandMix, np.ndarray] | None:
+    """`cfg.logged_commands` and the mask (B,) of the batch's rows with logged futures, when the
+    recipe mixes their commands apart and the data also holds expert-labelled rows."""
+    if cfg.logged_commands is None or all(d.logged for d in datasets):
+        return None
+    logged = np.array([datasets[r.dataset].logged for r in scenes])
+    return cfg.logged_commands, logged[batch["scene_index"]]
 
 
 def initial_model(variant: str, cfg: TrainConfig, seed: int, init: Path | None) -> Wayformer:
@@ -238,7 +255,7 @@ def train(variant: str, data: Sequence[Path], cfg: TrainConfig, seed: int = 0,
             start = time.perf_counter()
             batch = make_batch(datasets, scenes)
             if variant == "command":
-                mix_commands(batch, cfg.commands, rng)
+                mix_commands(batch, cfg.commands, rng, logged_rows(datasets, scenes, batch, cfg))
             t = to_tensors(batch)
             model.train()
             controls = model(*model_inputs(model, t))
@@ -297,7 +314,9 @@ def checkpoint_metrics(history: dict, cfg: TrainConfig) -> dict:
             "final_losses": _final_losses(history),
             "lr": cfg.lr, "rows_per_batch": cfg.rows_per_batch, "weight_decay": cfg.weight_decay,
             "grad_clip": cfg.grad_clip, "warmup_steps": cfg.warmup_steps,
-            "commands": asdict(cfg.commands), "loss": cfg.loss.to_dict(),
+            "commands": asdict(cfg.commands),
+            "logged_commands": asdict(cfg.logged_commands) if cfg.logged_commands else None,
+            "loss": cfg.loss.to_dict(),
             "split": history["split"],
         },
     }
@@ -352,6 +371,15 @@ def save_plots(history: dict, folder: Path, stem: str) -> list[Path]:
     return [loss_png, metric_png]
 
 
+def parse_mix(text: str) -> CommandMix:
+    """`H,R,N` as a CommandMix (argparse type)."""
+    try:
+        h, r, n = (float(x) for x in text.split(","))
+        return CommandMix(hindsight=h, runtime=r, none=n)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a command mix H,R,N: {err}") from None
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m hilo_models.train", description=__doc__.split("\n")[0])
     p.add_argument("--variant", required=True, choices=schema.VARIANTS)
@@ -365,6 +393,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--logged-share", type=float,
                    help="least share of training rows with logged futures (SUMO's drivers); their "
                         "scenes are repeated to reach it")
+    p.add_argument("--logged-commands", type=parse_mix, metavar="H,R,N",
+                   help="command mix (hindsight, run-time, none) of the rows with logged futures "
+                        "when the data also holds expert-labelled rows (default: the recipe's)")
     p.add_argument("--seed", type=int, default=0, help="seed of init, shuffling and command mix")
     p.add_argument("--threads", type=int, help="torch threads (default: the config's, 1)")
     p.add_argument("--plots", type=Path, help="folder for the PNG curves (default: beside --out)")
@@ -384,6 +415,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: --logged-share {args.logged_share} is not in (0, 1)", file=sys.stderr)
             return 2
         cfg = dataclasses.replace(cfg, logged_share=args.logged_share)
+    if args.logged_commands is not None:
+        cfg = dataclasses.replace(cfg, logged_commands=args.logged_commands)
     if args.startup_weight is not None:
         cfg = dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss, startup_weight=args.startup_weight))
     try:

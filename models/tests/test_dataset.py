@@ -92,6 +92,15 @@ def test_command_mix_draws_each_source_and_falls_back_without_hindsight(data):
     assert share[2] == pytest.approx(0.2, abs=0.06) and share[0] > 0.3
 
 
+def test_rows_with_logged_futures_draw_from_their_own_command_mix(data):
+    batch = dataset.make_batch(data, dataset.all_scenes(data))
+    logged = np.arange(len(batch["cmd_maneuver"])) % 2 == 0
+    src = dataset.mix_commands(batch, CommandMix(0.0, 1.0, 0.0), np.random.default_rng(0),
+                               (CommandMix(0.0, 0.0, 1.0), logged))
+    assert (src[logged] == 2).all() and (src[~logged] == 1).all()
+    assert (batch["cmd_attr"][logged] == 0).all()
+
+
 def test_command_mix_must_sum_to_one():
     with pytest.raises(ValueError, match="sum to 1"):
         CommandMix(0.5, 0.5, 0.5)

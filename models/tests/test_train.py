@@ -215,3 +215,22 @@ def test_logged_scenes_are_repeated_to_keep_their_share_of_the_rows(tmp_path):
     assert train.balance_logged(datasets, scenes, None) == (scenes, 1)
     assert train.balance_logged(datasets, scenes[:2], 0.5) == (scenes[:2], 1)  # nothing to balance
     assert train.balance_logged(datasets, scenes, 0.1)[1] == 1  # already above the share
+
+
+def test_rows_with_logged_futures_get_their_own_command_mix_only_beside_expert_rows(tmp_path):
+    from hilo_models.dataset import CommandMix, Dataset, SceneRef, Shard
+
+    def dataset(label):
+        shard = Shard(tmp_path, {}, {}, np.array([0, 2, 5]))
+        return Dataset(tmp_path, {"label": label} if label else {}, (shard,))
+
+    mixed = [dataset(None), dataset("expert")]
+    scenes = [SceneRef(1, 0, 0), SceneRef(0, 0, 1)]  # 2 expert rows, then 3 logged ones
+    batch = {"scene_index": np.array([0, 0, 1, 1, 1])}
+    own = CommandMix(hindsight=0.7, runtime=0.15, none=0.15)
+    cfg = dataclasses.replace(train.CONFIGS["tiny"], logged_commands=own)
+    mix, rows = train.logged_rows(mixed, scenes, batch, cfg)
+    assert mix == own and rows.tolist() == [False, False, True, True, True]
+    assert train.logged_rows([dataset(None)], [SceneRef(0, 0, 1)], batch, cfg) is None
+    assert train.logged_rows(mixed, scenes, batch, train.CONFIGS["tiny"]) is None
+    assert train.CONFIGS["finetune"].logged_commands is not None
