@@ -1131,6 +1131,8 @@ impl Server {
                         agents: &slot.session.agents,
                         signals: &slot.session.signals,
                         commands: &slot.commands,
+                        // The expert's answer under the junction rule the driver is served with.
+                        wait_points: self.worker.is_none(),
                     };
                     self.rollout
                         .run(&from, &self.follow, slot.session.dt, &mut out);

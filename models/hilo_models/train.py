@@ -102,8 +102,7 @@ CONFIGS = {
     "default": TrainConfig(steps=6000, rows_per_batch=512, warmup_steps=150),
     # A co-training round: the previous round's weights on the aggregated data, a shorter run
     # with a lower peak rate (no fresh start to escape from).
-    "finetune": TrainConfig(steps=2000, rows_per_batch=512, lr=1e-3, warmup_steps=50,
-                            logged_commands=CommandMix(hindsight=0.7, runtime=0.15, none=0.15)),
+    "finetune": TrainConfig(steps=2000, rows_per_batch=512, lr=1e-3, warmup_steps=50),
     # CI: a few thousand rows, ~1 minute; the loss must fall.
     "tiny": TrainConfig(steps=120, rows_per_batch=256, warmup_steps=10, val_max_rows=2_000),
 }

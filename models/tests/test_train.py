@@ -233,4 +233,3 @@ def test_rows_with_logged_futures_get_their_own_command_mix_only_beside_expert_r
     assert mix == own and rows.tolist() == [False, False, True, True, True]
     assert train.logged_rows([dataset(None)], [SceneRef(0, 0, 1)], batch, cfg) is None
     assert train.logged_rows(mixed, scenes, batch, train.CONFIGS["tiny"]) is None
-    assert train.CONFIGS["finetune"].logged_commands is not None

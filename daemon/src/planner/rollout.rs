@@ -31,6 +31,9 @@ pub struct Start<'a> {
     pub signals: &'a [u8],
     /// Each agent's command of this step (indexed like `agents`).
     pub commands: &'a [Command],
+    /// Whether a connection with a wait point inside its junction gives way there (the expert's
+    /// own driving) rather than at its stop line (as a learned driver is served, and so taught).
+    pub wait_points: bool,
 }
 
 /// Buffers of the rollout, kept across scenes.
@@ -61,27 +64,22 @@ impl Rollout {
         out.clear();
         out.resize(from.agents.len(), [None; H]);
         for k in 0..H {
-            self.step(from.map, from.signals, from.commands, follow, dt);
+            self.step(from, follow, dt);
             self.record(k, out);
         }
     }
 
     /// One step of every agent: each situation assessed from the same view of the others, then
     /// everyone moved at once.
-    fn step(
-        &mut self,
-        map: &MapIndex,
-        signals: &[u8],
-        commands: &[Command],
-        follow: &CarFollowing,
-        dt: f32,
-    ) {
+    fn step(&mut self, from: &Start<'_>, follow: &CarFollowing, dt: f32) {
+        let (map, signals, commands) = (from.map, from.signals, from.commands);
         self.grid.rebuild(
             self.agents
                 .iter()
                 .map(|a| (a.error == ErrorCode::None).then(|| Vector2::new(a.state.x, a.state.y))),
         );
-        self.tracks.build(map, &self.agents, signals, true);
+        self.tracks
+            .build(map, &self.agents, signals, from.wait_points);
         let scene = Scene {
             map,
             agents: &self.agents,
@@ -178,6 +176,15 @@ mod tests {
     const H: usize = 20;
 
     fn roll(map: &MapIndex, agents: &[Agent], signal: u8) -> Vec<[Option<FutureState>; H]> {
+        roll_with(map, agents, signal, true)
+    }
+
+    fn roll_with(
+        map: &MapIndex,
+        agents: &[Agent],
+        signal: u8,
+        wait_points: bool,
+    ) -> Vec<[Option<FutureState>; H]> {
         let mut out = Vec::new();
         let commands = vec![Command::none(); agents.len()];
         let from = Start {
@@ -185,6 +192,7 @@ mod tests {
             agents,
             signals: &[signal],
             commands: &commands,
+            wait_points,
         };
         Rollout::default().run(&from, &CarFollowing::default(), 0.1, &mut out);
         out
@@ -221,6 +229,29 @@ mod tests {
             assert!(gap > 2.0, "gap {gap}: {f:?} behind {l:?}");
         }
         assert!(follow.speed < 5.0, "{follow:?}");
+    }
+
+    #[test]
+    fn without_wait_points_the_rollout_gives_way_at_the_stop_line() {
+        // The northbound connection waits inside, past its stop line at y = -10; an eastbound car
+        // comes along y = 0.
+        let map = crate::planner::junction::tests::crossroads_with_wait_point(NONE_U32);
+        let mut north = agent(100.0, 1, -16.0, 4.0);
+        north.state.heading = core::f32::consts::FRAC_PI_2;
+        north.state.route = [3, 6, 5, NONE_U32, NONE_U32, NONE_U32];
+        north.state.route_len = 3;
+        let mut east = agent(60.0, 0, 0.0, 12.0);
+        east.state.id = 7;
+        east.state.route = [2, 4, NONE_U32, NONE_U32, NONE_U32, NONE_U32];
+        east.state.route_len = 2;
+        let furthest = |wait_points| {
+            roll_with(&map, &[north, east], SIGNAL_GREEN, wait_points)[0]
+                .iter()
+                .map(|s| s.unwrap().y)
+                .fold(f32::MIN, f32::max)
+        };
+        assert!(furthest(true) > -9.0, "{}", furthest(true));
+        assert!(furthest(false) < -10.0, "{}", furthest(false));
     }
 
     #[test]
