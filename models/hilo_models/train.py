@@ -88,7 +88,9 @@ class TrainConfig:
     #   when the data also holds the expert's (None: `commands`). SUMO's drivers keep speeds of
     #   their own below the run-time target speed (the lane's limit); fed the run-time command,
     #   their rows teach the model to hold such a speed where the expert's rows, fed the same
-    #   command, accelerate to it. Their hindsight command names the speed they kept.
+    #   command, accelerate to it. Their hindsight command names the speed they kept. Measured
+    #   at hindsight 0.7, run-time 0.15, none 0.15: held-out ADE 0.310 m after one round and no
+    #   faster closed loop, so no recipe sets it
     loss: LossConfig = field(default_factory=LossConfig)  # weights of L_low
     model: WayformerConfig = field(default_factory=WayformerConfig)  # architecture
 
