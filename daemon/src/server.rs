@@ -1131,8 +1131,10 @@ impl Server {
                         agents: &slot.session.agents,
                         signals: &slot.session.signals,
                         commands: &slot.commands,
-                        // The expert's answer under the junction rule the driver is served with.
-                        wait_points: self.worker.is_none(),
+                        // The expert's own driving, wait points inside junctions included,
+                        // whoever drives: labels under the stop-line rule a learned driver is
+                        // served with measured worse (docs/cotraining.md).
+                        wait_points: true,
                     };
                     self.rollout
                         .run(&from, &self.follow, slot.session.dt, &mut out);
