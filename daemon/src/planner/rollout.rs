@@ -169,7 +169,7 @@ fn follow_lanes(map: &MapIndex, agent: &mut Agent, sit: &Situation) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::planner::situation::tests::agent;
+    use crate::planner::situation::tests::{agent, north_and_east};
     use crate::scene::map::tests::two_lane_road;
     use hilo_wire::types::{SIGNAL_GREEN, SIGNAL_RED};
 
@@ -236,16 +236,9 @@ mod tests {
         // The northbound connection waits inside, past its stop line at y = -10; an eastbound car
         // comes along y = 0.
         let map = crate::planner::junction::tests::crossroads_with_wait_point(NONE_U32);
-        let mut north = agent(100.0, 1, -16.0, 4.0);
-        north.state.heading = core::f32::consts::FRAC_PI_2;
-        north.state.route = [3, 6, 5, NONE_U32, NONE_U32, NONE_U32];
-        north.state.route_len = 3;
-        let mut east = agent(60.0, 0, 0.0, 12.0);
-        east.state.id = 7;
-        east.state.route = [2, 4, NONE_U32, NONE_U32, NONE_U32, NONE_U32];
-        east.state.route_len = 2;
+        let agents = north_and_east(-16.0, 4.0);
         let furthest = |wait_points| {
-            roll_with(&map, &[north, east], SIGNAL_GREEN, wait_points)[0]
+            roll_with(&map, &agents, SIGNAL_GREEN, wait_points)[0]
                 .iter()
                 .map(|s| s.unwrap().y)
                 .fold(f32::MIN, f32::max)

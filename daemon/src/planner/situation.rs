@@ -484,6 +484,21 @@ pub mod tests {
         AGENT_CONTROLLED, LANE_INTERNAL, LINK_PRIORITY, MapElement, SIGNAL_GREEN,
     };
 
+    /// On [`super::junction::tests::crossroads_with_wait_point`]: a car northbound on `s_0` at
+    /// `y` (its connection waits inside the junction, past the stop line at y = -10) and one
+    /// eastbound on `w_0` at x = 60, 12 m/s, whose way along y = 0 the northbound one gives way to.
+    pub fn north_and_east(y: f32, speed: f32) -> [Agent; 2] {
+        let mut north = agent(100.0, 1, y, speed);
+        north.state.heading = core::f32::consts::FRAC_PI_2;
+        north.state.route = [3, 6, 5, NONE_U32, NONE_U32, NONE_U32];
+        north.state.route_len = 3;
+        let mut east = agent(60.0, 0, 0.0, 12.0);
+        east.state.id = 7;
+        east.state.route = [2, 4, NONE_U32, NONE_U32, NONE_U32, NONE_U32];
+        east.state.route_len = 2;
+        [north, east]
+    }
+
     /// A controlled car with id `x`, at (`x`, `y`) on `lane`, its route going on to lane 2.
     pub fn agent(x: f32, lane: u32, y: f32, speed: f32) -> Agent {
         Agent {
@@ -635,14 +650,7 @@ pub mod tests {
         // The northbound connection waits inside, 8 m past its stop line (y = -10); the eastbound
         // way it gives way to runs along y = 0.
         let map = super::junction::tests::crossroads_with_wait_point(NONE_U32);
-        let mut north = agent(100.0, 1, -15.0, 5.0);
-        north.state.heading = core::f32::consts::FRAC_PI_2;
-        north.state.route = [3, 6, 5, NONE_U32, NONE_U32, NONE_U32];
-        north.state.route_len = 3;
-        let mut east = agent(60.0, 0, 0.0, 12.0);
-        east.state.id = 7;
-        east.state.route = [2, 4, NONE_U32, NONE_U32, NONE_U32, NONE_U32];
-        east.state.route_len = 2;
+        let [north, east] = north_and_east(-15.0, 5.0);
         let s = run(&map, &[north, east], &[], 0);
         let y = s.yield_at.expect("gives way to the eastbound car");
         let front_clear = 15.0 - 0.5 * (north.state.width + east.state.width);
