@@ -63,7 +63,8 @@ impl Approach {
         let waits_inside =
             wait_points && last > k && map.lane(lanes[k]).wait_into == Some(lanes[k + 1]);
         let entry = if waits_inside {
-            path.end_of(map, k).max(0.0)
+            let first = map.lane(lanes[k]);
+            (path.end_of(map, k) - (first.length() - first.wait_at)).max(0.0)
         } else if k == 0 {
             0.0
         } else {
@@ -360,13 +361,16 @@ pub(crate) mod tests {
     fn a_connection_with_a_wait_point_inside_gives_way_there() {
         let map = crossroads_with_wait_point(0);
         let signals = [SIGNAL_GREEN_MINOR];
-        // 5 m before the stop line: it gives way at the wait point, 8 m into the junction.
+        // 5 m before the stop line: it gives way at the wait point, 8 m into the junction, where
+        // its way comes within 2 m of the eastbound way: a car's body there would stand in that
+        // way, so its front stops a metre before the point 2.1 m from it (7 m in).
         let minor = party(&map, 1, 85.0, &[5], 2.0, &signals);
         assert!(
-            (minor.approach.entry - 13.0).abs() < 1e-3,
+            (minor.approach.entry - 12.0).abs() < 1e-3,
             "{:?}",
             minor.approach
         );
+        assert!((map.lane(3).wait_at - 7.0).abs() < 1e-3);
         // Without wait points (the caution under a learned driver) it gives way at the line.
         let path = Path::follow(&map, 1, 85.0, &[5], 120.0);
         let at_line = Approach::of(&map, &path, &signals, false).unwrap();

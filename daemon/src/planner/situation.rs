@@ -289,10 +289,27 @@ pub fn assess(scene: &Scene<'_>, i: usize, scratch: &mut Scratch) -> Situation {
             .locate_within(rear, corridor)
             .filter(|&(s, _)| s >= 0.0);
         let gap = match (on_front, on_rear) {
-            (_, Some((sr, _))) => Some(sr),
+            // Whichever end is nearer: the rear of a vehicle going our way, the front of one
+            // coming towards us.
+            (Some((sf, _)), Some((sr, _))) => Some(sf.min(sr)),
+            (None, Some((sr, _))) => Some(sr),
             (Some((sf, _)), None) => Some((sf - o.length).max(0.0)),
             (None, None) => None,
         };
+        // Across the path (at a junction), its middle or a corner may stand in the way while its
+        // front and rear are beside it: the nearest such point in the corridor is where it starts.
+        let gap = gap.or_else(|| {
+            let side = Vector2::new(-o.heading.sin(), o.heading.cos()) * (0.5 * o.width);
+            let corners = [front + side, front - side, rear + side, rear - side]
+                .into_iter()
+                .filter_map(|c| mine.locate_within(c, 0.5 * me.width + 0.2));
+            mine.locate_within(0.5 * (front + rear), corridor)
+                .into_iter()
+                .chain(corners)
+                .map(|(s, _)| s)
+                .filter(|&s| s >= 0.5)
+                .min_by(f32::total_cmp)
+        });
         if let Some(gap) = gap {
             if leader.is_none_or(|l| gap < l.gap) {
                 let (_, dir, _) = path.at(map, gap);
@@ -567,6 +584,28 @@ pub mod tests {
         assert_eq!(l.agent, 1);
         assert!((l.gap - 15.5).abs() < 0.1, "gap {}", l.gap); // 30 − 10 − 4.5 m length
         assert!(s.stop.is_none());
+    }
+
+    #[test]
+    fn an_oncoming_vehicle_is_a_leader_from_its_front() {
+        let map = MapIndex::build(&two_lane_road(), 1).unwrap();
+        let mut oncoming = agent(30.0, 0, 0.0, 0.0);
+        oncoming.state.heading = core::f32::consts::PI;
+        let s = run(&map, &[agent(10.0, 0, 0.0, 5.0), oncoming], &[SIGNAL_GREEN], 0);
+        let l = s.leader.expect("the oncoming car is in the way");
+        assert!((l.gap - 20.0).abs() < 0.1, "gap {}", l.gap); // its front, not its rear at 34.5
+    }
+
+    #[test]
+    fn a_vehicle_standing_across_the_path_is_a_leader() {
+        // Its front and rear are 2.25 m to either side of the path, beyond the corridor; its
+        // middle stands on it.
+        let map = MapIndex::build(&two_lane_road(), 1).unwrap();
+        let mut across = agent(30.0, 0, -2.25, 0.0);
+        across.state.heading = -core::f32::consts::FRAC_PI_2; // southbound: its rear at y = 2.25
+        let s = run(&map, &[agent(10.0, 0, 0.0, 5.0), across], &[SIGNAL_GREEN], 0);
+        let l = s.leader.expect("the car across the lane is in the way");
+        assert!((l.gap - 20.0).abs() < 0.1, "gap {}", l.gap);
     }
 
     #[test]

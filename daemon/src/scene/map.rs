@@ -64,6 +64,10 @@ pub struct Lane {
     /// the link into it gives way, and every way this lane gives way to is crossed beyond that
     /// point), if any.
     pub wait_into: Option<u32>,
+    /// Where along this lane a vehicle waiting at its wait point stands with its front bumper: the
+    /// end of the lane, or short of it where the lane already comes within a vehicle's width of a
+    /// way the wait point gives way to (SUMO places wait points for vehicles without a body), m.
+    pub wait_at: f32,
 }
 
 impl Lane {
@@ -143,6 +147,34 @@ fn wait_into(lane: &Lane, lanes: &[Lane]) -> Option<u32> {
         .filter(|f| f.yields)
         .all(|f| second.foe(f.lane).is_some())
         .then_some(next)
+}
+
+/// Distance between a waiting vehicle's path and a way it gives way to below which its body
+/// stands in that way: two half vehicle widths and a margin, m.
+const WAIT_CLEARANCE: f32 = 2.1;
+
+/// Room kept between the front bumper and the first point of the path that close, m.
+const WAIT_MARGIN: f32 = 1.0;
+
+/// [`Lane::wait_at`] of `lane` (`lanes` with their arc lengths).
+fn wait_at(lane: &Lane, lanes: &[Lane]) -> f32 {
+    let Some(next) = lane.wait_into else {
+        return lane.length();
+    };
+    let ways: Vec<&Lane> = lanes[next as usize]
+        .foes
+        .iter()
+        .filter(|f| f.yields)
+        .map(|f| &lanes[f.lane as usize])
+        .collect();
+    let steps = (lane.length() / 0.5).ceil() as usize;
+    (0..=steps)
+        .map(|k| lane.length() * k as f32 / steps.max(1) as f32)
+        .find(|&s| {
+            let (p, _) = lane.at(s);
+            ways.iter().any(|w| w.project(p).2 < WAIT_CLEARANCE)
+        })
+        .map_or(lane.length(), |s| (s - WAIT_MARGIN).max(0.0))
 }
 
 /// Why a map upload was refused.
@@ -285,6 +317,7 @@ impl MapIndex {
                     left: None,
                     right: None,
                     wait_into: None,
+                    wait_at: 0.0,
                 });
                 continue;
             }
@@ -380,6 +413,10 @@ impl MapIndex {
                 s += (w[1] - w[0]).norm();
                 lane.cum.push(s);
             }
+        }
+        let wait_at: Vec<f32> = lanes.iter().map(|l| wait_at(l, &lanes)).collect();
+        for (lane, w) in lanes.iter_mut().zip(wait_at) {
+            lane.wait_at = w;
         }
         let mut grid: HashMap<(i32, i32), Vec<u32>> = HashMap::new();
         for (i, lane) in lanes.iter().enumerate() {
