@@ -52,6 +52,7 @@ from .dataset import (
     CommandMix, Dataset, DatasetError, SceneRef, commands_from, load_datasets, make_batch,
     mix_commands, pack_batches, scene_rows, split_scenes,
 )
+from .history_dropout import drop_history
 from .kinematics import rollout, rollout_inputs
 from .losses import LossConfig, displacement_errors, low_level_loss
 from .wayformer import Wayformer, build_model, count_parameters
@@ -91,6 +92,8 @@ class TrainConfig:
     #   command, accelerate to it. Their hindsight command names the speed they kept. Measured
     #   at hindsight 0.7, run-time 0.15, none 0.15: held-out ADE 0.310 m after one round and no
     #   faster closed loop, so no recipe sets it
+    history_dropout: float = 0.0  # share of training rows whose ego past is blanked
+    #   (`history_dropout.drop_history`; 0 = off)
     loss: LossConfig = field(default_factory=LossConfig)  # weights of L_low
     model: WayformerConfig = field(default_factory=WayformerConfig)  # architecture
 
@@ -257,6 +260,8 @@ def train(variant: str, data: Sequence[Path], cfg: TrainConfig, seed: int = 0,
             batch = make_batch(datasets, scenes)
             if variant == "command":
                 mix_commands(batch, cfg.commands, rng, logged_rows(datasets, scenes, batch, cfg))
+            if cfg.history_dropout:
+                drop_history(batch, cfg.history_dropout, rng)
             t = to_tensors(batch)
             model.train()
             controls = model(*model_inputs(model, t))
@@ -397,6 +402,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--logged-commands", type=parse_mix, metavar="H,R,N",
                    help="command mix (hindsight, run-time, none) of the rows with logged futures "
                         "when the data also holds expert-labelled rows (default: the recipe's)")
+    p.add_argument("--history-dropout", type=float, metavar="SHARE",
+                   help="share of training rows that see only the agent's present, not its past "
+                        "(default: the recipe's, 0)")
     p.add_argument("--seed", type=int, default=0, help="seed of init, shuffling and command mix")
     p.add_argument("--threads", type=int, help="torch threads (default: the config's, 1)")
     p.add_argument("--plots", type=Path, help="folder for the PNG curves (default: beside --out)")
@@ -418,6 +426,11 @@ def main(argv: list[str] | None = None) -> int:
         cfg = dataclasses.replace(cfg, logged_share=args.logged_share)
     if args.logged_commands is not None:
         cfg = dataclasses.replace(cfg, logged_commands=args.logged_commands)
+    if args.history_dropout is not None:
+        if not 0.0 <= args.history_dropout <= 1.0:
+            print(f"error: --history-dropout {args.history_dropout} is not in [0, 1]", file=sys.stderr)
+            return 2
+        cfg = dataclasses.replace(cfg, history_dropout=args.history_dropout)
     if args.startup_weight is not None:
         cfg = dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss, startup_weight=args.startup_weight))
     try:
