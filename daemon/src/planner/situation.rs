@@ -591,7 +591,12 @@ pub mod tests {
         let map = MapIndex::build(&two_lane_road(), 1).unwrap();
         let mut oncoming = agent(30.0, 0, 0.0, 0.0);
         oncoming.state.heading = core::f32::consts::PI;
-        let s = run(&map, &[agent(10.0, 0, 0.0, 5.0), oncoming], &[SIGNAL_GREEN], 0);
+        let s = run(
+            &map,
+            &[agent(10.0, 0, 0.0, 5.0), oncoming],
+            &[SIGNAL_GREEN],
+            0,
+        );
         let l = s.leader.expect("the oncoming car is in the way");
         assert!((l.gap - 20.0).abs() < 0.1, "gap {}", l.gap); // its front, not its rear at 34.5
     }
@@ -603,7 +608,12 @@ pub mod tests {
         let map = MapIndex::build(&two_lane_road(), 1).unwrap();
         let mut across = agent(30.0, 0, -2.25, 0.0);
         across.state.heading = -core::f32::consts::FRAC_PI_2; // southbound: its rear at y = 2.25
-        let s = run(&map, &[agent(10.0, 0, 0.0, 5.0), across], &[SIGNAL_GREEN], 0);
+        let s = run(
+            &map,
+            &[agent(10.0, 0, 0.0, 5.0), across],
+            &[SIGNAL_GREEN],
+            0,
+        );
         let l = s.leader.expect("the car across the lane is in the way");
         assert!((l.gap - 20.0).abs() < 0.1, "gap {}", l.gap);
     }
