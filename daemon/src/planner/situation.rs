@@ -180,6 +180,9 @@ const CURVE_DECEL: f32 = 2.0;
 /// Radius within which vehicles approaching a conflicting connection are looked for, m.
 const JUNCTION_RADIUS: f32 = 70.0;
 
+/// Sine of the angle to our heading beyond which another vehicle may stand across our path.
+const ACROSS_SIN: f32 = 0.2;
+
 /// Look-ahead for crossing conflicts, m.
 const CONFLICT_HORIZON: f32 = 40.0;
 
@@ -298,7 +301,11 @@ pub fn assess(scene: &Scene<'_>, i: usize, scratch: &mut Scratch) -> Situation {
         };
         // Across the path (at a junction), its middle or a corner may stand in the way while its
         // front and rear are beside it: the nearest such point in the corridor is where it starts.
+        // Only a vehicle at an angle to us can stand so (not one beside us in a lane of its own).
         let gap = gap.or_else(|| {
+            if (o.heading - me.heading).sin().abs() <= ACROSS_SIN {
+                return None;
+            }
             let side = Vector2::new(-o.heading.sin(), o.heading.cos()) * (0.5 * o.width);
             let corners = [front + side, front - side, rear + side, rear - side]
                 .into_iter()
