@@ -7,6 +7,7 @@ use crate::planner::Command;
 use crate::planner::junction::STANDING;
 use crate::planner::situation::{Leader, Situation};
 use crate::scene::map::MapIndex;
+use crate::scene::path::Path;
 use hilo_wire::kinematics::{MAX_STEER, clamp_control, wheelbase, wrap_angle};
 use hilo_wire::types::{AgentState, Maneuver};
 use nalgebra::Vector2;
@@ -262,6 +263,40 @@ fn stop_point(map: &MapIndex, s_here: f32, cmd: &Command) -> Option<f32> {
     Some(s_stop - s_here + LINE_STANDSTILL)
 }
 
+/// The turn (rad, + = left) of the sharpest corner within `radius` metres ahead of `s_here` on
+/// `path`, if there is one: a place where the path's heading turns by more than [`CORNER_TURN`]
+/// over [`CURVATURE_BASE`] (a turn drawn as an arc, however tight, is no corner), and by less
+/// than [`U_TURN`] from before it to well after it (a U-turn is driven round as it is drawn: no
+/// lock turns it inside the road's width).
+fn corner_ahead(map: &MapIndex, path: &Path, s_here: f32, radius: f32) -> Option<f32> {
+    let heading = |s: f32| {
+        let (_, d, _) = path.at(map, s);
+        d.y.atan2(d.x)
+    };
+    let mut sharpest: Option<(f32, f32)> = None;
+    let mut s = 0.0;
+    while s <= radius {
+        let turn = wrap_angle(heading(s_here + s + CURVATURE_BASE) - heading(s_here + s));
+        if turn.abs() > CORNER_TURN && sharpest.is_none_or(|(_, t)| turn.abs() > t.abs()) {
+            sharpest = Some((s, turn));
+        }
+        s += CORNER_STEP;
+    }
+    let (at, turn) = sharpest?;
+    let before = heading(s_here + at - CURVATURE_BASE);
+    let after = heading(s_here + at + CURVATURE_BASE + 2.0 * radius);
+    (wrap_angle(after - before).abs() < U_TURN).then_some(turn)
+}
+
+/// Turn over [`CURVATURE_BASE`] beyond which the path has a corner, rad (60°).
+const CORNER_TURN: f32 = 1.05;
+
+/// Turn through a corner from which it is a U-turn, rad (135°).
+const U_TURN: f32 = 2.36;
+
+/// Spacing of the looks for a corner ahead, m.
+const CORNER_STEP: f32 = 1.0;
+
 /// The expert's control for one agent: (acceleration, steering angle).
 pub fn control(
     map: &MapIndex,
@@ -274,7 +309,7 @@ pub fn control(
     // Where the agent is on the path it follows (the command's, else its own).
     let path = if cmd.valid { &cmd.path } else { &sit.path };
     let p = Vector2::new(me.x, me.y);
-    let (s_here, lat) = path.locate(map, p, 20.0).unwrap_or((0.0, 0.0));
+    let (s_here, lat) = path.offset_of(map, p, 20.0);
     let mut obstacles = obstacles(map, sit, follow);
     // Changing lanes: the vehicle ahead on the target lane is a leader too.
     if cmd.valid
@@ -310,8 +345,23 @@ pub fn control(
     }
 
     // Stanley steering for the front-bumper reference: the path's heading a little ahead plus a
-    // cross-track term that brings the front point back onto the path.
+    // cross-track term that brings the front point back onto the path. A corner sharper than the
+    // vehicle can turn is turned into from a turning radius before it, at full lock: followed
+    // from its start it would be driven through wide, into the next lane. (Inside a junction the
+    // turn has begun: it is followed as drawn.)
+    let wb = wheelbase(me.length);
+    let radius = wb / MAX_STEER.sin();
+    let corner = if map.lane(me.lane).internal {
+        None
+    } else {
+        corner_ahead(map, path, s_here, radius)
+    };
     let preview = (0.3 * v).clamp(0.5, 4.0);
+    let preview = if corner.is_some() {
+        preview.max(radius)
+    } else {
+        preview
+    };
     let (_, dir, _) = path.at(map, s_here + preview);
     let heading_err = wrap_angle(dir.y.atan2(dir.x) - me.heading);
     let cross = (STANLEY_GAIN * lat / (v + STANLEY_SOFT))
@@ -321,12 +371,15 @@ pub fn control(
     // Limit how fast the yaw rate may change, so the path is followed without jerks — except
     // towards the yaw rate the path's own curvature asks for at this speed (feed-forward: a turn
     // is entered as it comes, not late and wide).
-    let wb = wheelbase(me.length);
     let steer = if v > 0.5 {
         let yaw = v * steer.sin() / wb;
-        let (_, dir_on, _) = path.at(map, s_here + preview + CURVATURE_BASE);
-        let path_yaw =
-            v * wrap_angle(dir_on.y.atan2(dir_on.x) - dir.y.atan2(dir.x)) / CURVATURE_BASE;
+        let path_yaw = match corner {
+            Some(turn) => turn.signum() * v / radius,
+            None => {
+                let (_, dir_on, _) = path.at(map, s_here + preview + CURVATURE_BASE);
+                v * wrap_angle(dir_on.y.atan2(dir_on.x) - dir.y.atan2(dir.x)) / CURVATURE_BASE
+            }
+        };
         let lo = me.yaw_rate.min(path_yaw) - MAX_YAW_CHANGE;
         let hi = me.yaw_rate.max(path_yaw) + MAX_YAW_CHANGE;
         let limited = yaw.clamp(lo, hi);
@@ -344,9 +397,9 @@ pub fn control(
 mod tests {
     use super::*;
     use crate::scene::map::tests::two_lane_road;
-    use crate::scene::path::Path;
     use core::f32::consts::FRAC_PI_2;
-    use hilo_wire::types::MapElement;
+    use hilo_wire::kinematics::{Pose, step};
+    use hilo_wire::types::{LINK_PRIORITY, MapElement, NONE_U32};
 
     fn setup(y: f32, heading: f32, speed: f32) -> (MapIndex, AgentState, Situation) {
         let map = MapIndex::build(&two_lane_road(), 1).unwrap();
@@ -693,6 +746,63 @@ mod tests {
             "yaw rate {yaw} for a curve asking {}",
             v / r
         );
+    }
+
+    #[test]
+    fn a_square_corner_is_turned_without_running_wide() {
+        // North for 40 m, then east: a corner no car follows from its start.
+        let map = MapIndex::build(
+            &[
+                MapElement::lane(0, "north", 13.9, 3.2, 40.0, 0),
+                MapElement::point(0.0, 0.0),
+                MapElement::point(0.0, 40.0),
+                MapElement::successor(1, NONE_U32, LINK_PRIORITY),
+                MapElement::lane(1, "east", 13.9, 3.2, 40.0, 0),
+                MapElement::point(0.0, 40.0),
+                MapElement::point(40.0, 40.0),
+            ],
+            0,
+        )
+        .unwrap();
+        let mut me = AgentState {
+            lane: 0,
+            x: 0.0,
+            y: 20.0,
+            heading: FRAC_PI_2,
+            speed: 4.0,
+            route_len: 1,
+            route: [1, NONE_U32, NONE_U32, NONE_U32, NONE_U32, NONE_U32],
+            ..AgentState::default()
+        };
+        let wb = wheelbase(me.length);
+        let mut wide = 0.0f32;
+        for _ in 0..100 {
+            if me.lane == 0 && me.y > 40.0 - 0.5 {
+                me.lane = 1;
+                me.route_len = 0;
+            }
+            let path = Path::of_agent(&map, &me, 40.0);
+            let sit = Situation::on_path(path, 4.0);
+            let (a, d) = control(&map, &me, &sit, &Command::none(), &CarFollowing::default());
+            let next = step(
+                Pose {
+                    x: me.x,
+                    y: me.y,
+                    heading: me.heading,
+                    speed: me.speed,
+                },
+                a,
+                d,
+                wb,
+                0.1,
+            );
+            me.yaw_rate = wrap_angle(next.heading - me.heading) / 0.1;
+            (me.x, me.y, me.heading, me.speed) = (next.x, next.y, next.heading, next.speed);
+            // How far outside the corner: beyond the northern road's line, or north of the eastern.
+            wide = wide.max(me.y - 40.0).max(-me.x);
+        }
+        assert!(me.x > 15.0, "drove on east: {me:?}");
+        assert!(wide < 1.0, "ran {wide} m wide of the corner");
     }
 
     #[test]

@@ -127,6 +127,16 @@ impl Path {
     pub fn locate(&self, map: &MapIndex, p: Vector2<f32>, horizon: f32) -> Option<(f32, f32)> {
         Samples::of(map, self, horizon).locate(p)
     }
+
+    /// Longitudinal position and lateral offset of the agent whose path this is, at `p`, over the
+    /// path's first `horizon` metres. The path starts at the agent's own projection, so `p` is
+    /// never refused as behind the start (rounding puts it there every other step); (0, 0) when
+    /// the path has a single sample.
+    pub fn offset_of(&self, map: &MapIndex, p: Vector2<f32>, horizon: f32) -> (f32, f32) {
+        Samples::of(map, self, horizon)
+            .nearest(p, f32::INFINITY)
+            .map_or((0.0, 0.0), |(along, lat, _)| (along, lat))
+    }
 }
 
 /// Spacing of path samples, m.
@@ -178,6 +188,14 @@ impl Samples {
     /// distances are compared squared (the leader and crossing search ask this for every
     /// neighbour, and most are nowhere near the path).
     pub fn locate_within(&self, p: Vector2<f32>, max_lat: f32) -> Option<(f32, f32)> {
+        self.nearest(p, max_lat)
+            .filter(|&(_, _, behind)| !behind)
+            .map(|(along, lat, _)| (along, lat))
+    }
+
+    /// The nearest point of the path to `p` if it is at most `max_lat` away: (distance along,
+    /// lateral offset (+ = left), whether `p` is nearest to the start and behind it).
+    fn nearest(&self, p: Vector2<f32>, max_lat: f32) -> Option<(f32, f32, bool)> {
         if p.x < self.lo.x - max_lat
             || p.y < self.lo.y - max_lat
             || p.x > self.hi.x + max_lat
@@ -207,10 +225,8 @@ impl Samples {
         let (a, seg) = (pts[k], pts[k + 1] - pts[k]);
         let cross = seg.x * (p - a).y - seg.y * (p - a).x;
         let along = k as f32 * SAMPLE_STEP + t * seg.norm();
-        if along < 1e-3 && pts.len() >= 2 && (p - pts[0]).dot(&(pts[1] - pts[0])) < 0.0 {
-            return None;
-        }
-        Some((along, if cross >= 0.0 { d } else { -d }))
+        let behind = along < 1e-3 && (p - pts[0]).dot(&(pts[1] - pts[0])) < 0.0;
+        Some((along, if cross >= 0.0 { d } else { -d }, behind))
     }
 
     /// The highest speed at which the agent can follow the path's curves ahead: at each sample
@@ -304,6 +320,20 @@ mod tests {
         let v = Samples::of(&arc, &Path::on(0, 0.0), 15.0).curve_speed(2.5, 2.0);
         // sqrt(2.5 · 10) = 5 m/s on the arc, a little more allowed 2 m before it.
         assert!(v > 4.5 && v < 6.5, "curve speed {v}");
+    }
+
+    #[test]
+    fn the_agent_itself_is_never_behind_its_own_path() {
+        let map = MapIndex::build(&two_lane_road(), 1).unwrap();
+        // Its path starts at its projection; a hair behind it, as rounding puts it.
+        let p = Path::follow(&map, 0, 10.0, &[2], 100.0);
+        let me = Vector2::new(10.0 - 1e-4, 1.5);
+        assert!(p.locate(&map, me, 60.0).is_none());
+        let (along, lat) = p.offset_of(&map, me, 60.0);
+        assert!(
+            along.abs() < 1e-3 && (lat - 1.5).abs() < 1e-3,
+            "{along} {lat}"
+        );
     }
 
     #[test]
