@@ -769,9 +769,6 @@ impl Server {
         for r in &index.repairs {
             warn!(session = id, %name, "map: {r}");
         }
-        for c in &index.spikes {
-            info!(session = id, %name, "map: {c}");
-        }
         let message = match index.repairs.as_slice() {
             [] => "session open".to_string(),
             repairs => format!(

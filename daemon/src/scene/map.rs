@@ -3,12 +3,9 @@
 //!
 //! Built once at session open from the uploaded [`MapElement`] records; read-only afterwards.
 //! Lanes without two distinct centreline points are kept as short segments
-//! ([`super::repair`]); the repairs are listed in [`MapIndex::repairs`]. A lane whose only
-//! successor begins by running back has the spike cut off ([`super::spike`],
-//! [`MapIndex::spikes`]).
+//! ([`super::repair`]); the repairs are listed in [`MapIndex::repairs`].
 
 use super::repair::{LaneRepair, SAME_POINT_M, repair_degenerate};
-use super::spike::{SpikeCut, cut_spikes};
 use hilo_wire::types::{
     FOE_YIELD, LANE_INTERNAL, LINK_PRIORITY, MapElement, MapElementKind, NEIGHBOUR_LEFT,
     NEIGHBOUR_RIGHT, NONE_U32, read_str,
@@ -261,8 +258,6 @@ pub struct MapIndex {
     pub lanes: Vec<Lane>,
     /// The degenerate lanes that were kept as segments, in lane order.
     pub repairs: Vec<LaneRepair>,
-    /// The lane ends cut back where a successor began by running back ([`super::spike`]).
-    pub spikes: Vec<SpikeCut>,
     junction_logic: bool,
     grid: HashMap<(i32, i32), Vec<u32>>,
 }
@@ -411,7 +406,6 @@ impl MapIndex {
             repair_degenerate(&mut lanes, &stated_length).map_err(|i| MapError::NoShape {
                 lane: lanes[i].name.clone(),
             })?;
-        let spikes = cut_spikes(&mut lanes);
         for lane in &mut lanes {
             let mut s = 0.0;
             lane.cum.push(0.0);
@@ -440,7 +434,6 @@ impl MapIndex {
             junction_logic: lanes.iter().any(|l| !l.foes.is_empty()),
             lanes,
             repairs,
-            spikes,
             grid,
         })
     }

@@ -6,7 +6,6 @@ pub mod neighbors;
 pub mod path;
 pub mod repair;
 pub mod session;
-pub mod spike;
 
 /// The 2-D vector of the scene's APIs (positions and directions, m), re-exported so that users of
 /// the library (the benches) can call them without depending on `nalgebra` themselves.
