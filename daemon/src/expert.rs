@@ -273,14 +273,23 @@ fn corner_ahead(map: &MapIndex, path: &Path, s_here: f32, radius: f32) -> Option
         let (_, d, _) = path.at(map, s);
         d.y.atan2(d.x)
     };
+    // Headings every CORNER_STEP, each taken once: the window at `s` turns from `s` to
+    // `s + CURVATURE_BASE`, two steps on.
+    const LAG: usize = (CURVATURE_BASE / CORNER_STEP) as usize;
+    let mut window = [0.0f32; LAG + 1];
+    for (k, h) in window.iter_mut().enumerate() {
+        *h = heading(s_here + k as f32 * CORNER_STEP);
+    }
     let mut sharpest: Option<(f32, f32)> = None;
     let mut s = 0.0;
     while s <= radius {
-        let turn = wrap_angle(heading(s_here + s + CURVATURE_BASE) - heading(s_here + s));
+        let turn = wrap_angle(window[LAG] - window[0]);
         if turn.abs() > CORNER_TURN && sharpest.is_none_or(|(_, t)| turn.abs() > t.abs()) {
             sharpest = Some((s, turn));
         }
         s += CORNER_STEP;
+        window.rotate_left(1);
+        window[LAG] = heading(s_here + s + CURVATURE_BASE);
     }
     let (at, turn) = sharpest?;
     let before = heading(s_here + at - CURVATURE_BASE);
