@@ -70,6 +70,10 @@ pub struct Lane {
     pub wait_at: f32,
 }
 
+/// How far along a lane from a vehicle's projection its direction is compared with the
+/// vehicle's heading, m ([`Lane::runs_along`]).
+pub const ALONG_WINDOW: f32 = 2.5;
+
 impl Lane {
     /// Length along the centreline, m.
     pub fn length(&self) -> f32 {
@@ -117,6 +121,21 @@ impl Lane {
             }
         }
         best
+    }
+
+    /// Whether the lane runs the way of unit vector `dir` (within 60°) somewhere within
+    /// [`ALONG_WINDOW`] of arc length `s`. At a corner drawn as one vertex, a vehicle turning
+    /// through it projects past the vertex while still facing the segment before it: the lane
+    /// runs its way there, though not where it projects.
+    pub fn runs_along(&self, s: f32, dir: Vector2<f32>) -> bool {
+        let (lo, hi) = (s - ALONG_WINDOW, s + ALONG_WINDOW);
+        (0..self.pts.len() - 1).any(|i| {
+            let len = self.cum[i + 1] - self.cum[i];
+            len > 1e-6
+                && self.cum[i + 1] >= lo
+                && self.cum[i] <= hi
+                && (self.pts[i + 1] - self.pts[i]).dot(&dir) / len > 0.5
+        })
     }
 
     /// The connection to `next`, if the lane has one.
@@ -468,8 +487,7 @@ impl MapIndex {
             .filter_map(|l| {
                 let lane = self.lane(l);
                 let (s, _, d) = lane.project(p);
-                let (_, ld) = lane.at(s);
-                (d <= max_dist && ld.dot(&dir) > 0.5).then_some((d, l))
+                (d <= max_dist && lane.runs_along(s, dir)).then_some((d, l))
             })
             .min_by(|a, b| a.0.total_cmp(&b.0))
             .map(|(_, l)| l)

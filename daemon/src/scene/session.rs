@@ -295,7 +295,8 @@ impl Session {
             }
             // A lane that runs against the agent's heading (the simulator mapped a swerving vehicle
             // onto a neighbouring or opposite lane) is replaced by the best lane going its way;
-            // its route then no longer applies.
+            // its route then no longer applies. A vehicle turning through a sharp corner of its
+            // own lane faces the lane just behind its projection, and keeps it.
             if (a.lane as usize) < self.map.len()
                 && a.x.is_finite()
                 && a.y.is_finite()
@@ -304,8 +305,8 @@ impl Session {
                 let p = nalgebra::Vector2::new(a.x, a.y);
                 let lane = self.map.lane(a.lane);
                 let (s, _, _) = lane.project(p);
-                let (_, dir) = lane.at(s);
-                if dir.x * a.heading.cos() + dir.y * a.heading.sin() < 0.5
+                let heading = nalgebra::Vector2::new(a.heading.cos(), a.heading.sin());
+                if !lane.runs_along(s, heading)
                     && let Some(l) = self.map.match_lane(p, a.heading, OFF_LANE_MATCH)
                 {
                     matched.lane = l;
@@ -615,6 +616,39 @@ mod tests {
         let b = agent(2, 30.0);
         s.ingest(&header(2, 1), &[b], Instant::now());
         assert_eq!(s.agents[0].state.lane, 0);
+    }
+
+    #[test]
+    fn a_vehicle_turning_through_a_sharp_corner_keeps_its_lane() {
+        use hilo_wire::types::MapElement;
+        // Lane 0 runs east to (20, 0) and turns north there; lane 1 runs east along y = 5.
+        let map = MapIndex::build(
+            &[
+                MapElement::lane(0, "turn_0", 13.9, 3.2, 30.0, 0),
+                MapElement::point(0.0, 0.0),
+                MapElement::point(20.0, 0.0),
+                MapElement::point(20.0, 10.0),
+                MapElement::lane(1, "straight_0", 13.9, 3.2, 40.0, 0),
+                MapElement::point(0.0, 5.0),
+                MapElement::point(40.0, 5.0),
+            ],
+            0,
+        )
+        .unwrap();
+        let mut s = Session::new(1, "t".into(), map, 4, 0, 0.1);
+        // Just past the corner, still facing east: it projects onto the northbound segment.
+        let mut a = agent(1, 20.0);
+        a.x = 20.6;
+        a.y = 0.8;
+        a.route_len = 1;
+        s.ingest(&header(1, 1), &[a], Instant::now());
+        assert_eq!(s.agents[0].state.lane, 0, "the corner's own lane is kept");
+        assert_eq!(s.agents[0].state.route_len, 1, "and its route with it");
+        // Well up the northbound leg and still facing east, it has left the lane.
+        let mut b = agent(2, 22.0);
+        b.y = 4.5;
+        s.ingest(&header(2, 1), &[b], Instant::now());
+        assert_eq!(s.agents[0].state.lane, 1);
     }
 
     #[test]
