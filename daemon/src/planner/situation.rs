@@ -173,7 +173,7 @@ fn junction_priority(map: &MapIndex, path: &Path, signals: &[u8]) -> (bool, bool
 }
 
 /// Lateral acceleration allowed in curves, m/s².
-const CURVE_LATERAL_ACCEL: f32 = 2.5;
+const CURVE_LATERAL_ACCEL: f32 = 3.0;
 /// Deceleration assumed to slow down for a curve ahead, m/s².
 const CURVE_DECEL: f32 = 2.0;
 
