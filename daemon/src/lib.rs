@@ -6,11 +6,13 @@
 //! - [`motion`]: the ONNX motion model behind the [`motion::MotionModel`] seam, on its own thread;
 //! - [`expert`]: the rule-based expert (car following + Stanley steering) and the safety shield, last rung of the fallback ladder;
 //! - [`server`]: the serving loop, batching and the budget guard;
+//! - [`cost`]: what each stage costs per agent lately, robust to a stall, for the budget guard;
 //! - [`dataset`]: record mode, the training data written by the daemon itself;
 //! - [`priority`]: the serving thread's real-time policy, so that the guard gets a core on time.
 #![warn(missing_docs)]
 
 pub mod config;
+pub mod cost;
 pub mod dataset;
 pub mod expert;
 pub mod motion;

@@ -6,6 +6,7 @@
 //! ([`MotionWorker`]) so that a late model never delays a response past the budget.
 
 use crate::config::Config;
+use crate::cost::{Gate, ModelGate, RunEnd, StageCost};
 use crate::dataset::{Dataset, Label, Perturbed};
 use crate::expert::{self, CarFollowing};
 use crate::motion::MotionModel;
@@ -183,17 +184,12 @@ pub struct Server {
     /// Step requests that arrived while a batch was served, with their arrival.
     incoming: Vec<(StepRequest, Instant)>,
     /// What the planner's work after the situations (command policy, controls) costs per agent
-    /// lately, µs (moving average): reserved before the planner's cutoff.
-    post_us_per_agent: f64,
-    /// Featurizing and a model run per agent lately, µs (moving averages).
-    featurize_us_per_agent: f64,
-    model_us_per_agent: f64,
-    /// Steps in a row whose model run was predicted not to fit.
-    skipped_in_a_row: u64,
+    /// lately: reserved before the planner's cutoff.
+    post_cost: StageCost,
+    /// Whether the model run can end before the deadline (featurizing and a model run per agent
+    /// lately).
+    model_gate: ModelGate,
 }
-
-/// Every this many predicted-hopeless steps in a row, the model is tried anyway.
-const PROBE_EVERY: u64 = 50;
 
 /// Acceleration of a controlled agent the planner had no time to assess, m/s²: a firm, not an
 /// emergency, brake.
@@ -359,10 +355,8 @@ impl Server {
             active,
             model_nice,
             incoming: Vec::new(),
-            post_us_per_agent: 5.0,
-            featurize_us_per_agent: 3.0,
-            model_us_per_agent: 15.0,
-            skipped_in_a_row: 0,
+            post_cost: StageCost::new(5.0),
+            model_gate: ModelGate::new(3.0, 15.0),
         })
     }
 
@@ -940,8 +934,7 @@ impl Server {
         // (the last rung of the ladder), so that even a scene too large for the budget is
         // answered on time. It keeps one more margin, and the time the rest of the planner (the
         // command policy, every agent's control) took per agent lately, with room to spare.
-        let reserve = self.cfg.margin
-            + Duration::from_secs_f64(1.5e-6 * self.post_us_per_agent * batch_agents as f64);
+        let reserve = self.cfg.margin + self.post_cost.predict(batch_agents as usize).mul_f64(1.5);
         let planner_cutoff = model_deadline.checked_sub(reserve).unwrap_or(first_arrival);
         self.stats.record_batch(batch_sessions);
 
@@ -1074,10 +1067,8 @@ impl Server {
                 commands_us: us(t_post, t_commands),
                 controls_us: us(t_commands, Instant::now()),
             };
-            if n >= 50 {
-                let per_agent = t_post.elapsed().as_secs_f64() * 1e6 / n as f64;
-                self.post_us_per_agent = 0.8 * self.post_us_per_agent + 0.2 * per_agent;
-            }
+            self.post_cost
+                .observe(t_post.elapsed().as_secs_f64() * 1e6, n);
         }
 
         // Motion: one batched model run for every session in the batch, within the deadline.
@@ -1171,25 +1162,15 @@ impl Server {
             self.fallback_shifted();
             return;
         };
-        // Featurizing and the model run cost about this much per agent lately: if they cannot end
-        // before the deadline, they are not started (the ladder answers at once, and no doomed
-        // run takes a core). Every `PROBE_EVERY`-th skip tries anyway, so that the estimate
-        // follows a machine that got faster.
-        let predicted = Duration::from_secs_f64(
-            1e-6 * (self.featurize_us_per_agent + self.model_us_per_agent) * agents as f64,
-        );
-        let hopeless = Instant::now() + predicted >= deadline;
-        if hopeless {
-            self.skipped_in_a_row += 1;
-        }
-        if hopeless && !self.skipped_in_a_row.is_multiple_of(PROBE_EVERY) {
+        // A run that cannot end before the deadline is not started (`ModelGate`).
+        let gate = self
+            .model_gate
+            .decide(agents, deadline.saturating_duration_since(t0));
+        if gate == Gate::Skip {
             self.stats.model_skipped += 1;
             self.spare = Some(job);
             self.fallback_shifted();
             return;
-        }
-        if !hopeless {
-            self.skipped_in_a_row = 0;
         }
         let whole = {
             let views: Vec<SessionView<'_>> = order.iter().map(|&k| self.slots[k].view()).collect();
@@ -1207,10 +1188,8 @@ impl Server {
             self.fallback_shifted();
             return;
         }
-        if job.batch.rows >= 50 {
-            let per_agent = featurize_us as f64 / job.batch.rows as f64;
-            self.featurize_us_per_agent = 0.8 * self.featurize_us_per_agent + 0.2 * per_agent;
-        }
+        self.model_gate
+            .featurized(featurize_us as f64, job.batch.rows);
         if job.batch.rows == 0 || Instant::now() >= deadline {
             self.spare = Some(job);
             self.fallback_shifted();
@@ -1234,16 +1213,13 @@ impl Server {
             self.slots[k].times.motion_us = motion_us;
         }
         // A late run counts as at least the time it was given.
-        let took_us = match &outcome {
-            Wait::Done(job) => Some(job.elapsed.as_secs_f64() * 1e6),
-            Wait::Late => Some(motion_us as f64),
+        let end = match &outcome {
+            Wait::Done(job) => Some(RunEnd::Done(job.elapsed.as_secs_f64() * 1e6)),
+            Wait::Late => Some(RunEnd::Late(motion_us as f64)),
             Wait::Idle => None,
         };
-        if let Some(us) = took_us
-            && rows >= 50
-        {
-            let per_agent = us / rows as f64;
-            self.model_us_per_agent = 0.8 * self.model_us_per_agent + 0.2 * per_agent;
+        if let Some(end) = end {
+            self.model_gate.ran(gate, end, featurize_us as f64, rows);
         }
         match outcome {
             Wait::Done(job) => {
