@@ -3,7 +3,8 @@
 //! The daemon runs in its own process group, so a Ctrl-C in the terminal reaches only the bridge,
 //! which then ends the run cleanly (summary written, session closed) and stops the daemon itself:
 //! SIGTERM first, SIGKILL if it has not exited after a grace period. Its output goes to a log
-//! file in the run's output folder.
+//! file in the run's output folder. It exits by itself when the bridge dies without stopping it
+//! (`hilod --exit-with-parent`).
 
 use std::fs::File;
 use std::os::unix::process::CommandExt;
@@ -121,6 +122,10 @@ impl DaemonProcess {
         if let Some(o) = &cfg.ort_lib {
             cmd.arg("--ort-lib").arg(o);
         }
+        // It ends with this process (the kernel's parent-death signal and its own check): a
+        // bridge killed without its cleanup leaves no orphaned daemon behind.
+        cmd.arg("--exit-with-parent")
+            .arg(std::process::id().to_string());
         cmd.args(&cfg.extra_args);
         cmd.stdin(Stdio::null())
             .stdout(Stdio::from(log))

@@ -54,6 +54,10 @@ pub struct Args {
     /// Drop a session that sent nothing for this many seconds.
     #[arg(long, default_value_t = 30.0)]
     pub session_timeout_s: f64,
+    /// Exit when the process PID, hilod's parent, is gone (a bridge that starts hilod for its
+    /// own run passes its pid: no orphaned daemon outlives it).
+    #[arg(long, value_name = "PID")]
+    pub exit_with_parent: Option<u32>,
     /// Write model inputs of steps flagged `STEP_RECORD` under this folder (as .npy).
     #[arg(long)]
     pub record_inputs: Option<PathBuf>,
@@ -118,6 +122,8 @@ pub struct Config {
     pub max_sessions: usize,
     /// Idle session timeout.
     pub session_timeout: Duration,
+    /// Exit when this process, hilod's parent, is gone.
+    pub exit_with_parent: Option<u32>,
     /// Where to record inputs.
     pub record_inputs: Option<PathBuf>,
     /// Record every N-th step too (0 = only flagged steps).
@@ -176,6 +182,7 @@ impl Args {
             max_agents: self.max_agents,
             max_sessions: self.max_sessions,
             session_timeout: Duration::from_secs_f64(self.session_timeout_s),
+            exit_with_parent: self.exit_with_parent,
             record_inputs: self.record_inputs.clone(),
             record_every: self.record_every,
             shield: !self.no_shield,

@@ -8,6 +8,7 @@
 //! - [`server`]: the serving loop, batching and the budget guard;
 //! - [`cost`]: what each stage costs per agent lately, robust to a stall, for the budget guard;
 //! - [`dataset`]: record mode, the training data written by the daemon itself;
+//! - [`parent`]: a daemon started by another process ends with it;
 //! - [`priority`]: the serving thread's real-time policy, so that the guard gets a core on time.
 #![warn(missing_docs)]
 
@@ -16,6 +17,7 @@ pub mod cost;
 pub mod dataset;
 pub mod expert;
 pub mod motion;
+pub mod parent;
 pub mod planner;
 pub mod priority;
 pub mod record;

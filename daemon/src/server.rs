@@ -13,6 +13,7 @@ use crate::motion::MotionModel;
 use crate::motion::mailbox::Mailbox;
 use crate::motion::onnx::{ModelError, OnnxMotion, OrtSettings, init_runtime};
 use crate::motion::worker::{Job, MotionWorker, Wait};
+use crate::parent::{Parent, ParentGone};
 use crate::planner::hindsight::FutureState;
 use crate::planner::rollout::{self, Rollout};
 use crate::planner::rules::RulePolicy;
@@ -54,6 +55,9 @@ pub enum ServeError {
         "no libonnxruntime.so found: pass --ort-lib or set ORT_DYLIB_PATH (the pinned onnxruntime wheel ships it under onnxruntime/capi/)"
     )]
     NoRuntime,
+    /// `--exit-with-parent`: the parent was gone before hilod started serving.
+    #[error(transparent)]
+    ParentGone(#[from] ParentGone),
 }
 
 fn ipc<E: std::fmt::Debug>(what: &str) -> impl FnOnce(E) -> ServeError + '_ {
@@ -189,6 +193,8 @@ pub struct Server {
     /// Whether the model run can end before the deadline (featurizing and a model run per agent
     /// lately).
     model_gate: ModelGate,
+    /// `--exit-with-parent`: the process whose end ends hilod.
+    parent: Option<Parent>,
 }
 
 /// Acceleration of a controlled agent the planner had no time to assess, m/s²: a firm, not an
@@ -219,6 +225,7 @@ fn modified(path: &Path) -> Option<SystemTime> {
 impl Server {
     /// Loads the model (if any), cleans up after dead peers and opens the services.
     pub fn start(cfg: Config) -> Result<Self, ServeError> {
+        let parent = cfg.exit_with_parent.map(Parent::watch).transpose()?;
         // Before any thread is started: those started later are normal ones (reset on fork).
         let serving = priority::make_current_thread_realtime(cfg.rt_priority);
         match &serving {
@@ -357,6 +364,7 @@ impl Server {
             incoming: Vec::new(),
             post_cost: StageCost::new(5.0),
             model_gate: ModelGate::new(3.0, 15.0),
+            parent,
         })
     }
 
@@ -385,6 +393,15 @@ impl Server {
             // Between two steps: a model loaded off the serving path takes over here.
             self.finish_swap();
             if last_housekeeping.elapsed() > Duration::from_secs(1) {
+                if let Some(p) = self.parent
+                    && !p.alive()
+                {
+                    info!(
+                        "the process that started hilod (pid {}) is gone: shutting down",
+                        p.pid()
+                    );
+                    return Ok(());
+                }
                 self.housekeeping();
                 last_housekeeping = Instant::now();
             }
