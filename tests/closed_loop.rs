@@ -5,7 +5,6 @@ mod common;
 
 use common::*;
 use hilo_wire::client::{Client, ClientConfig};
-use hilo_wire::types::read_str;
 use std::collections::BTreeSet;
 use std::path::Path;
 use std::process::{Command, Stdio};
@@ -170,15 +169,10 @@ fn two_bridges_are_served_by_one_daemon_at_once() {
     }
     // The daemon served both sessions in one batch at least once.
     let probe = Client::connect(&ClientConfig::new(&p, "t-two-probe", 1)).unwrap();
-    let status = read_str(&probe.status(Duration::from_secs(5)).unwrap().message);
-    let batches: u64 = status
-        .split_whitespace()
-        .find_map(|kv| kv.strip_prefix("multi_session_batches="))
-        .and_then(|v| v.parse().ok())
-        .unwrap_or_else(|| panic!("status lacks multi_session_batches: {status}"));
+    let counters = probe.status(Duration::from_secs(5)).unwrap().counters;
     assert!(
-        batches > 0,
-        "the daemon never ran the two sessions in one batch: {status}"
+        counters.multi_session_batches > 0,
+        "the daemon never ran the two sessions in one batch: {counters:?}"
     );
 }
 
@@ -370,11 +364,11 @@ fn the_session_of_a_bridge_killed_mid_run_is_dropped() {
         .unwrap();
     let probe = Client::connect(&ClientConfig::new(&p, "t-dead-probe", 1)).unwrap();
     let sessions = || {
-        let m = read_str(&probe.status(Duration::from_secs(5)).unwrap().message);
-        m.split_whitespace()
-            .find_map(|kv| kv.strip_prefix("sessions="))
-            .and_then(|v| v.parse::<u32>().ok())
-            .unwrap_or_else(|| panic!("status lacks sessions: {m}"))
+        probe
+            .status(Duration::from_secs(5))
+            .unwrap()
+            .counters
+            .sessions
     };
     let t = Instant::now();
     while sessions() == 0 {

@@ -140,4 +140,53 @@ fn swap_during_a_run_refuses_bad_models_and_loses_no_step() {
     assert_eq!(unanswered, 0, "steps without an answer");
     let log = d.log_text();
     assert!(log.contains("swapped the motion model"), "{log}");
+
+    // Every counter reaches `hiloctl status`, by name, as numbers in its JSON.
+    let o = hiloctl(&p, &["status", "--json"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let st: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    for key in [
+        "sessions",
+        "steps",
+        "late",
+        "model_late",
+        "model_skipped",
+        "featurize_cut",
+        "apply_cut",
+        "rt_demotions",
+        "unassessed",
+        "refused",
+        "multi_session_batches",
+        "max_batch_sessions",
+        "from_model",
+        "from_shifted",
+        "from_expert",
+        "shielded",
+        "swaps",
+        "swaps_refused",
+        "p50_ms",
+        "p99_ms",
+        "max_ms",
+        "fallback",
+        "shielded_fraction",
+    ] {
+        assert!(st[key].is_number(), "`{key}` missing from {st}");
+    }
+    // The swap to second.onnx and the reload of its replaced file; the wrong schema and the
+    // missing file refused.
+    assert_eq!(st["swaps"], 2, "{st}");
+    assert_eq!(st["swaps_refused"], 2, "{st}");
+    assert!(st["steps"].as_u64().unwrap() >= 600, "{st}");
+    assert!(st["from_model"].as_u64().unwrap() > 0, "{st}");
+    assert!(
+        st["motion_model"].as_str().unwrap().starts_with("second@"),
+        "{st}"
+    );
+    // And the text form names each of them too.
+    let o = hiloctl(&p, &["status"]);
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        out.contains("swaps_refused: 2") && out.contains("shielded_fraction: "),
+        "{out}"
+    );
 }

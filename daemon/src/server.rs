@@ -691,12 +691,17 @@ impl Server {
                     }
                 }
                 Some(ControlKind::Status) => {
+                    let counters = self.stats.counters(self.slots.len());
                     let msg = format!(
-                        "model={} {}",
+                        "model={} late={} fallback={:.4}",
                         read_str(&self.motion_id),
-                        self.stats.summary(self.slots.len())
+                        counters.late,
+                        counters.fallback_fraction()
                     );
-                    self.reply_control(req, |r| write_str(&mut r.message, &msg));
+                    self.reply_control(req, |r| {
+                        r.counters = counters;
+                        write_str(&mut r.message, &msg);
+                    });
                 }
                 Some(ControlKind::Swap) => {
                     let name = read_str(&h.name);
@@ -706,9 +711,11 @@ impl Server {
                         self.cfg.model_dir.join(&name)
                     };
                     if name.is_empty() {
+                        self.stats.swaps_refused += 1;
                         let msg = "header field `name` is empty: name the model to swap in";
                         self.reply_control(req, |r| refuse(r, ErrorCode::BadModel, msg));
                     } else if let Err(msg) = self.begin_swap(path) {
+                        self.stats.swaps_refused += 1;
                         self.reply_control(req, |r| refuse(r, ErrorCode::BadModel, &msg));
                     } else if let Some(s) = self.swap.as_mut() {
                         s.req = Some(req);

@@ -1,5 +1,6 @@
 //! Serving counters and a window of recent step times, for the status reply and periodic logs.
 
+use hilo_wire::types::DaemonCounters;
 use std::time::{Duration, Instant};
 use tracing::info;
 
@@ -55,7 +56,7 @@ pub struct Stats {
     pub shielded: u64,
     /// Models swapped in.
     pub swaps: u64,
-    /// Models refused for a swap.
+    /// Swap requests refused (the file missing or unusable, or a swap already in progress).
     pub swaps_refused: u64,
     /// Whether a model is configured (the expert is then a fallback).
     pub has_model: bool,
@@ -136,43 +137,40 @@ impl Stats {
         v[i] as f64 / 1000.0
     }
 
-    /// Fraction of controlled agent-steps not answered by this step's model (0 without a model:
-    /// the expert is then the controller, not a fallback).
-    pub fn fallback_fraction(&self) -> f64 {
-        let total = self.from_model + self.from_shifted + self.from_expert;
-        if !self.has_model || total == 0 {
-            return 0.0;
+    /// The counters as a status reply carries them.
+    pub fn counters(&self, sessions: usize) -> DaemonCounters {
+        let us = |q: f64| (self.percentile_ms(q) * 1000.0).round() as u32;
+        DaemonCounters {
+            steps: self.steps,
+            late: self.late,
+            model_late: self.model_late,
+            model_skipped: self.model_skipped,
+            featurize_cut: self.featurize_cut,
+            apply_cut: self.apply_cut,
+            rt_demotions: self.rt_demotions,
+            unassessed: self.unassessed,
+            refused: self.refused,
+            multi_session_batches: self.multi_session_batches,
+            from_model: self.from_model,
+            from_shifted: self.from_shifted,
+            from_expert: self.from_expert,
+            shielded: self.shielded,
+            swaps: self.swaps,
+            swaps_refused: self.swaps_refused,
+            sessions: sessions as u32,
+            max_batch_sessions: self.max_batch_sessions,
+            has_model: self.has_model as u32,
+            p50_us: us(0.5),
+            p99_us: us(0.99),
+            max_us: us(1.0),
         }
-        (self.from_shifted + self.from_expert) as f64 / total as f64
     }
 
-    /// One-line status for the status reply.
+    /// One-line status: every counter as `name=value`.
     pub fn summary(&self, sessions: usize) -> String {
-        format!(
-            "sessions={sessions} steps={} late={} model_late={} model_skipped={} featurize_cut={} apply_cut={} rt_demotions={} unassessed={} refused={} multi_session_batches={} max_batch_sessions={} p50_ms={:.3} p99_ms={:.3} max_ms={:.3} fallback={:.4} shielded={:.4} swaps={} swaps_refused={}",
-            self.steps,
-            self.late,
-            self.model_late,
-            self.model_skipped,
-            self.featurize_cut,
-            self.apply_cut,
-            self.rt_demotions,
-            self.unassessed,
-            self.refused,
-            self.multi_session_batches,
-            self.max_batch_sessions,
-            self.percentile_ms(0.5),
-            self.percentile_ms(0.99),
-            self.percentile_ms(1.0),
-            self.fallback_fraction(),
-            if self.from_model > 0 {
-                self.shielded as f64 / self.from_model as f64
-            } else {
-                0.0
-            },
-            self.swaps,
-            self.swaps_refused
-        )
+        let fields = self.counters(sessions).fields();
+        let parts: Vec<String> = fields.iter().map(|(k, v)| format!("{k}={v}")).collect();
+        parts.join(" ")
     }
 
     /// Logs the summary every 10 s while serving.

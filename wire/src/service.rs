@@ -48,7 +48,7 @@ impl ServiceNames {
     }
 
     fn name(&self, leaf: &str) -> Result<ServiceName, ServiceError> {
-        let s = format!("{}/v2/{}", self.prefix, leaf);
+        let s = format!("{}/v3/{}", self.prefix, leaf);
         ServiceName::new(&s).map_err(|e| ServiceError::Name(s, format!("{e:?}")))
     }
 }

@@ -13,7 +13,7 @@
 use iceoryx2::prelude::*;
 
 /// Version of the memory layout of every type in this module; sent in every header.
-pub const LAYOUT_VERSION: u32 = 2;
+pub const LAYOUT_VERSION: u32 = 3;
 
 /// Most signal slots (one per SUMO traffic-light link) a session may declare.
 pub const MAX_SIGNAL_SLOTS: usize = 8192;
@@ -82,7 +82,7 @@ impl ControlKind {
 /// Session configuration sent on open.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("hilo.v2.SessionConfig")]
+#[type_name("hilo.v3.SessionConfig")]
 pub struct SessionConfig {
     /// Most agents a step request of this session will carry.
     pub max_agents: u32,
@@ -115,7 +115,7 @@ impl Default for SessionConfig {
 /// Header of a control request.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
-#[type_name("hilo.v2.ControlHeader")]
+#[type_name("hilo.v3.ControlHeader")]
 pub struct ControlHeader {
     /// Must equal [`LAYOUT_VERSION`].
     pub layout_version: u32,
@@ -183,7 +183,7 @@ pub const NEIGHBOUR_RIGHT: u32 = 2;
 /// means per kind. A flat tagged record keeps the upload one zero-copy slice of one fixed type.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("hilo.v2.MapElement")]
+#[type_name("hilo.v3.MapElement")]
 pub struct MapElement {
     /// A [`MapElementKind`] as `u32`.
     pub kind: u32,
@@ -340,10 +340,135 @@ impl ErrorCode {
     }
 }
 
+/// The daemon's counters since it started, as a status reply carries them.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("hilo.v3.DaemonCounters")]
+pub struct DaemonCounters {
+    /// Steps answered.
+    pub steps: u64,
+    /// Steps whose response went out after the budget.
+    pub late: u64,
+    /// Model runs that missed their deadline.
+    pub model_late: u64,
+    /// Steps whose model run was not started: predicted not to end before its deadline.
+    pub model_skipped: u64,
+    /// Steps whose featurizing was still going at the model's deadline (no run).
+    pub featurize_cut: u64,
+    /// Steps whose model output was taken for only part of the agents.
+    pub apply_cut: u64,
+    /// Times the serving thread stepped down from real time (the kernel's throttle was near).
+    pub rt_demotions: u64,
+    /// Controlled agent-steps the planner had no time to assess (they braked).
+    pub unassessed: u64,
+    /// Requests refused whole.
+    pub refused: u64,
+    /// Batches that served more than one session at once.
+    pub multi_session_batches: u64,
+    /// Controlled agent-steps answered by this step's model.
+    pub from_model: u64,
+    /// Controlled agent-steps answered from the model's previous rollout, shifted.
+    pub from_shifted: u64,
+    /// Controlled agent-steps answered by the rule-based expert.
+    pub from_expert: u64,
+    /// Of the model's agent-steps, those whose acceleration the safety shield capped.
+    pub shielded: u64,
+    /// Models swapped in.
+    pub swaps: u64,
+    /// Swap requests refused (the file missing or unusable, or a swap already in progress).
+    pub swaps_refused: u64,
+    /// Sessions open.
+    pub sessions: u32,
+    /// Most sessions served in one batch.
+    pub max_batch_sessions: u32,
+    /// 1 when a motion model is configured (the expert is then a fallback), else 0.
+    pub has_model: u32,
+    /// Median, 99th percentile and largest time from a request's arrival to its response over
+    /// the recent steps, µs.
+    pub p50_us: u32,
+    /// See `p50_us`.
+    pub p99_us: u32,
+    /// See `p50_us`.
+    pub max_us: u32,
+}
+
+impl DaemonCounters {
+    /// Fraction of controlled agent-steps not answered by this step's model (0 without a model:
+    /// the expert is then the controller, not a fallback).
+    pub fn fallback_fraction(&self) -> f64 {
+        let total = self.from_model + self.from_shifted + self.from_expert;
+        if self.has_model == 0 || total == 0 {
+            return 0.0;
+        }
+        (self.from_shifted + self.from_expert) as f64 / total as f64
+    }
+
+    /// Of the model's agent-steps, the fraction the safety shield capped.
+    pub fn shielded_fraction(&self) -> f64 {
+        if self.from_model == 0 {
+            return 0.0;
+        }
+        self.shielded as f64 / self.from_model as f64
+    }
+
+    /// Every counter by name, with the fractions derived from them, in a fixed order: what a
+    /// status line, `hiloctl status` and its JSON print.
+    pub fn fields(&self) -> Vec<(&'static str, CounterValue)> {
+        use CounterValue::{Count, Fraction, Ms};
+        let ms = |us: u32| Ms(us as f64 / 1000.0);
+        vec![
+            ("sessions", Count(self.sessions as u64)),
+            ("steps", Count(self.steps)),
+            ("late", Count(self.late)),
+            ("model_late", Count(self.model_late)),
+            ("model_skipped", Count(self.model_skipped)),
+            ("featurize_cut", Count(self.featurize_cut)),
+            ("apply_cut", Count(self.apply_cut)),
+            ("rt_demotions", Count(self.rt_demotions)),
+            ("unassessed", Count(self.unassessed)),
+            ("refused", Count(self.refused)),
+            ("multi_session_batches", Count(self.multi_session_batches)),
+            ("max_batch_sessions", Count(self.max_batch_sessions as u64)),
+            ("from_model", Count(self.from_model)),
+            ("from_shifted", Count(self.from_shifted)),
+            ("from_expert", Count(self.from_expert)),
+            ("shielded", Count(self.shielded)),
+            ("swaps", Count(self.swaps)),
+            ("swaps_refused", Count(self.swaps_refused)),
+            ("p50_ms", ms(self.p50_us)),
+            ("p99_ms", ms(self.p99_us)),
+            ("max_ms", ms(self.max_us)),
+            ("fallback", Fraction(self.fallback_fraction())),
+            ("shielded_fraction", Fraction(self.shielded_fraction())),
+        ]
+    }
+}
+
+/// One of [`DaemonCounters::fields`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum CounterValue {
+    /// A count.
+    Count(u64),
+    /// A time, ms.
+    Ms(f64),
+    /// A fraction in [0, 1].
+    Fraction(f64),
+}
+
+impl std::fmt::Display for CounterValue {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Count(n) => write!(f, "{n}"),
+            Self::Ms(ms) => write!(f, "{ms:.3}"),
+            Self::Fraction(x) => write!(f, "{x:.4}"),
+        }
+    }
+}
+
 /// Header of a control reply.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
-#[type_name("hilo.v2.ControlReplyHeader")]
+#[type_name("hilo.v3.ControlReplyHeader")]
 pub struct ControlReplyHeader {
     /// [`LAYOUT_VERSION`] of the daemon.
     pub layout_version: u32,
@@ -359,6 +484,8 @@ pub struct ControlReplyHeader {
     pub max_agents: u32,
     /// Budget in microseconds the daemon guarantees per step.
     pub budget_us: u32,
+    /// The daemon's counters since it started (status replies; zero in the others).
+    pub counters: DaemonCounters,
     /// Active motion model id.
     pub motion_model: [u8; MODEL_ID_LEN],
     /// Active command policy id.
@@ -377,6 +504,7 @@ impl Default for ControlReplyHeader {
             session: 0,
             max_agents: 0,
             budget_us: 0,
+            counters: DaemonCounters::default(),
             motion_model: [0; MODEL_ID_LEN],
             policy_model: [0; MODEL_ID_LEN],
             message: [0; MESSAGE_LEN],
@@ -392,7 +520,7 @@ pub const STEP_EXPLORE: u32 = 2;
 /// Header of a step request.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
-#[type_name("hilo.v2.StepHeader")]
+#[type_name("hilo.v3.StepHeader")]
 pub struct StepHeader {
     /// Must equal [`LAYOUT_VERSION`].
     pub layout_version: u32,
@@ -464,7 +592,7 @@ pub const AGENT_CONTROLLED: u32 = 1;
 /// One agent of a step request.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("hilo.v2.AgentState")]
+#[type_name("hilo.v3.AgentState")]
 pub struct AgentState {
     /// Stable agent id within the session.
     pub id: u64,
@@ -520,7 +648,7 @@ impl Default for AgentState {
 /// Per-stage times of a step, microseconds.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("hilo.v2.StageTimes")]
+#[type_name("hilo.v3.StageTimes")]
 pub struct StageTimes {
     /// From the request's arrival to the start of work on it (batching and queueing).
     pub queue_us: u32,
@@ -543,7 +671,7 @@ pub struct StageTimes {
 /// Header of a step reply.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
-#[type_name("hilo.v2.StepReplyHeader")]
+#[type_name("hilo.v3.StepReplyHeader")]
 pub struct StepReplyHeader {
     /// [`LAYOUT_VERSION`] of the daemon.
     pub layout_version: u32,
@@ -680,7 +808,7 @@ impl Source {
 /// One agent of a step reply.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("hilo.v2.AgentControl")]
+#[type_name("hilo.v3.AgentControl")]
 pub struct AgentControl {
     /// Agent id (as in the request).
     pub id: u64,
@@ -733,7 +861,11 @@ mod tests {
                 size_of::<ControlReplyHeader>(),
                 align_of::<ControlReplyHeader>()
             ),
-            (368, 8)
+            (520, 8)
+        );
+        assert_eq!(
+            (size_of::<DaemonCounters>(), align_of::<DaemonCounters>()),
+            (152, 8)
         );
         assert_eq!(
             (size_of::<StepHeader>(), align_of::<StepHeader>()),
@@ -754,10 +886,10 @@ mod tests {
     #[test]
     fn type_names_carry_the_layout_version() {
         unsafe {
-            assert_eq!(StepHeader::type_name(), "hilo.v2.StepHeader");
-            assert_eq!(AgentState::type_name(), "hilo.v2.AgentState");
-            assert_eq!(AgentControl::type_name(), "hilo.v2.AgentControl");
-            assert_eq!(MapElement::type_name(), "hilo.v2.MapElement");
+            assert_eq!(StepHeader::type_name(), "hilo.v3.StepHeader");
+            assert_eq!(AgentState::type_name(), "hilo.v3.AgentState");
+            assert_eq!(AgentControl::type_name(), "hilo.v3.AgentControl");
+            assert_eq!(MapElement::type_name(), "hilo.v3.MapElement");
         }
     }
 

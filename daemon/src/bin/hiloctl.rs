@@ -1,13 +1,13 @@
 //! `hiloctl`: talks to a running `hilod` over its control service.
 //!
 //! ```sh
-//! hiloctl status                         # active model, sessions, late responses, fallbacks
+//! hiloctl status                         # active model and every counter (--json: as JSON)
 //! hiloctl swap wayformer-passive.onnx    # load a model of hilod's --model-dir (or a path)
 //! ```
 
 use clap::{Parser, Subcommand};
 use hilo_wire::client::{Client, ClientConfig, ClientError};
-use hilo_wire::types::{ControlReplyHeader, ErrorCode, Status};
+use hilo_wire::types::{ControlReplyHeader, CounterValue, ErrorCode, Status};
 use hilo_wire::{read_str, service};
 use std::process::ExitCode;
 use std::time::Duration;
@@ -34,8 +34,13 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
-    /// Print the daemon's status (active model, sessions, steps, late responses, fallbacks).
-    Status,
+    /// Print the daemon's status: the active model and every counter (sessions, steps, late
+    /// responses, fallbacks, the shield, swaps, step times).
+    Status {
+        /// Print it as one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
     /// Swap the motion model: validate, warm up off the serving path, switch between two steps;
     /// on any failure the old model keeps serving and the reason is printed.
     Swap {
@@ -50,13 +55,38 @@ fn print(h: &ControlReplyHeader) {
     println!("{}", read_str(&h.message));
 }
 
+fn print_status(h: &ControlReplyHeader, json: bool) {
+    let fields = h.counters.fields();
+    if json {
+        let mut obj = serde_json::Map::new();
+        obj.insert("motion_model".into(), read_str(&h.motion_model).into());
+        obj.insert("policy".into(), read_str(&h.policy_model).into());
+        obj.insert("budget_us".into(), h.budget_us.into());
+        for (name, value) in fields {
+            let v = match value {
+                CounterValue::Count(n) => serde_json::Value::from(n),
+                CounterValue::Ms(x) | CounterValue::Fraction(x) => serde_json::Value::from(x),
+            };
+            obj.insert(name.into(), v);
+        }
+        println!("{}", serde_json::Value::Object(obj));
+        return;
+    }
+    println!("motion model: {}", read_str(&h.motion_model));
+    println!("policy: {}", read_str(&h.policy_model));
+    println!("budget: {} µs", h.budget_us);
+    for (name, value) in fields {
+        println!("{name}: {value}");
+    }
+}
+
 fn run(cli: &Cli) -> Result<bool, ClientError> {
     let node = service::node(&format!("hiloctl-{}", std::process::id()), false)
         .map_err(|e| ClientError::Ipc(format!("node: {e:?}")))?;
     let client = Client::connect_on(node, &ClientConfig::new(&cli.service_prefix, "hiloctl", 1))?;
     let timeout = Duration::from_secs_f64(cli.timeout_s);
     let reply = match &cli.command {
-        Command::Status => client.status(timeout)?,
+        Command::Status { .. } => client.status(timeout)?,
         Command::Swap { model } => {
             if model.len() >= hilo_wire::types::NAME_LEN {
                 eprintln!(
@@ -70,7 +100,10 @@ fn run(cli: &Cli) -> Result<bool, ClientError> {
     };
     let ok = reply.status != Status::Error as u32;
     if ok {
-        print(&reply);
+        match &cli.command {
+            Command::Status { json } => print_status(&reply, *json),
+            Command::Swap { .. } => print(&reply),
+        }
     } else {
         eprintln!(
             "refused ({:?}): {}",
