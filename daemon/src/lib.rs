@@ -20,6 +20,8 @@ pub mod motion;
 pub mod parent;
 pub mod planner;
 pub mod priority;
+#[cfg(test)]
+mod proptests;
 pub mod record;
 pub mod scene;
 pub mod schema;

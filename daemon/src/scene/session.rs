@@ -420,11 +420,13 @@ fn validate(a: &AgentState, lanes: usize) -> Result<(), (ErrorCode, String)> {
             return Err((ErrorCode::NotFinite, format!("field `{name}` is {v}")));
         }
     }
-    if a.x.abs() > 1e7 || a.y.abs() > 1e7 {
-        return Err((
-            ErrorCode::OutOfRange,
-            format!("position ({}, {}) is beyond 1e7 m", a.x, a.y),
-        ));
+    for (name, v) in [("x", a.x), ("y", a.y)] {
+        if v.abs() > 1e7 {
+            return Err((
+                ErrorCode::OutOfRange,
+                format!("field `{name}` = {v} is beyond 1e7 m of the session's origin"),
+            ));
+        }
     }
     if !(0.0..=100.0).contains(&a.speed) {
         return Err((
@@ -432,10 +434,26 @@ fn validate(a: &AgentState, lanes: usize) -> Result<(), (ErrorCode, String)> {
             format!("field `speed` = {} is not in [0, 100] m/s", a.speed),
         ));
     }
-    if !(a.length > 0.0 && a.length < 50.0 && a.width > 0.0 && a.width < 10.0) {
+    if !(a.length > 0.0 && a.length < 50.0) {
         return Err((
             ErrorCode::OutOfRange,
-            format!("size {} × {} m is not a vehicle", a.length, a.width),
+            format!("field `length` = {} m is not in (0, 50)", a.length),
+        ));
+    }
+    if !(a.width > 0.0 && a.width < 10.0) {
+        return Err((
+            ErrorCode::OutOfRange,
+            format!("field `width` = {} m is not in (0, 10)", a.width),
+        ));
+    }
+    if a.route_len as usize > a.route.len() {
+        return Err((
+            ErrorCode::OutOfRange,
+            format!(
+                "field `route_len` = {} is more than the {} route entries",
+                a.route_len,
+                a.route.len()
+            ),
         ));
     }
     if a.lane == NONE_U32 {
