@@ -281,9 +281,8 @@ fn agents_the_planner_has_no_time_for_brake_and_are_counted() {
             assert!(c.steer.is_finite());
         }
     }
-    let status = client.status(Duration::from_secs(5)).unwrap();
-    let message = read_str(&status.message);
-    assert!(message.contains("unassessed=6"), "{message}");
+    let counters = client.status(Duration::from_secs(5)).unwrap().counters;
+    assert_eq!(counters.unassessed, 6, "{counters:?}");
     client.close(open.session, Duration::from_secs(5)).unwrap();
 }
 
