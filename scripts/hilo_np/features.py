@@ -29,7 +29,7 @@ SAMPLE_STEP = f32(2.0)  # path.rs `Samples`
 MAX_SAMPLES = 48
 RAMP_UP = f32(1.5)  # rules.rs
 RAMP_DOWN = f32(3.0)
-CURVE_LATERAL_ACCEL = f32(2.5)  # situation.rs
+CURVE_LATERAL_ACCEL = f32(3.0)  # situation.rs
 CURVE_DECEL = f32(2.0)
 
 
@@ -110,13 +110,13 @@ class Session:
         for i in np.flatnonzero((a.lane == NONE_U32) & fin):
             l = m.match_lane(a.x[i], a.y[i], a.heading[i], OFF_LANE_MATCH)
             a.lane[i] = NONE_U32 if l is None else l
-        # A lane running against the heading is replaced by the best lane going its way.
+        # A lane running against the heading (nowhere near the projection going its way) is
+        # replaced by the best lane going its way.
         on = np.flatnonzero((a.lane < m.n) & fin)
         if on.size:
             s, _, _ = m.project(a.lane[on], np.stack([a.x[on], a.y[on]], 1))
-            _, d = m.at(a.lane[on], s)
-            dot = d[:, 0] * np.cos(a.heading[on]) + d[:, 1] * np.sin(a.heading[on])
-            for i in on[dot < f32(0.5)]:
+            along = m.runs_along(a.lane[on], s, a.heading[on])
+            for i in on[~along]:
                 l = m.match_lane(a.x[i], a.y[i], a.heading[i], OFF_LANE_MATCH)
                 if l is not None:
                     a.lane[i] = l
@@ -252,7 +252,7 @@ def frame_points(x0, y0, c, s, px, py):
 
 
 def curve_speed(pts: np.ndarray, n: np.ndarray) -> np.ndarray:
-    """`Samples::curve_speed(2.5, 2.0)` for (B, MAX_SAMPLES, 2) samples of which `n` are valid."""
+    """`Samples::curve_speed(CURVE_LATERAL_ACCEL, 2.0)` for (B, MAX_SAMPLES, 2) samples of which `n` are valid."""
     b = len(n)
     v = np.full(b, INF, dtype=np.float32)
     for k in range(2, MAX_SAMPLES - 2):

@@ -36,6 +36,9 @@ class RawLane:
     links: list[tuple[str, str, bool]] = field(default_factory=list)
 
 
+ALONG_WINDOW = np.float32(2.5)  # map.rs: how far along a lane its direction is compared with a heading, m
+
+
 def signal_slots(tls: dict[str, list[list[tuple[str, str, str]]]]) -> tuple[dict, list[tuple[str, int, int]], int]:
     """`SignalSlots::assign`: lights in sorted id order, slot = base + link index.
 
@@ -275,16 +278,34 @@ class RoadMap:
             hit = self._near_arrays[key] = np.array(self.lanes_near(x, y, radius), dtype=np.int64)
         return hit
 
+    def runs_along(self, lanes: np.ndarray, s: np.ndarray, heading: np.ndarray) -> np.ndarray:
+        """`Lane::runs_along`: whether each lane runs within 60 deg of `heading` on some segment
+        within `ALONG_WINDOW` of arc length `s` (elementwise over 1-D arrays)."""
+        lanes = np.asarray(lanes, dtype=np.int64)
+        s = np.asarray(s, dtype=np.float32)
+        seg = self.pts[lanes, 1:] - self.pts[lanes, :-1]  # (N, S-1, 2)
+        c0 = self.cum[lanes, :-1]
+        c1 = self.cum[lanes, 1:]
+        h = np.asarray(heading, dtype=np.float32)
+        dot = seg[..., 0] * np.cos(h)[:, None] + seg[..., 1] * np.sin(h)[:, None]
+        valid = np.arange(seg.shape[1])[None, :] < (self.npts[lanes] - 1)[:, None]
+        # Past a lane's last point `cum` is padded with inf: those segments are not valid.
+        with np.errstate(invalid="ignore", divide="ignore"):
+            ln = c1 - c0
+            along = (ln > f32(1e-6)) & (c1 >= (s - ALONG_WINDOW)[:, None]) & (c0 <= (s + ALONG_WINDOW)[:, None]) \
+                & (dot / ln > f32(0.5))
+        return (along & valid).any(axis=1)
+
     def match_lane(self, x: np.float32, y: np.float32, heading: np.float32, max_dist: float) -> int | None:
-        """`MapIndex::match_lane`: the nearest lane within `max_dist` going within 60 deg of `heading`."""
+        """`MapIndex::match_lane`: the nearest lane within `max_dist` running within 60 deg of
+        `heading` near the point (`runs_along`)."""
         cand = np.array(self.lanes_near(x, y, max_dist), dtype=np.int64)
         if cand.size == 0:
             return None
         p = np.tile(np.array([x, y], dtype=np.float32), (len(cand), 1))
         s, _, d = self.project(cand, p)
-        _, ld = self.at(cand, s)
-        dot = ld[:, 0] * np.cos(f32(heading)) + ld[:, 1] * np.sin(f32(heading))
-        ok = (d <= f32(max_dist)) & (dot > f32(0.5))
+        along = self.runs_along(cand, s, np.full(len(cand), heading, dtype=np.float32))
+        ok = (d <= f32(max_dist)) & along
         if not ok.any():
             return None
         dd = np.where(ok, d, np.float32(np.inf))
