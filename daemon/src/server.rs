@@ -438,14 +438,14 @@ impl Server {
             Ok(()) => {
                 budget.changed(change);
                 if change == RtChange::Demote {
-                    if self.stats.rt_demotions == 0 {
+                    if self.stats.counters.rt_demotions == 0 {
                         warn!(
                             "the serving thread was busy most of the last second: normal \
                              scheduling at nice -10 until it is less so (the kernel's real-time \
                              throttle would stop it mid-step); counted as rt_demotions"
                         );
                     }
-                    self.stats.rt_demotions += 1;
+                    self.stats.counters.rt_demotions += 1;
                 }
             }
             Err(e) => warn!("cannot change the serving thread's policy ({change:?}): {e}"),
@@ -590,7 +590,7 @@ impl Server {
                 if self.spare.is_none() {
                     self.spare = Some(Job::new());
                 }
-                self.stats.swaps += 1;
+                self.stats.counters.swaps += 1;
                 self.active = Some((s.path.clone(), modified(&s.path)));
                 let new = read_str(&self.motion_id);
                 info!(model = %new, previous = %old, "swapped the motion model");
@@ -600,7 +600,7 @@ impl Server {
                 }
             }
             Err(msg) => {
-                self.stats.swaps_refused += 1;
+                self.stats.counters.swaps_refused += 1;
                 warn!(path = %s.path.display(), "model refused, {old} keeps serving: {msg}");
                 if let Some(req) = s.req {
                     let msg = format!("refused, {old} keeps serving: {msg}");
@@ -711,11 +711,11 @@ impl Server {
                         self.cfg.model_dir.join(&name)
                     };
                     if name.is_empty() {
-                        self.stats.swaps_refused += 1;
+                        self.stats.counters.swaps_refused += 1;
                         let msg = "header field `name` is empty: name the model to swap in";
                         self.reply_control(req, |r| refuse(r, ErrorCode::BadModel, msg));
                     } else if let Err(msg) = self.begin_swap(path) {
-                        self.stats.swaps_refused += 1;
+                        self.stats.counters.swaps_refused += 1;
                         self.reply_control(req, |r| refuse(r, ErrorCode::BadModel, &msg));
                     } else if let Some(s) = self.swap.as_mut() {
                         s.req = Some(req);
@@ -900,7 +900,7 @@ impl Server {
                 h.layout_version
             );
             self.refuse_step(req, ErrorCode::WrongVersion, &msg, arrival);
-            self.stats.refused += 1;
+            self.stats.counters.refused += 1;
             return;
         }
         let Some(k) = self.slots.iter().position(|s| s.session.id == h.session) else {
@@ -909,12 +909,12 @@ impl Server {
                 h.session
             );
             self.refuse_step(req, ErrorCode::UnknownSession, &msg, arrival);
-            self.stats.refused += 1;
+            self.stats.counters.refused += 1;
             return;
         };
         if let Err(r) = self.slots[k].session.check_header(&h, req.payload().len()) {
             self.refuse_step(req, r.code, &r.message, arrival);
-            self.stats.refused += 1;
+            self.stats.counters.refused += 1;
             return;
         }
         if let Some((old, old_arrival)) = self.slots[k].pending.take() {
@@ -1037,7 +1037,7 @@ impl Server {
                 };
             }
             let cut = slot.unassessed.iter().filter(|&&u| u).count() as u64;
-            self.stats.unassessed += cut;
+            self.stats.counters.unassessed += cut;
             let t_post = Instant::now();
             let us = |a: Instant, b: Instant| b.duration_since(a).as_micros() as u32;
             slot.commands.resize(sess.agents.len(), Command::none());
@@ -1191,7 +1191,7 @@ impl Server {
             .model_gate
             .decide(agents, deadline.saturating_duration_since(t0));
         if gate == Gate::Skip {
-            self.stats.model_skipped += 1;
+            self.stats.counters.model_skipped += 1;
             self.spare = Some(job);
             self.fallback_shifted();
             return;
@@ -1207,7 +1207,7 @@ impl Server {
         }
         if !whole {
             // The deadline came first (a starved CPU): no run on a part-built batch.
-            self.stats.featurize_cut += 1;
+            self.stats.counters.featurize_cut += 1;
             self.spare = Some(job);
             self.fallback_shifted();
             return;
@@ -1257,7 +1257,7 @@ impl Server {
                 self.spare = Some(job);
             }
             Wait::Late => {
-                self.stats.model_late += 1;
+                self.stats.counters.model_late += 1;
                 self.fallback_shifted();
             }
             Wait::Idle => self.fallback_shifted(),
@@ -1272,7 +1272,7 @@ impl Server {
             // Past this the responses must go out: the agents not reached keep the expert's
             // control (a CPU slowed enough to get here has no time for their shields).
             if row.is_multiple_of(APPLY_DEADLINE_EVERY) && Instant::now() >= respond_by {
-                self.stats.apply_cut += 1;
+                self.stats.counters.apply_cut += 1;
                 break;
             }
             let k = self.batch_order[v as usize];
