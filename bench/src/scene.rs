@@ -6,6 +6,7 @@
 //! driving): they follow their lanes' centrelines. Signals alternate every 30 s.
 
 use hilo_bridge::map::{LaneRaw, RoadMap};
+use hilo_wire::rng::SplitMix64;
 use hilo_wire::{AGENT_CONTROLLED, AgentState, NONE_U32, ROUTE_LANES, SIGNAL_GREEN, SIGNAL_RED};
 
 /// Vehicle length and width, m.
@@ -73,7 +74,7 @@ pub struct SyntheticScene {
     lanes: Vec<Lane>,
     agents: Vec<Agent>,
     dt: f32,
-    rng: u64,
+    rng: SplitMix64,
     step: u64,
     signal_slots: u32,
 }
@@ -149,21 +150,12 @@ impl SyntheticScene {
             lanes,
             agents: Vec::with_capacity(agents),
             dt,
-            rng: seed ^ 0x9E37_79B9_7F4A_7C15,
+            rng: SplitMix64::new(seed ^ 0x9E37_79B9_7F4A_7C15),
             step: 0,
             signal_slots: map.slots.total(),
         };
         scene.place(agents)?;
         Ok(scene)
-    }
-
-    fn next_random(&mut self) -> u64 {
-        // splitmix64
-        self.rng = self.rng.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.rng;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
     }
 
     fn place(&mut self, n: usize) -> Result<(), SceneError> {
@@ -174,7 +166,7 @@ impl SyntheticScene {
             })
             .collect();
         for i in (1..order.len()).rev() {
-            let j = (self.next_random() % (i as u64 + 1)) as usize;
+            let j = (self.rng.next_u64() % (i as u64 + 1)) as usize;
             order.swap(i, j);
         }
         let metres: f32 = order
@@ -228,7 +220,7 @@ impl SyntheticScene {
             if choices == 0 {
                 break;
             }
-            let k = (self.next_random() % choices as u64) as usize;
+            let k = (self.rng.next_u64() % choices as u64) as usize;
             let (via, to) = self.lanes[last as usize].next[k];
             if via != NONE_U32 {
                 a.route.push(via);

@@ -89,9 +89,7 @@ fn stable_hash(seed: u64, id: &str) -> u64 {
         h ^= *b as u64;
         h = h.wrapping_mul(0x0100_0000_01b3);
     }
-    h = (h ^ (h >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-    h = (h ^ (h >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-    h ^ (h >> 31)
+    hilo_wire::rng::mix(h)
 }
 
 /// Reads an id file: one id per line, blank lines and `#` comments ignored.

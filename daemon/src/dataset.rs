@@ -13,6 +13,7 @@ use crate::scene::path::Path;
 use crate::scene::session::{History, Session};
 use crate::schema::{INPUTS, SCHEMA_ID, T_F, W};
 use hilo_wire::kinematics::{self, Pose, wrap_angle};
+use hilo_wire::rng::SplitMix64;
 use hilo_wire::types::{AgentState, ErrorCode, Maneuver};
 use nalgebra::Vector2;
 use std::collections::{HashMap, VecDeque};
@@ -65,18 +66,11 @@ pub const PERTURB_MIN_SPEED: f32 = 1.0;
 /// displaced (its whole history moved rigidly: the same motion on a parallel, slightly rotated
 /// path) with its real logged future as the target, i.e. how to return (as in ChauffeurNet).
 pub fn perturbation(step: u64, id: u64) -> (f32, f32) {
-    let mut z = step
-        .wrapping_mul(0x9E37_79B9_7F4A_7C15)
-        .wrapping_add(id.wrapping_mul(0xBF58_476D_1CE4_E5B9));
-    let mut next = || {
-        // splitmix64
-        z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut x = z;
-        x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        x ^= x >> 31;
-        (x >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0
-    };
+    let mut rng = SplitMix64::new(
+        step.wrapping_mul(0x9E37_79B9_7F4A_7C15)
+            .wrapping_add(id.wrapping_mul(0xBF58_476D_1CE4_E5B9)),
+    );
+    let mut next = || rng.range(-1.0, 1.0);
     (next() * PERTURB_LATERAL, next() * PERTURB_HEADING)
 }
 
