@@ -34,8 +34,117 @@ fn wait_for_text(path: &std::path::Path, what: &str, limit: Duration) -> String 
     }
 }
 
+/// The pid in the first `{marker}N)` of `text`.
+fn pid_after(text: &str, marker: &str) -> u32 {
+    text.split(marker)
+        .nth(1)
+        .and_then(|rest| rest.split([')', ',']).next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no `{marker}` pid in the bridge's log:\n{text}"))
+}
+
+/// Sends `signal` (e.g. `-KILL`) to `pid`.
+fn signal(pid: u32, signal: &str) {
+    let ok = std::process::Command::new("kill")
+        .arg(signal)
+        .arg(pid.to_string())
+        .status()
+        .unwrap()
+        .success();
+    assert!(ok, "kill {signal} {pid} failed");
+}
+
+/// Rows of a CSV file: header and cells.
+fn csv_rows(path: &std::path::Path) -> (Vec<String>, Vec<Vec<String>>) {
+    let text = std::fs::read_to_string(path).unwrap();
+    let mut lines = text.lines();
+    let split = |l: &str| l.split(',').map(str::to_string).collect::<Vec<_>>();
+    let header = split(lines.next().expect("a header line"));
+    (header, lines.map(split).collect())
+}
+
+/// The values of column `name` as numbers.
+fn column(header: &[String], rows: &[Vec<String>], name: &str) -> Vec<f64> {
+    let k = header
+        .iter()
+        .position(|h| h == name)
+        .unwrap_or_else(|| panic!("no column {name} in {header:?}"));
+    rows.iter().map(|r| r[k].parse().unwrap()).collect()
+}
+
+#[test]
+fn a_daemon_the_bridge_started_is_restarted_when_it_is_killed() {
+    let _serial = one_at_a_time();
+    let out = out_dir("faults-respawn");
+    let p = prefix("respawn");
+    let log = out.join("bridge.log");
+    let run = out.join("run");
+    let mut bridge = bridge(&p, &default_scenario(), 800, &run)
+        .arg("--model")
+        .arg(shipped_model("wayformer-command.onnx"))
+        .arg("--budget-ms")
+        .arg("1000")
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(&log).unwrap())
+        .spawn()
+        .unwrap();
+    let text = wait_for_text(&log, "hilod answers", Duration::from_secs(120));
+    let first = pid_after(&text, "started hilod (pid ");
+    std::thread::sleep(Duration::from_secs(3));
+    signal(first, "-KILL");
+    let text = wait_for_text(&log, "restarted hilod (pid ", Duration::from_secs(60));
+    let second = pid_after(&text, "restarted hilod (pid ");
+    assert_ne!(first, second);
+    // Reaped: no zombie of the killed daemon is left.
+    assert!(
+        !std::path::Path::new(&format!("/proc/{first}")).exists(),
+        "the killed hilod {first} was not reaped"
+    );
+    let status = wait_with_watchdog(&mut bridge, Duration::from_secs(600));
+    let text = std::fs::read_to_string(&log).unwrap();
+    assert!(status.success(), "the bridge failed:\n{text}");
+    assert!(
+        exited(second),
+        "the restarted hilod {second} outlived its bridge"
+    );
+    let s = summary(&run);
+    let d = &s["daemon"];
+    assert_eq!(s["steps"], 800, "every step was simulated: {s}");
+    assert_eq!(d["restarts"], 1, "{s}");
+    assert!(d["reconnects"].as_u64().unwrap() >= 1, "{s}");
+    assert!(d["sources"]["sumo"].as_u64().unwrap() > 0, "{s}");
+    // The model drove before the kill and drives again within 10 steps of the first answer
+    // of the new daemon.
+    let (h, rows) = csv_rows(&run.join("steps.csv"));
+    let answered = column(&h, &rows, "answered");
+    let model = column(&h, &rows, "model");
+    let controlled = column(&h, &rows, "controlled");
+    let gap = answered
+        .iter()
+        .position(|a| *a == 0.0)
+        .expect("a step without an answer");
+    assert!(
+        model[..gap].iter().sum::<f64>() > 0.0,
+        "the model drove before the kill"
+    );
+    let back = gap
+        + answered[gap..]
+            .iter()
+            .position(|a| *a == 1.0)
+            .expect("answered again after the restart");
+    let serving = (back..(back + 10).min(rows.len()))
+        .find(|&k| controlled[k] > 0.0 && model[k] == controlled[k]);
+    assert!(
+        serving.is_some(),
+        "the model did not drive every controlled vehicle within 10 steps of step {back}: model {:?} of {:?}",
+        &model[back..(back + 10).min(rows.len())],
+        &controlled[back..(back + 10).min(rows.len())]
+    );
+}
+
 #[test]
 fn a_daemon_the_bridge_started_exits_when_the_bridge_is_killed() {
+    let _serial = one_at_a_time();
     let out = out_dir("faults-orphan");
     let p = prefix("orphan");
     let log = out.join("bridge.log");
@@ -45,12 +154,7 @@ fn a_daemon_the_bridge_started_exits_when_the_bridge_is_killed() {
         .spawn()
         .unwrap();
     let text = wait_for_text(&log, "hilod answers", Duration::from_secs(120));
-    let pid: u32 = text
-        .split("started hilod (pid ")
-        .nth(1)
-        .and_then(|rest| rest.split(')').next())
-        .and_then(|n| n.parse().ok())
-        .unwrap_or_else(|| panic!("no hilod pid in the bridge's log:\n{text}"));
+    let pid = pid_after(&text, "started hilod (pid ");
     std::thread::sleep(Duration::from_secs(1));
     assert!(!exited(pid), "hilod {pid} ended while its bridge ran");
     // kill -9: the bridge stops nothing on its way out.
@@ -69,4 +173,253 @@ fn a_daemon_the_bridge_started_exits_when_the_bridge_is_killed() {
         took < Duration::from_secs(2),
         "hilod {pid} outlived its killed bridge by {took:?}"
     );
+}
+
+/// Faults of the same test binary run one at a time: each measures the daemon's recovery, which
+/// a neighbour's load would blur.
+static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn one_at_a_time() -> std::sync::MutexGuard<'static, ()> {
+    ONE_AT_A_TIME
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
+/// A fault done to a running daemon.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Fault {
+    /// kill -9.
+    Kill,
+    /// SIGSTOP, then SIGCONT after this long.
+    Stop(Duration),
+}
+
+/// `n` faults, each after a pause of 2–4 s, kill or stop (0.3–1.5 s) drawn from `seed`.
+fn schedule(seed: u64, n: usize) -> Vec<(Duration, Fault)> {
+    let mut rng = hilo_wire::rng::SplitMix64::new(seed);
+    (0..n)
+        .map(|_| {
+            let pause = Duration::from_secs_f32(rng.range(2.0, 4.0));
+            let fault = if rng.below(2) == 0 {
+                Fault::Kill
+            } else {
+                Fault::Stop(Duration::from_secs_f32(rng.range(0.3, 1.5)))
+            };
+            (pause, fault)
+        })
+        .collect()
+}
+
+/// Stops `pid` for `d`.
+fn stall(pid: u32, d: Duration) {
+    signal(pid, "-STOP");
+    std::thread::sleep(d);
+    signal(pid, "-CONT");
+}
+
+/// Steps where the bridge got an answer again after at least one step without one.
+fn recoveries(answered: &[f64]) -> Vec<usize> {
+    (1..answered.len())
+        .filter(|&k| answered[k] == 1.0 && answered[k - 1] == 0.0)
+        .collect()
+}
+
+/// Checks a finished run that met faults: every step accounted for, no vehicle lost, and the
+/// model driving every controlled vehicle again within 10 steps of each recovery. Returns the
+/// summary.
+fn check_recovered_run(run: &std::path::Path, steps: u64) -> serde_json::Value {
+    let s = summary(run);
+    let d = &s["daemon"];
+    assert_eq!(s["steps"], steps, "every step was simulated: {s}");
+    let n = |k: &str| {
+        d[k].as_u64()
+            .unwrap_or_else(|| panic!("no daemon.{k}: {s}"))
+    };
+    assert_eq!(
+        n("answered") + n("refused") + n("late_responses") + n("offline_steps"),
+        steps,
+        "each step answered, refused, late or offline: {d}"
+    );
+    assert_eq!(
+        n("late_responses"),
+        n("late_arrived") + n("missed_responses"),
+        "each late step's answer arrived late or never: {d}"
+    );
+    let (h, rows) = csv_rows(&run.join("steps.csv"));
+    let answered = column(&h, &rows, "answered");
+    assert_eq!(answered.iter().sum::<f64>() as u64, n("answered"));
+    // No vehicle lost: SUMO teleported none away (a jam, a contact or a lost lane would).
+    let sumo_log = std::fs::read_to_string(run.join("sumo/sumo.log")).unwrap();
+    let teleports: Vec<&str> = sumo_log
+        .lines()
+        .filter(|l| l.contains("Teleporting vehicle"))
+        .collect();
+    assert!(
+        teleports.is_empty(),
+        "SUMO teleported vehicles: {teleports:#?}"
+    );
+    let model = column(&h, &rows, "model");
+    let controlled = column(&h, &rows, "controlled");
+    let back = recoveries(&answered);
+    assert!(!back.is_empty(), "no step went unanswered");
+    for &k in &back {
+        let window = k..(k + 10).min(rows.len());
+        assert!(
+            window
+                .clone()
+                .any(|j| controlled[j] > 0.0 && model[j] == controlled[j]),
+            "the model did not drive every controlled vehicle within 10 steps of step {k}: model {:?} of {:?}",
+            &model[window.clone()],
+            &controlled[window]
+        );
+    }
+    s
+}
+
+/// The bridge with the shipped command model at the default budget.
+fn faulted_bridge(p: &str, steps: u64, run: &std::path::Path) -> std::process::Command {
+    let mut c = bridge(p, &default_scenario(), steps, run);
+    c.arg("--model")
+        .arg(shipped_model("wayformer-command.onnx"));
+    c
+}
+
+#[test]
+fn a_stalled_daemon_drives_with_the_model_again_within_10_steps() {
+    let _serial = one_at_a_time();
+    let out = out_dir("faults-stall");
+    let p = prefix("stall");
+    let log = out.join("bridge.log");
+    let run = out.join("run");
+    let steps = 1000;
+    let mut bridge = faulted_bridge(&p, steps, &run)
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(&log).unwrap())
+        .spawn()
+        .unwrap();
+    let text = wait_for_text(&log, "hilod answers", Duration::from_secs(120));
+    let pid = pid_after(&text, "started hilod (pid ");
+    std::thread::sleep(Duration::from_secs(4));
+    assert!(
+        bridge.try_wait().unwrap().is_none(),
+        "the run ended before the stall"
+    );
+    stall(pid, Duration::from_millis(1500));
+    let status = wait_with_watchdog(&mut bridge, Duration::from_secs(600));
+    let text = std::fs::read_to_string(&log).unwrap();
+    assert!(status.success(), "the bridge failed:\n{text}");
+    let s = check_recovered_run(&run, steps);
+    assert_eq!(
+        s["daemon"]["restarts"], 0,
+        "a stopped daemon is not restarted: {s}"
+    );
+}
+
+#[test]
+fn the_bridge_rides_out_kills_and_stops_of_its_daemons() {
+    let _serial = one_at_a_time();
+    let faults = schedule(2027, 10);
+    let kinds = |f: &[(Duration, Fault)]| {
+        (
+            f.iter().filter(|(_, x)| *x == Fault::Kill).count(),
+            f.iter().filter(|(_, x)| *x != Fault::Kill).count(),
+        )
+    };
+    let (own, by_hand) = faults.split_at(5);
+    assert!(
+        [kinds(own), kinds(by_hand)]
+            .iter()
+            .all(|&(k, s)| k > 0 && s > 0),
+        "the seed must give each run both kinds of fault: {faults:?}"
+    );
+    let steps = 1500;
+
+    // The daemon the bridge started: restarted by the bridge after each kill.
+    let out = out_dir("faults-chaos");
+    let p = prefix("chaos-own");
+    let log = out.join("bridge-own.log");
+    let run = out.join("own");
+    let mut bridge = faulted_bridge(&p, steps, &run)
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(&log).unwrap())
+        .spawn()
+        .unwrap();
+    let text = wait_for_text(&log, "hilod answers", Duration::from_secs(120));
+    let mut pid = pid_after(&text, "started hilod (pid ");
+    let mut kills = 0;
+    for &(pause, fault) in own {
+        std::thread::sleep(pause);
+        assert!(
+            bridge.try_wait().unwrap().is_none(),
+            "the run ended before {fault:?}"
+        );
+        match fault {
+            Fault::Kill => {
+                signal(pid, "-KILL");
+                kills += 1;
+                let marker = "restarted hilod (pid ";
+                let until = Instant::now() + Duration::from_secs(60);
+                let text = loop {
+                    let text = std::fs::read_to_string(&log).unwrap_or_default();
+                    if text.matches(marker).count() == kills {
+                        break text;
+                    }
+                    assert!(
+                        Instant::now() < until,
+                        "watchdog: restart {kills} not logged:\n{text}"
+                    );
+                    std::thread::sleep(Duration::from_millis(20));
+                };
+                let (_, last) = text.rsplit_once(marker).expect("a restart was logged");
+                pid = pid_after(&format!("{marker}{last}"), marker);
+            }
+            Fault::Stop(d) => stall(pid, d),
+        }
+    }
+    let status = wait_with_watchdog(&mut bridge, Duration::from_secs(600));
+    let text = std::fs::read_to_string(&log).unwrap();
+    assert!(status.success(), "the bridge failed:\n{text}");
+    let s = check_recovered_run(&run, steps);
+    assert_eq!(s["daemon"]["restarts"], kills as u64, "{s}");
+
+    // A daemon started by hand: started again by hand after each kill.
+    let p = prefix("chaos-hand");
+    let model = shipped_model("wayformer-command.onnx");
+    let start = |i: usize| {
+        Daemon::start(
+            &p,
+            &["--model", model.to_str().unwrap()],
+            &out.join(format!("hilod-{i}.log")),
+        )
+    };
+    let mut daemon = start(0);
+    let log = out.join("bridge-hand.log");
+    let run = out.join("hand");
+    let mut bridge = faulted_bridge(&p, steps, &run)
+        .arg("--no-spawn")
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(&log).unwrap())
+        .spawn()
+        .unwrap();
+    wait_for_text(&log, "session 1 open", Duration::from_secs(120));
+    for (i, &(pause, fault)) in by_hand.iter().enumerate() {
+        std::thread::sleep(pause);
+        assert!(
+            bridge.try_wait().unwrap().is_none(),
+            "the run ended before {fault:?}"
+        );
+        match fault {
+            Fault::Kill => {
+                daemon.kill();
+                std::thread::sleep(Duration::from_millis(500));
+                daemon = start(i + 1);
+            }
+            Fault::Stop(d) => stall(daemon.child.id(), d),
+        }
+    }
+    let status = wait_with_watchdog(&mut bridge, Duration::from_secs(600));
+    let text = std::fs::read_to_string(&log).unwrap();
+    assert!(status.success(), "the bridge failed:\n{text}");
+    let s = check_recovered_run(&run, steps);
+    assert_eq!(s["daemon"]["restarts"], 0, "{s}");
 }

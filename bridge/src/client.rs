@@ -300,6 +300,24 @@ impl DaemonClient {
         self.disconnect();
     }
 
+    /// The daemon is known to have exited (its process was reaped): its session went with it,
+    /// so no answer is waited for any more and probing for the next daemon starts.
+    pub fn daemon_exited(&mut self) {
+        self.abandoned = None;
+        if self.session.is_some() {
+            tracing::warn!("hilod exited: SUMO drives; reconnecting");
+        }
+        self.disconnect();
+    }
+
+    /// Probes for a daemon at the next step rather than after the probe interval (one was just
+    /// started).
+    pub fn probe_soon(&mut self) {
+        if let Probe::Idle { next_at } = &mut self.probe {
+            *next_at = Instant::now();
+        }
+    }
+
     fn disconnect(&mut self) {
         if self.stale.take().is_some() {
             self.stats.missed += 1;

@@ -5,9 +5,9 @@
 //!
 //! The modules, by role: [`python`] (the embedded interpreter), [`sumo`] (libsumo calls), [`map`]
 //! (the map upload and signal slots), [`scene`] (agent states), [`selection`] (which vehicles hilo
-//! controls), [`client`] (the daemon connection), [`control`] (applying controls), [`footprint`]
+//! controls), [`client`] (the daemon connection), [`daemon`] (the run's daemon and its session), [`control`] (applying controls), [`footprint`]
 //! and [`metrics`] (the closed-loop metrics), [`summary`] (result files), [`spawn`] (starting the
-//! daemon), [`scenario`] (what `--scenario` names), [`run`] (the stepping loop), [`record`] (the
+//! daemon), [`supervisor`] (restarting it), [`scenario`] (what `--scenario` names), [`run`] (the stepping loop), [`record`] (the
 //! dataset manifest) and [`cli`] (the command line).
 //!
 //! ```
@@ -28,6 +28,7 @@
 pub mod cli;
 pub mod client;
 pub mod control;
+pub mod daemon;
 pub mod footprint;
 pub mod map;
 pub mod metrics;
@@ -40,3 +41,4 @@ pub mod selection;
 pub mod spawn;
 pub mod summary;
 pub mod sumo;
+pub mod supervisor;

@@ -6,7 +6,7 @@
 //! file in the run's output folder. It exits by itself when the bridge dies without stopping it
 //! (`hilod --exit-with-parent`).
 
-use std::fs::File;
+use std::fs::OpenOptions;
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
@@ -98,15 +98,30 @@ pub struct DaemonProcess {
 }
 
 impl DaemonProcess {
-    /// Starts the daemon.
+    /// Starts the daemon, its log file created afresh.
     pub fn spawn(cfg: &SpawnConfig) -> Result<Self, SpawnError> {
+        Self::start(cfg, false)
+    }
+
+    /// Starts the daemon again after it exited, its output appended to the same log.
+    pub fn restart(cfg: &SpawnConfig) -> Result<Self, SpawnError> {
+        Self::start(cfg, true)
+    }
+
+    fn start(cfg: &SpawnConfig, append: bool) -> Result<Self, SpawnError> {
         if !cfg.hilod.is_file() {
             return Err(SpawnError::NotFound(cfg.hilod.clone()));
         }
-        let log = File::create(&cfg.log).map_err(|source| SpawnError::Log {
-            path: cfg.log.clone(),
-            source,
-        })?;
+        let log = OpenOptions::new()
+            .create(true)
+            .write(true)
+            .append(append)
+            .truncate(!append)
+            .open(&cfg.log)
+            .map_err(|source| SpawnError::Log {
+                path: cfg.log.clone(),
+                source,
+            })?;
         let log_err = log.try_clone().map_err(|source| SpawnError::Log {
             path: cfg.log.clone(),
             source,

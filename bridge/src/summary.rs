@@ -82,6 +82,8 @@ pub struct StageMedians {
 pub struct DaemonSummary {
     /// The per-step budget in force, ms.
     pub budget_ms: f64,
+    /// Steps answered in time.
+    pub answered: u64,
     /// Steps without an answer within budget + grace (SUMO drove hilo's vehicles then).
     pub late_responses: u64,
     /// Share of controlled vehicle-steps whose control was not this step's model output
@@ -102,6 +104,8 @@ pub struct DaemonSummary {
     pub over_budget: u64,
     /// Sessions opened again after the daemon went away.
     pub reconnects: u64,
+    /// Restarts of a daemon the bridge started, after it exited.
+    pub restarts: u64,
     /// Controlled vehicle-steps by source of the control.
     pub sources: SourceCounts,
     /// Median stage times reported by the daemon.
@@ -271,10 +275,10 @@ impl Summary {
                 ),
             ),
             (
-                "late / missed / reconnects",
+                "late / missed / reconnects / restarts",
                 format!(
-                    "{} / {} / {}",
-                    d.late_responses, d.missed_responses, d.reconnects
+                    "{} / {} / {} / {}",
+                    d.late_responses, d.missed_responses, d.reconnects, d.restarts
                 ),
             ),
             ("fallback fraction", format!("{:.4}", d.fallback_fraction)),
@@ -327,6 +331,8 @@ pub struct StepRow {
     pub answered: bool,
     /// Controlled vehicles SUMO drove this step.
     pub fallback: u64,
+    /// Controlled vehicles driven by this step's model output (shielded or not).
+    pub model: u64,
     /// Controlled vehicles on no lane (off the network).
     pub off_lane: usize,
     /// Mean speed of controlled vehicles, m/s.
@@ -374,7 +380,7 @@ impl StepCsv {
         let mut w = BufWriter::new(f);
         writeln!(
             w,
-            "step,sim_time,vehicles,controlled,answered,fallback,off_lane,mean_speed,hard_accel,sharp_turn,safety_flag,collisions,read_ms,scene_ms,daemon_ms,apply_ms,metrics_ms,sumo_ms,step_ms,daemon_total_us,batch_sessions,batch_agents"
+            "step,sim_time,vehicles,controlled,answered,fallback,off_lane,mean_speed,hard_accel,sharp_turn,safety_flag,collisions,read_ms,scene_ms,daemon_ms,apply_ms,metrics_ms,sumo_ms,step_ms,daemon_total_us,batch_sessions,batch_agents,model"
         )
         .map_err(io_err(path))?;
         Ok(Self {
@@ -387,7 +393,7 @@ impl StepCsv {
     pub fn push(&mut self, r: &StepRow) -> Result<(), SummaryError> {
         writeln!(
             self.w,
-            "{},{:.1},{},{},{},{},{},{:.3},{},{},{},{},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{},{},{}",
+            "{},{:.1},{},{},{},{},{},{:.3},{},{},{},{},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{},{},{},{}",
             r.step,
             r.sim_time,
             r.vehicles,
@@ -409,7 +415,8 @@ impl StepCsv {
             r.step_ms,
             r.daemon_total_us,
             r.batch_sessions,
-            r.batch_agents
+            r.batch_agents,
+            r.model,
         )
         .map_err(io_err(&self.path))
     }

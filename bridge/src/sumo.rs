@@ -19,6 +19,12 @@ use std::path::{Path, PathBuf};
 
 /// Default SUMO speed mode (all checks on).
 const SPEED_MODE_DEFAULT: i32 = 31;
+/// Speed mode of a vehicle just handed back to SUMO: all checks but the one on the maximum
+/// deceleration (bit 2), so that its driver may brake as hard as it must to keep a safe speed
+/// behind what hilo's driver left it close to.
+const SPEED_MODE_HANDOVER: i32 = SPEED_MODE_DEFAULT & !4;
+/// Steps a vehicle handed back to SUMO keeps [`SPEED_MODE_HANDOVER`].
+pub const HANDOVER_STEPS: u32 = 20;
 /// Default SUMO lane-change mode.
 const LANE_CHANGE_MODE_DEFAULT: i32 = 1621;
 /// `moveToXY` keepRoute: bit 1 = exact position, bit 0 = map onto the vehicle's own route (so the
@@ -252,6 +258,9 @@ pub struct VehicleInfo {
     subscribed: bool,
     /// Whether hilo currently overrides its speed (speed mode 0).
     remote: bool,
+    /// Steps left in which SUMO's driver, just handed the vehicle, may brake beyond its
+    /// deceleration limit.
+    handover: u32,
     /// Destination edge to route to after a placement off the route.
     reroute_to: Option<String>,
 }
@@ -573,6 +582,7 @@ impl Sumo {
                 seen: self.generation,
                 subscribed: false,
                 remote: false,
+                handover: 0,
                 reroute_to: None,
             },
         );
@@ -868,29 +878,41 @@ impl Sumo {
         Ok(())
     }
 
-    /// Hands `agent` back to SUMO's own driver model (for this step, or for good).
+    /// Hands `agent` back to SUMO's own driver model (for this step, or for good), from the
+    /// speed and lane it has now. For [`HANDOVER_STEPS`] after being driven by hilo it may brake
+    /// beyond its deceleration limit ([`SPEED_MODE_HANDOVER`]); then every check of SUMO's
+    /// default applies again.
     pub fn release(&mut self, py: Python<'_>, agent: u64) -> Result<(), SumoError> {
         let Some(v) = self.vehicles.get_mut(&agent) else {
             return Ok(());
         };
-        if v.remote {
-            let id = v.handle.bind(py);
+        let id = v.handle.bind(py);
+        let mode = if v.remote {
             self.f
                 .set_speed
                 .bind(py)
                 .call1((id, -1.0f64))
                 .ctx("setSpeed")?;
             self.f
-                .speed_mode
-                .bind(py)
-                .call1((id, SPEED_MODE_DEFAULT))
-                .ctx("setSpeedMode")?;
-            self.f
                 .lane_change_mode
                 .bind(py)
                 .call1((id, LANE_CHANGE_MODE_DEFAULT))
                 .ctx("setLaneChangeMode")?;
             v.remote = false;
+            v.handover = HANDOVER_STEPS;
+            Some(SPEED_MODE_HANDOVER)
+        } else if v.handover > 0 {
+            v.handover -= 1;
+            (v.handover == 0).then_some(SPEED_MODE_DEFAULT)
+        } else {
+            None
+        };
+        if let Some(mode) = mode {
+            self.f
+                .speed_mode
+                .bind(py)
+                .call1((id, mode))
+                .ctx("setSpeedMode")?;
         }
         Ok(())
     }
