@@ -157,6 +157,11 @@ def render_card(path: Path, meta: dict[str, str], prov: dict, latency: list[dict
             out += ["", f"Rows that move off from rest (speed now below {loss.get('rest_speed')} m/s, "
                     f"the target above {loss.get('startup_speed')} m/s) count 1 + "
                     f"{loss.get('startup_weight')} times in L_traj and L_ctrl."]
+        if loss.get("changepoint_weight"):
+            out += ["", f"Other rows whose target's mean acceleration over its first "
+                    f"{loss.get('changepoint_horizon')} steps departs from the acceleration now by "
+                    f"more than {loss.get('changepoint_accel')} m/s² count 1 + "
+                    f"{loss.get('changepoint_weight')} times in L_traj and L_ctrl."]
         if train.get("logged_share"):
             out += ["", f"Rows with SUMO's logged futures kept at no less than "
                     f"{train['logged_share']:.0%} of the training rows (their scenes repeated "

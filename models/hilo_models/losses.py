@@ -62,6 +62,10 @@ class LossConfig:
     startup_weight: float = 0.0  # extra weight of start-up rows in L_traj and L_ctrl (0 = off)
     rest_speed: float = 0.3  # m/s: below this a row's agent is at rest now
     startup_speed: float = 1.0  # m/s: a resting row whose target future exceeds this moves off
+    changepoint_weight: float = 0.0  # extra weight of changepoint rows in L_traj and L_ctrl (0 = off)
+    changepoint_accel: float = 0.5  # m/s²: a target whose first second departs this far from the
+    # acceleration now is a changepoint
+    changepoint_horizon: int = 10  # future steps over which the target's acceleration is taken
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -93,11 +97,26 @@ def startup_rows(speed0: torch.Tensor, fut_pose: torch.Tensor, fut_valid: torch.
     return (speed0 < cfg.rest_speed) & moves_off
 
 
-def row_weights(speed0: torch.Tensor, fut_pose: torch.Tensor, fut_valid: torch.Tensor,
-                cfg: LossConfig) -> torch.Tensor:
-    """(B,) weight of each row in L_traj and L_ctrl: 1, or 1 + startup_weight for start-ups."""
-    startup = startup_rows(speed0, fut_pose, fut_valid, cfg).to(fut_pose.dtype)
-    return 1.0 + cfg.startup_weight * startup
+def changepoint_rows(speed0: torch.Tensor, accel_now: torch.Tensor, fut_pose: torch.Tensor,
+                     fut_valid: torch.Tensor, cfg: LossConfig, dt: float = schema.DT) -> torch.Tensor:
+    """(B,) bool: the target future's mean acceleration over its first `changepoint_horizon`
+    steps departs from the acceleration now (accel_now (B,) m/s²) by more than
+    `changepoint_accel`: the target speeds up, brakes or lets go where continuing the present
+    motion would not. Rows whose horizon is not fully valid are not changepoints."""
+    h = min(cfg.changepoint_horizon, fut_pose.shape[1])
+    mean_accel = (fut_pose[:, h - 1, 3] - speed0) / (h * dt)  # (B,)
+    known = fut_valid[:, :h].min(dim=1).values > 0  # (B,)
+    return known & ((mean_accel - accel_now).abs() > cfg.changepoint_accel)
+
+
+def row_weights(speed0: torch.Tensor, accel_now: torch.Tensor, fut_pose: torch.Tensor,
+                fut_valid: torch.Tensor, cfg: LossConfig) -> torch.Tensor:
+    """(B,) weight of each row in L_traj and L_ctrl: 1, plus startup_weight for start-ups, or
+    plus changepoint_weight for the other changepoints."""
+    startup = startup_rows(speed0, fut_pose, fut_valid, cfg)
+    change = changepoint_rows(speed0, accel_now, fut_pose, fut_valid, cfg) & ~startup
+    dtype = fut_pose.dtype
+    return 1.0 + cfg.startup_weight * startup.to(dtype) + cfg.changepoint_weight * change.to(dtype)
 
 
 def trajectory_loss(poses: torch.Tensor, fut_pose: torch.Tensor, fut_valid: torch.Tensor,
@@ -169,11 +188,12 @@ def low_level_loss(controls: torch.Tensor, batch: dict[str, torch.Tensor], cfg: 
     """L_low of predicted controls (B, T_F, 2) on a batch of `dataset.make_batch` tensors."""
     speed0, length = rollout_inputs(batch["agent_hist"], batch["agent_attr"])
     poses = rollout(controls, speed0, length)  # (B, T_F, 4)
+    accel_now = batch["agent_hist"][:, -1, ACCEL_INDEX]
     weight = batch["fut_valid"]
-    if cfg.startup_weight:
-        weight = weight * row_weights(speed0, batch["fut_pose"], batch["fut_valid"], cfg)[:, None]
+    if cfg.startup_weight or cfg.changepoint_weight:
+        weight = weight * row_weights(speed0, accel_now, batch["fut_pose"], batch["fut_valid"], cfg)[:, None]
     traj = trajectory_loss(poses, batch["fut_pose"], weight, cfg)
-    smooth = smoothness_loss(controls, batch["agent_hist"][:, -1, ACCEL_INDEX], cfg)
+    smooth = smoothness_loss(controls, accel_now, cfg)
     coll = collision_loss(poses, length, batch["agent_attr"][:, WIDTH_INDEX], batch["nbr_fut"],
                           batch["nbr_fut_valid"], batch["nbr_size"], cfg)
     target = torch.stack([logged_accel(speed0, batch["fut_pose"]), batch["fut_controls"][..., 1]], dim=-1)

@@ -2,6 +2,7 @@
 
     python -m hilo_models.train --variant command|passive --data DIR [DIR ...] --out CKPT.pt
         [--config default|finetune|tiny] [--init CKPT.pt] [--steps N] [--startup-weight W]
+        [--changepoint-weight W]
         [--logged-share S] [--logged-commands H,R,N]
         [--seed 0] [--threads N] [--plots DIR] [--no-progress]
 
@@ -396,6 +397,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, help="optimisation steps (default: the recipe's)")
     p.add_argument("--startup-weight", type=float,
                    help="extra weight of rows that move off from rest (default: the recipe's, 0)")
+    p.add_argument("--changepoint-weight", type=float,
+                   help="extra weight of rows whose target departs from the present acceleration "
+                        "(default: the recipe's, 0)")
     p.add_argument("--logged-share", type=float,
                    help="least share of training rows with logged futures (SUMO's drivers); their "
                         "scenes are repeated to reach it")
@@ -433,6 +437,9 @@ def main(argv: list[str] | None = None) -> int:
         cfg = dataclasses.replace(cfg, history_dropout=args.history_dropout)
     if args.startup_weight is not None:
         cfg = dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss, startup_weight=args.startup_weight))
+    if args.changepoint_weight is not None:
+        cfg = dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss,
+                                                                changepoint_weight=args.changepoint_weight))
     try:
         model, history, metrics = train(args.variant, args.data, cfg, args.seed, not args.no_progress,
                                         args.init)

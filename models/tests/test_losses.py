@@ -8,8 +8,8 @@ import torch
 from hilo_models import schema
 from hilo_models.kinematics import rollout
 from hilo_models.losses import (
-    LossConfig, collision_loss, control_loss, displacement_errors, footprint_discs, logged_accel,
-    row_weights, smoothness_loss, startup_rows, trajectory_loss,
+    LossConfig, changepoint_rows, collision_loss, control_loss, displacement_errors, footprint_discs,
+    logged_accel, row_weights, smoothness_loss, startup_rows, trajectory_loss,
 )
 
 CFG = LossConfig()
@@ -133,8 +133,29 @@ def test_start_up_weight_makes_a_start_up_row_count_more_in_the_trajectory_loss(
     speed0 = torch.zeros(2)
     plain = float(trajectory_loss(pred, target, valid, CFG))
     cfg = LossConfig(startup_weight=4.0)
-    w = row_weights(speed0, target, valid, cfg)
+    w = row_weights(speed0, torch.zeros(2), target, valid, cfg)
     assert w.tolist() == [1.0, 5.0]
     weighted = float(trajectory_loss(pred, target, valid * w[:, None], cfg))
     assert weighted > plain  # the wrong start-up row is now 5 of the 6 shares
-    assert row_weights(speed0, target, valid, CFG).tolist() == [1.0, 1.0]
+    assert row_weights(speed0, torch.zeros(2), target, valid, CFG).tolist() == [1.0, 1.0]
+
+
+def test_changepoint_rows_depart_from_the_acceleration_now():
+    cruise = straight(1, 10.0)  # holds 10 m/s
+    speed_up = straight(1, 10.0)
+    speed_up[0, :, 3] = 10.0 + 1.0 * (torch.arange(T) + 1) * schema.DT  # +1 m/s² from now on
+    fut = torch.cat([cruise, speed_up, speed_up, cruise])
+    speed0 = torch.full((4,), 10.0)
+    accel_now = torch.tensor([0.0, 0.0, 1.0, 0.0])  # row 2 already accelerates so
+    valid = torch.ones(4, T)
+    valid[3, 0] = 0.0  # no known first second
+    assert changepoint_rows(speed0, accel_now, fut, valid, CFG).tolist() == [False, True, False, False]
+    braking_now = torch.tensor([-2.0, 0.0, 0.0, 0.0])  # row 0 lets go of a brake: a changepoint
+    assert changepoint_rows(speed0, braking_now, fut, valid, CFG)[0]
+
+
+def test_changepoint_weight_does_not_add_to_a_start_up_row():
+    target = torch.cat([straight(1, 0.0), straight(1, 2.0)])  # row 1 moves off from rest
+    cfg = LossConfig(startup_weight=4.0, changepoint_weight=2.0)
+    w = row_weights(torch.zeros(2), torch.zeros(2), target, torch.ones(2, T), cfg)
+    assert w.tolist() == [1.0, 5.0]
