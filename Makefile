@@ -32,7 +32,7 @@ INGOLSTADT := resco:ingolstadt7
 ACOSTA := scenarios/third_party/bologna_acosta/run.sumocfg
 RECORD := $(BIN)/hilo-sumo record --no-progress
 
-.PHONY: demo test build scenario models lint unit integration pytest clean help data train export-models ship eval bench benches networks cotrain cotrain-ci
+.PHONY: demo test build scenario models lint unit integration pytest clean help data train export-models ship eval bench benches soak networks cotrain cotrain-ci
 
 help:
 	@echo "make demo   set up everything, then run the default scenario ($(STEPS) steps) with the trained model"
@@ -43,6 +43,7 @@ help:
 	@echo "make eval   closed- and open-loop evaluation table (out/eval/table.{md,json,png})"
 	@echo "make networks  every RESCO network, bologna_acosta and the grid, 4 controllers (out/networks/)"
 	@echo "make bench  latency benchmark (out/bench/bench.{json,png}); BENCH_ARGS=... passes flags"
+	@echo "make soak   one simulated hour with the model: memory and open files (out/soak/soak.{json,csv})"
 
 $(VENV)/.runtime: requirements/runtime.txt requirements/scenarios.txt
 	test -x $(PY) || $(PY_BOOT) -m venv $(VENV)
@@ -180,6 +181,12 @@ BENCH_ARGS ?=
 bench: build $(SCENARIO) models
 	$(BIN)/hilo-bench --scenario $(SCENARIO) --model $(COMMAND_MODEL) --slow-model $(MODELS)/wayformer-slow.onnx \
 	  --swap-model $(PASSIVE_MODEL) $(BENCH_ARGS)
+
+# The soak run (docs/soak.md): one simulated hour with the model, memory and open files of both
+# processes sampled -> out/soak/soak.{json,csv}. SOAK_ARGS=... passes flags (e.g. --steps).
+SOAK_ARGS ?=
+soak: build $(SCENARIO)
+	$(BIN)/hilo-soak --scenario $(SCENARIO) --model $(COMMAND_MODEL) $(SOAK_ARGS)
 
 lint: $(VENV)/.runtime
 	$(CARGO) fmt --all --check

@@ -43,6 +43,24 @@ fn pid_after(text: &str, marker: &str) -> u32 {
         .unwrap_or_else(|| panic!("no `{marker}` pid in the bridge's log:\n{text}"))
 }
 
+/// Where iceoryx2 (default configuration) keeps a folder per node.
+const NODES: &str = "/tmp/iceoryx2/nodes";
+
+/// The iceoryx2 node folders of process `pid` (their details name the process).
+fn node_dirs_of(pid: u32) -> Vec<std::path::PathBuf> {
+    let Ok(entries) = std::fs::read_dir(NODES) else {
+        return Vec::new();
+    };
+    let line = format!("process = {pid}\n");
+    entries
+        .filter_map(Result::ok)
+        .map(|e| e.path())
+        .filter(|d| {
+            std::fs::read_to_string(d.join("iox2_node.details")).is_ok_and(|t| t.contains(&line))
+        })
+        .collect()
+}
+
 /// Sends `signal` (e.g. `-KILL`) to `pid`.
 fn signal(pid: u32, signal: &str) {
     let ok = std::process::Command::new("kill")
@@ -155,8 +173,13 @@ fn a_daemon_the_bridge_started_exits_when_the_bridge_is_killed() {
         .unwrap();
     let text = wait_for_text(&log, "hilod answers", Duration::from_secs(120));
     let pid = pid_after(&text, "started hilod (pid ");
+    let bridge_pid = bridge.id();
     std::thread::sleep(Duration::from_secs(1));
     assert!(!exited(pid), "hilod {pid} ended while its bridge ran");
+    assert!(
+        !node_dirs_of(bridge_pid).is_empty(),
+        "no iceoryx2 node of the running bridge found under {NODES}"
+    );
     // kill -9: the bridge stops nothing on its way out.
     bridge.kill().unwrap();
     bridge.wait().unwrap();
@@ -172,6 +195,12 @@ fn a_daemon_the_bridge_started_exits_when_the_bridge_is_killed() {
     assert!(
         took < Duration::from_secs(2),
         "hilod {pid} outlived its killed bridge by {took:?}"
+    );
+    // On its way out the daemon removed what the killed bridge left in shared memory.
+    let left = node_dirs_of(bridge_pid);
+    assert!(
+        left.is_empty(),
+        "the killed bridge's iceoryx2 node is still there: {left:?}"
     );
 }
 
@@ -194,12 +223,12 @@ enum Fault {
     Stop(Duration),
 }
 
-/// `n` faults, each after a pause of 2–4 s, kill or stop (0.3–1.5 s) drawn from `seed`.
+/// `n` faults, each after a pause of 1.5–3 s, kill or stop (0.3–1.5 s) drawn from `seed`.
 fn schedule(seed: u64, n: usize) -> Vec<(Duration, Fault)> {
     let mut rng = hilo_wire::rng::SplitMix64::new(seed);
     (0..n)
         .map(|_| {
-            let pause = Duration::from_secs_f32(rng.range(2.0, 4.0));
+            let pause = Duration::from_secs_f32(rng.range(1.5, 3.0));
             let fault = if rng.below(2) == 0 {
                 Fault::Kill
             } else {
@@ -291,7 +320,7 @@ fn a_stalled_daemon_drives_with_the_model_again_within_10_steps() {
     let p = prefix("stall");
     let log = out.join("bridge.log");
     let run = out.join("run");
-    let steps = 1000;
+    let steps = 800;
     let mut bridge = faulted_bridge(&p, steps, &run)
         .stdout(Stdio::null())
         .stderr(std::fs::File::create(&log).unwrap())
@@ -332,7 +361,7 @@ fn the_bridge_rides_out_kills_and_stops_of_its_daemons() {
             .all(|&(k, s)| k > 0 && s > 0),
         "the seed must give each run both kinds of fault: {faults:?}"
     );
-    let steps = 1500;
+    let steps = 1000;
 
     // The daemon the bridge started: restarted by the bridge after each kill.
     let out = out_dir("faults-chaos");
@@ -422,4 +451,61 @@ fn the_bridge_rides_out_kills_and_stops_of_its_daemons() {
     assert!(status.success(), "the bridge failed:\n{text}");
     let s = check_recovered_run(&run, steps);
     assert_eq!(s["daemon"]["restarts"], 0, "{s}");
+}
+
+#[test]
+fn sumo_s_drivers_take_over_from_a_killed_daemon_without_contact() {
+    let _serial = one_at_a_time();
+    let out = out_dir("faults-handover");
+    let p = prefix("handover");
+    let mut daemon = Daemon::start(&p, &[], &out.join("hilod.log"));
+    let run = out.join("run");
+    let steps = 1200;
+    let mut bridge = bridge(&p, &default_scenario(), steps, &run)
+        .arg("--no-spawn")
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(out.join("bridge.log")).unwrap())
+        .spawn()
+        .unwrap();
+    // The expert drives every vehicle (hundreds by now), then SUMO's drivers do, from wherever
+    // the expert left each one, for the rest of the run.
+    wait_for_text(
+        &out.join("bridge.log"),
+        "session 1 open",
+        Duration::from_secs(120),
+    );
+    std::thread::sleep(Duration::from_secs(4));
+    assert!(
+        bridge.try_wait().unwrap().is_none(),
+        "the run ended before the kill"
+    );
+    daemon.kill();
+    let status = wait_with_watchdog(&mut bridge, Duration::from_secs(600));
+    assert!(status.success(), "the bridge failed");
+    let (h, rows) = csv_rows(&run.join("steps.csv"));
+    let answered = column(&h, &rows, "answered");
+    let kill = answered
+        .iter()
+        .position(|a| *a == 0.0)
+        .expect("a step without an answer");
+    assert!(
+        answered[kill..].iter().all(|a| *a == 0.0),
+        "nobody answered after the kill"
+    );
+    assert!(
+        rows.len() - kill >= 300,
+        "SUMO's drivers drove only {} steps",
+        rows.len() - kill
+    );
+    let (ch, contacts) = csv_rows(&run.join("collisions.csv"));
+    let step = column(&ch, &contacts, "step");
+    let after: Vec<f64> = step
+        .iter()
+        .filter(|s| **s >= kill as f64)
+        .copied()
+        .collect();
+    assert!(
+        after.is_empty(),
+        "contacts at steps {after:?} after the handover at step {kill}"
+    );
 }

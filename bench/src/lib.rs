@@ -6,11 +6,13 @@
 //! - [`transport`]: the same step payloads and server loop over iceoryx2, a Unix domain socket
 //!   and TCP loopback;
 //! - [`baseline`]: the Python TraCI + numpy + onnxruntime loop against hilo-sumo;
-//! - [`platform`]: how late a real-time thread wakes on this machine (the floor of any budget).
+//! - [`platform`]: how late a real-time thread wakes on this machine (the floor of any budget);
+//! - [`soak`]: memory and open files of both processes over a long run with the model.
 
 pub mod baseline;
 pub mod platform;
 pub mod run;
 pub mod scene;
+pub mod soak;
 pub mod sumo_run;
 pub mod transport;

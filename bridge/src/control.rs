@@ -3,7 +3,7 @@
 //! current pose; every other controlled vehicle is handed to SUMO for the step.
 
 use crate::scene::{Applied, Scene};
-use hilo_wire::kinematics::{self, wrap_angle};
+use hilo_wire::kinematics::{self, Pose, wrap_angle};
 use hilo_wire::{AgentControl, ErrorCode, Source};
 
 /// Steps a driven vehicle may spend on no lane of its route before it is mapped onto whatever
@@ -34,6 +34,9 @@ pub enum Actuation {
     Release {
         /// The agent.
         agent: u64,
+        /// Where it is a step from now at its speed and heading (on a handover, SUMO's driver
+        /// takes it over from there).
+        onward: Pose,
     },
 }
 
@@ -134,8 +137,10 @@ pub fn plan(
         if let Some(track) = scene.track_mut(agent)
             && track.controlled
         {
+            let wheelbase = kinematics::wheelbase(track.state.length);
+            let onward = kinematics::step(track.pose(), 0.0, 0.0, wheelbase, dt);
             track.release();
-            out.push(Actuation::Release { agent });
+            out.push(Actuation::Release { agent, onward });
             counts.sumo += 1;
         }
     }
@@ -213,13 +218,20 @@ mod tests {
             &mut out,
         );
         assert_eq!(counts.sumo, 2);
-        assert_eq!(
-            out,
-            [
-                Actuation::Release { agent: 1 },
-                Actuation::Release { agent: 2 }
-            ]
-        );
+        let released: Vec<u64> = out
+            .iter()
+            .map(|a| match a {
+                Actuation::Release { agent, onward } => {
+                    let now = s.track(*agent).unwrap().pose();
+                    assert!((onward.speed - 10.0).abs() < 1e-6);
+                    let moved = (onward.x - now.x).hypot(onward.y - now.y);
+                    assert!((moved - 1.0).abs() < 1e-4, "{onward:?} from {now:?}");
+                    *agent
+                }
+                other => panic!("{other:?}"),
+            })
+            .collect();
+        assert_eq!(released, [1, 2]);
         let counts = plan(&mut s, &[1, 2, 3], None, 0.1, &mut out);
         assert_eq!((counts.sumo, counts.total()), (2, 2));
     }

@@ -609,10 +609,21 @@ impl<'a, 'py> Run<'a, 'py> {
                         *remaps += remap as u64;
                         if let Err(e) = sumo.place(py, agent, &placement) {
                             failed.push((agent, e.to_string()));
-                            sumo.release(py, agent)?;
+                            sumo.release(py, agent, None)?;
                         }
                     }
-                    Actuation::Release { agent } => sumo.release(py, agent)?,
+                    Actuation::Release { agent, onward } => {
+                        let p = onward;
+                        let placement = Placement {
+                            x: p.x as f64,
+                            y: p.y as f64,
+                            angle_deg: sumo_angle(p.heading),
+                            speed: p.speed as f64,
+                            remap: false,
+                            lane_hint: None,
+                        };
+                        sumo.release(py, agent, Some(&placement))?
+                    }
                 }
             }
             Ok(())

@@ -25,6 +25,8 @@ const SPEED_MODE_DEFAULT: i32 = 31;
 const SPEED_MODE_HANDOVER: i32 = SPEED_MODE_DEFAULT & !4;
 /// Steps a vehicle handed back to SUMO keeps [`SPEED_MODE_HANDOVER`].
 pub const HANDOVER_STEPS: u32 = 20;
+/// `moveToXY` keepRoute: bit 0 only = onto the vehicle's own route, on a lane's centreline.
+const KEEP_ROUTE_ON_LANE: i32 = 1;
 /// Default SUMO lane-change mode.
 const LANE_CHANGE_MODE_DEFAULT: i32 = 1621;
 /// `moveToXY` keepRoute: bit 1 = exact position, bit 0 = map onto the vehicle's own route (so the
@@ -258,8 +260,7 @@ pub struct VehicleInfo {
     subscribed: bool,
     /// Whether hilo currently overrides its speed (speed mode 0).
     remote: bool,
-    /// Steps left in which SUMO's driver, just handed the vehicle, may brake beyond its
-    /// deceleration limit.
+    /// Steps since hilo last drove it, up to [`HANDOVER_STEPS`] (then 0: SUMO's for good).
     handover: u32,
     /// Destination edge to route to after a placement off the route.
     reroute_to: Option<String>,
@@ -878,40 +879,78 @@ impl Sumo {
         Ok(())
     }
 
-    /// Hands `agent` back to SUMO's own driver model (for this step, or for good), from the
-    /// speed and lane it has now. For [`HANDOVER_STEPS`] after being driven by hilo it may brake
-    /// beyond its deceleration limit ([`SPEED_MODE_HANDOVER`]); then every check of SUMO's
-    /// default applies again.
-    pub fn release(&mut self, py: Python<'_>, agent: u64) -> Result<(), SumoError> {
+    /// Hands `agent` back to SUMO's own driver model (for this step, or for good).
+    ///
+    /// SUMO keeps the lateral offset a vehicle was placed with, and its own driver never steers
+    /// back to the lane's centre: a vehicle hilo left between two lanes would drive on there,
+    /// into the next lane's traffic. So the first step of a handover places the vehicle where
+    /// `onward` is (one step ahead at its speed and heading) on the centreline of its lane, at that
+    /// speed; from the next step SUMO's driver chooses the speed. For [`HANDOVER_STEPS`] it may
+    /// brake beyond its deceleration limit ([`SPEED_MODE_HANDOVER`]), behind what hilo's driver
+    /// left it close to; then every check of SUMO's default applies again. Without `onward` (a
+    /// placement SUMO refused) the vehicle is left where it is.
+    pub fn release(
+        &mut self,
+        py: Python<'_>,
+        agent: u64,
+        onward: Option<&Placement<'_>>,
+    ) -> Result<(), SumoError> {
         let Some(v) = self.vehicles.get_mut(&agent) else {
             return Ok(());
         };
         let id = v.handle.bind(py);
-        let mode = if v.remote {
-            self.f
-                .set_speed
-                .bind(py)
-                .call1((id, -1.0f64))
-                .ctx("setSpeed")?;
+        let first = v.remote;
+        if first {
+            v.remote = false;
+            v.handover = 1;
             self.f
                 .lane_change_mode
                 .bind(py)
                 .call1((id, LANE_CHANGE_MODE_DEFAULT))
                 .ctx("setLaneChangeMode")?;
-            v.remote = false;
-            v.handover = HANDOVER_STEPS;
-            Some(SPEED_MODE_HANDOVER)
-        } else if v.handover > 0 {
-            v.handover -= 1;
-            (v.handover == 0).then_some(SPEED_MODE_DEFAULT)
-        } else {
-            None
-        };
-        if let Some(mode) = mode {
             self.f
                 .speed_mode
                 .bind(py)
-                .call1((id, mode))
+                .call1((id, SPEED_MODE_HANDOVER))
+                .ctx("setSpeedMode")?;
+        } else if v.handover > 0 {
+            v.handover += 1;
+        }
+        let centred = match onward.filter(|_| first) {
+            Some(p) => {
+                let (x, y) = self.origin.world(p.x, p.y);
+                // Not found on a lane of its route nearby: SUMO's driver takes it where it is.
+                self.f
+                    .move_to_xy
+                    .bind(py)
+                    .call1((
+                        id,
+                        "",
+                        -1,
+                        x,
+                        y,
+                        p.angle_deg,
+                        KEEP_ROUTE_ON_LANE,
+                        MATCH_THRESHOLD_M,
+                    ))
+                    .is_ok()
+                    && self.f.set_speed.bind(py).call1((id, p.speed)).is_ok()
+            }
+            None => false,
+        };
+        if (first && !centred) || v.handover == 2 {
+            self.f
+                .set_speed
+                .bind(py)
+                .call1((id, -1.0f64))
+                .ctx("setSpeed")?;
+        }
+        if v.handover >= HANDOVER_STEPS {
+            v.handover = 0;
+            self.f
+                .speed_mode
+                .bind(py)
+                .call1((id, SPEED_MODE_DEFAULT))
                 .ctx("setSpeedMode")?;
         }
         Ok(())

@@ -368,12 +368,19 @@ impl Server {
         })
     }
 
+    /// Removes what dead processes (a killed bridge) left in shared memory.
+    fn clean_up_after_the_dead(&self) {
+        let cleaned = self.node.try_cleanup_dead_nodes();
+        debug!(?cleaned, "cleaned up dead nodes");
+    }
+
     /// Serves until SIGINT/SIGTERM.
     pub fn run(&mut self) -> Result<(), ServeError> {
         let mut last_housekeeping = Instant::now();
         loop {
             if self.node.wait(Duration::ZERO).is_err() {
                 info!("termination requested: shutting down");
+                self.clean_up_after_the_dead();
                 return Ok(());
             }
             // Sleep until a client notifies (or briefly, for housekeeping).
@@ -400,6 +407,7 @@ impl Server {
                         "the process that started hilod (pid {}) is gone: shutting down",
                         p.pid()
                     );
+                    self.clean_up_after_the_dead();
                     return Ok(());
                 }
                 self.housekeeping();
