@@ -216,8 +216,7 @@ fn process_cpu_ns() -> u64 {
 }
 
 fn percentile(sorted: &[f64], q: f64) -> f64 {
-    let i = ((sorted.len() as f64 - 1.0) * q).round() as usize;
-    sorted[i.min(sorted.len() - 1)]
+    hilo_wire::quantile::nearest_rank(sorted, q).unwrap_or(f64::NAN)
 }
 
 /// Run times (ms) and process CPU time (ns, every thread, ONNX Runtime's pool included) of one
@@ -232,7 +231,7 @@ impl Samples {
     /// (p50, p99) in ms.
     fn quantiles(&self) -> (f64, f64) {
         let mut t = self.times.clone();
-        t.sort_by(f64::total_cmp);
+        hilo_wire::quantile::sort(&mut t);
         (percentile(&t, 0.5), percentile(&t, 0.99))
     }
     /// CPU time per run, ms.

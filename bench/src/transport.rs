@@ -919,18 +919,14 @@ fn cpu_share(s: &RunSamples) -> Option<f64> {
         .map(|c| c.as_secs_f64() / wall)
 }
 
-/// Nearest-rank quantile of sorted microseconds.
+/// Nearest-rank quantile of sorted microseconds (NaN without any).
 fn quantile(sorted: &[f64], q: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
-    let rank = (q * sorted.len() as f64).ceil() as usize;
-    sorted[rank.clamp(1, sorted.len()) - 1]
+    hilo_wire::quantile::nearest_rank(sorted, q).unwrap_or(f64::NAN)
 }
 
 fn sorted_us(d: &[Duration]) -> Vec<f64> {
     let mut v: Vec<f64> = d.iter().map(|d| d.as_secs_f64() * 1e6).collect();
-    v.sort_by(f64::total_cmp);
+    hilo_wire::quantile::sort(&mut v);
     v
 }
 

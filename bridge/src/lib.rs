@@ -4,7 +4,7 @@
 //! [`hilo_wire::kinematics`].
 //!
 //! The modules, by role: [`python`] (the embedded interpreter), [`sumo`] (libsumo calls), [`map`]
-//! (the map upload and signal slots), [`scene`] (agent states), [`selection`] (which vehicles hilo
+//! (the map upload and signal slots), [`scene`] (agent states), [`signals`] (SUMO's signal letters as the wire's codes), [`selection`] (which vehicles hilo
 //! controls), [`client`] (the daemon connection), [`daemon`] (the run's daemon and its session), [`control`] (applying controls), [`footprint`]
 //! and [`metrics`] (the closed-loop metrics), [`summary`] (result files), [`spawn`] (starting the
 //! daemon), [`supervisor`] (restarting it), [`scenario`] (what `--scenario` names), [`run`] (the stepping loop), [`record`] (the
@@ -38,6 +38,7 @@ pub mod run;
 pub mod scenario;
 pub mod scene;
 pub mod selection;
+pub mod signals;
 pub mod spawn;
 pub mod summary;
 pub mod sumo;

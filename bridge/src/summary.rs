@@ -5,6 +5,7 @@
 use crate::control::SourceCounts;
 use crate::map::MapStats;
 use crate::metrics::{Collision, Totals};
+use hilo_wire::quantile;
 use serde::Serialize;
 use std::fs::File;
 use std::io::{BufWriter, Write};
@@ -41,21 +42,15 @@ pub struct Percentiles {
 }
 
 impl Percentiles {
-    /// Percentiles of `samples` (sorted in place).
+    /// Percentiles of `samples` (sorted in place), by [`quantile::nearest_rank`].
     pub fn of(samples: &mut [f64]) -> Self {
-        if samples.is_empty() {
-            return Self::default();
-        }
-        samples.sort_by(f64::total_cmp);
-        let rank = |q: f64| {
-            let k = (q * samples.len() as f64).ceil() as usize;
-            samples[k.clamp(1, samples.len()) - 1]
-        };
+        quantile::sort(samples);
+        let q = |q: f64| quantile::nearest_rank(samples, q).unwrap_or_default();
         Self {
-            p50: rank(0.5),
-            p99: rank(0.99),
-            p999: rank(0.999),
-            max: samples[samples.len() - 1],
+            p50: q(0.5),
+            p99: q(0.99),
+            p999: q(0.999),
+            max: q(1.0),
         }
     }
 }

@@ -981,7 +981,7 @@ impl Sumo {
             let base = t.base as usize;
             for (i, c) in s.bytes().take(t.count as usize).enumerate() {
                 if let Some(slot) = out.get_mut(base + i) {
-                    *slot = hilo_wire::signal_from_sumo(c);
+                    *slot = crate::signals::code(c);
                 }
             }
         }

@@ -7,6 +7,7 @@
 //! stall for the stage's cost and skip the stage for hundreds of steps. A machine that really got
 //! slower, or faster, is followed within `WINDOW / 2 + 1` runs.
 
+use hilo_wire::quantile;
 use std::time::Duration;
 
 /// Every this many skips in a row, the model is tried anyway (so that the estimate follows a
@@ -48,8 +49,8 @@ impl StageCost {
         self.samples[self.next] = per_agent;
         self.next = (self.next + 1) % WINDOW;
         let mut sorted = self.samples;
-        sorted.sort_by(f64::total_cmp);
-        self.median = sorted[WINDOW / 2];
+        quantile::sort(&mut sorted);
+        self.median = quantile::nearest_rank(&sorted, 0.5).unwrap_or(self.median);
     }
 
     /// Starts over from one run that is known to tell the stage's cost now (a run that was tried

@@ -1,5 +1,6 @@
 //! Serving counters and a window of recent step times, for the status reply and periodic logs.
 
+use hilo_wire::quantile;
 use hilo_wire::types::DaemonCounters;
 use std::time::{Duration, Instant};
 use tracing::info;
@@ -76,15 +77,11 @@ impl Stats {
         c.max_batch_sessions = c.max_batch_sessions.max(sessions);
     }
 
-    /// Percentiles `qs` (each 0..=1) of the recent step times, µs (0 before any step); one sort
-    /// for all of them.
+    /// Percentiles `qs` (ascending, each 0..=1) of the recent step times, µs (0 before any
+    /// step), by [`quantile::select`]: linear in the window, no sort.
     pub fn percentiles_us<const N: usize>(&self, qs: [f64; N]) -> [u32; N] {
-        if self.recent_us.is_empty() {
-            return [0; N];
-        }
         let mut v = self.recent_us.clone();
-        v.sort_unstable();
-        qs.map(|q| v[((v.len() - 1) as f64 * q).round() as usize])
+        quantile::select(&mut v, qs).unwrap_or([0; N])
     }
 
     /// The counters as a status reply carries them.

@@ -20,6 +20,7 @@
 pub mod client;
 pub mod kinematics;
 pub mod origin;
+pub mod quantile;
 pub mod rng;
 pub mod service;
 pub mod types;

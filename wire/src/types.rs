@@ -563,28 +563,16 @@ impl Default for StepHeader {
 
 /// Signal code: no signal on this connection.
 pub const SIGNAL_NONE: u8 = 0;
-/// Signal code: red (SUMO `r`, also `s`, `u` treated as red-ish stop).
+/// Signal code: red, stop (also a stop sign's "stop first").
 pub const SIGNAL_RED: u8 = 1;
-/// Signal code: amber (SUMO `y`).
+/// Signal code: amber, stop if it can be done safely.
 pub const SIGNAL_YELLOW: u8 = 2;
-/// Signal code: green with priority (SUMO `G`).
+/// Signal code: green with priority over conflicting traffic.
 pub const SIGNAL_GREEN: u8 = 3;
-/// Signal code: green without priority, yield to conflicting traffic (SUMO `g`).
+/// Signal code: green without priority, yield to conflicting traffic.
 pub const SIGNAL_GREEN_MINOR: u8 = 4;
-/// Signal code: off or blinking (SUMO `o`, `O`): drive with care.
+/// Signal code: off or blinking: drive with care.
 pub const SIGNAL_OFF: u8 = 5;
-
-/// Maps a SUMO signal state character to a `SIGNAL_*` code.
-pub fn signal_from_sumo(c: u8) -> u8 {
-    match c {
-        b'r' | b's' | b'u' => SIGNAL_RED,
-        b'y' => SIGNAL_YELLOW,
-        b'G' => SIGNAL_GREEN,
-        b'g' => SIGNAL_GREEN_MINOR,
-        b'o' | b'O' => SIGNAL_OFF,
-        _ => SIGNAL_NONE,
-    }
-}
 
 /// Agent flag: hilo controls this agent (answer wanted); otherwise it is context only.
 pub const AGENT_CONTROLLED: u32 = 1;
@@ -900,14 +888,5 @@ mod tests {
         assert_eq!(read_str(&buf), "lane_1");
         write_str(&mut buf, "ééééé"); // 10 bytes: cut to 8 = 4 characters
         assert_eq!(read_str(&buf), "éééé");
-    }
-
-    #[test]
-    fn sumo_signal_characters_map_to_codes() {
-        assert_eq!(signal_from_sumo(b'r'), SIGNAL_RED);
-        assert_eq!(signal_from_sumo(b'G'), SIGNAL_GREEN);
-        assert_eq!(signal_from_sumo(b'g'), SIGNAL_GREEN_MINOR);
-        assert_eq!(signal_from_sumo(b'y'), SIGNAL_YELLOW);
-        assert_eq!(signal_from_sumo(b'O'), SIGNAL_OFF);
     }
 }

@@ -500,7 +500,10 @@ impl MapIndex {
         let start = out.len();
         for dx in -r..=r {
             for dy in -r..=r {
-                if let Some(cell) = self.grid.get(&(cx + dx, cy + dy)) {
+                if let Some(cell) = self
+                    .grid
+                    .get(&(cx.saturating_add(dx), cy.saturating_add(dy)))
+                {
                     for &l in cell {
                         if !out[start..].contains(&l) {
                             out.push(l);

@@ -40,7 +40,10 @@ impl AgentGrid {
         let r = (radius / CELL).ceil() as i32;
         for dx in -r..=r {
             for dy in -r..=r {
-                if let Some(cell) = self.cells.get(&(cx + dx, cy + dy)) {
+                if let Some(cell) = self
+                    .cells
+                    .get(&(cx.saturating_add(dx), cy.saturating_add(dy)))
+                {
                     for &j in cell {
                         if j != me {
                             let d = (self.pos[j as usize] - p).norm();
