@@ -180,3 +180,48 @@ fn hilo_bench_writes_the_documented_json_and_counts_the_fallbacks() {
     assert!(b["scenario"].as_str().unwrap().ends_with("grid.sumocfg"));
     assert!(out.join("bench.png").is_file());
 }
+
+#[test]
+fn hilo_soak_samples_both_processes_and_reports_their_growth() {
+    let out = out_dir("soak");
+    let mut cmd = Command::new(bin("hilo-soak"));
+    cmd.current_dir(root())
+        .arg("--scenario")
+        .arg(default_scenario())
+        .arg("--model")
+        .arg(shipped_model("wayformer-command.onnx"))
+        .args(["--steps", "300", "--every-s", "0.2", "--warmup-s", "5"])
+        .arg("--out")
+        .arg(&out)
+        .arg("--bin-dir")
+        .arg(bin("hilod").parent().unwrap());
+    let output = run_with_watchdog(&mut cmd, Duration::from_secs(300));
+    assert!(
+        output.status.success(),
+        "hilo-soak failed:\n{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("soak.json")).unwrap()).unwrap();
+    assert_eq!(report["format"], "hilo.soak.v1");
+    assert_eq!(report["steps"], 300);
+    for process in ["bridge", "daemon"] {
+        let g = &report[process];
+        assert!(
+            report["samples"][process].as_u64().unwrap() >= 3,
+            "{report}"
+        );
+        for at in ["start", "end", "peak"] {
+            assert!(g[at]["rss_kib"].as_u64().unwrap() > 1000, "{process}: {g}");
+            assert!(g[at]["fds"].as_u64().unwrap() >= 3, "{process}: {g}");
+        }
+        assert!(g["peak"]["rss_kib"].as_u64() >= g["end"]["rss_kib"].as_u64());
+    }
+    let csv = std::fs::read_to_string(out.join("soak.csv")).unwrap();
+    assert!(csv.starts_with("process,sim_time_s,rss_kib,fds\n"));
+    assert!(csv.lines().any(|l| l.starts_with("daemon,")), "{csv}");
+    for k in ["late_responses", "missed_responses", "restarts"] {
+        assert!(report[k].is_u64(), "no {k}: {report}");
+    }
+    assert!(report["fallback_fraction"].is_f64(), "{report}");
+}

@@ -4,7 +4,8 @@
 
 use anyhow::{Context, Result, bail};
 use serde::Serialize;
-use std::path::{Path, PathBuf};
+use std::io::Write;
+use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -153,8 +154,15 @@ impl Soak {
             .with_context(|| format!("starting {}", self.hilo_sumo.display()))
     }
 
-    /// Runs the scenario to the end, sampling both processes every `every`.
+    /// Runs the scenario to the end, sampling both processes every `every`; each sample is
+    /// appended to `soak.csv` as it is taken (a run stopped early leaves what it measured).
     pub fn run(&self) -> Result<Samples> {
+        let csv_path = self.out.join("soak.csv");
+        let mut csv = std::io::BufWriter::new(
+            std::fs::File::create(&csv_path)
+                .with_context(|| format!("creating {}", csv_path.display()))?,
+        );
+        writeln!(csv, "process,sim_time_s,rss_kib,fds")?;
         let mut child = self.start()?;
         let bridge = child.id();
         let log = self.out.join("bridge.log");
@@ -174,12 +182,16 @@ impl Soak {
             }
             let t = last_sim_time(&std::fs::read_to_string(&steps_csv).unwrap_or_default());
             if let Some(t) = t {
-                if let Some(u) = usage(bridge) {
-                    samples.bridge.push((t, u));
+                for (name, pid, series) in [
+                    ("bridge", Some(bridge), &mut samples.bridge),
+                    ("daemon", daemon, &mut samples.daemon),
+                ] {
+                    if let Some(u) = pid.and_then(usage) {
+                        series.push((t, u));
+                        writeln!(csv, "{name},{t:.1},{},{}", u.rss_kib, u.fds)?;
+                    }
                 }
-                if let Some(u) = daemon.and_then(usage) {
-                    samples.daemon.push((t, u));
-                }
+                csv.flush()?;
             }
             if started.elapsed() > Duration::from_secs(6 * 3600) {
                 let _ = child.kill();
@@ -188,17 +200,6 @@ impl Soak {
             std::thread::sleep(self.every);
         }
     }
-}
-
-/// Writes the samples as `soak.csv` (process, sim_time, rss_kib, fds).
-pub fn write_csv(path: &Path, samples: &Samples) -> Result<()> {
-    let mut out = String::from("process,sim_time_s,rss_kib,fds\n");
-    for (name, series) in [("bridge", &samples.bridge), ("daemon", &samples.daemon)] {
-        for (t, u) in series {
-            out += &format!("{name},{t:.1},{},{}\n", u.rss_kib, u.fds);
-        }
-    }
-    std::fs::write(path, out).with_context(|| format!("writing {}", path.display()))
 }
 
 #[cfg(test)]

@@ -58,7 +58,6 @@ fn main() -> Result<()> {
     let started = Instant::now();
     let samples = run.run()?;
     let wall_s = started.elapsed().as_secs_f64();
-    soak::write_csv(&args.out.join("soak.csv"), &samples)?;
     let summary: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(args.out.join("run/summary.json"))
             .context("the run wrote no summary.json")?,
