@@ -12,10 +12,12 @@
 //! - [`priority`]: the serving thread's real-time policy, so that the guard gets a core on time.
 #![warn(missing_docs)]
 
+pub mod budget;
 pub mod config;
 pub mod cost;
 pub mod dataset;
 pub mod expert;
+pub mod ladder;
 pub mod motion;
 pub mod parent;
 pub mod planner;
