@@ -208,9 +208,10 @@ pytest: $(VENV)/.train models cotrain-ci
 
 # The criterion benches with a short measurement time: they stay compiling and honest in CI
 # (figures from full runs: README "Benchmarks", docs/ort-tuning.md).
+QUICK_BENCH := --warm-up-time 0.1 --measurement-time 0.3 --sample-size 10 --noplot
 benches: build models
-	$(CARGO) bench --bench featurize --bench planner --bench model --bench request_write -- \
-	  --warm-up-time 0.1 --measurement-time 0.3 --sample-size 10 --noplot
+	$(CARGO) bench -p hilo-daemon --bench featurize --bench planner --bench model -- $(QUICK_BENCH)
+	$(CARGO) bench -p hilo-wire --bench request_write -- $(QUICK_BENCH)
 
 test: lint integration pytest benches
 

@@ -27,7 +27,7 @@ use std::time::{Duration, Instant};
 /// The shipped command-conditioned model.
 const MODEL: &str = concat!(
     env!("CARGO_MANIFEST_DIR"),
-    "/models/onnx/wayformer-command.onnx"
+    "/../models/onnx/wayformer-command.onnx"
 );
 
 /// Batch sizes of the criterion bench.
@@ -399,7 +399,7 @@ fn sweep(lib: &Path) {
 fn main() {
     let Some(lib) = ort_lib() else {
         eprintln!(
-            "benches/model.rs: SKIPPED, nothing measured: ORT_DYLIB_PATH is not set. Point it at \
+            "daemon/benches/model.rs: SKIPPED, nothing measured: ORT_DYLIB_PATH is not set. Point it at \
              ONNX Runtime's shared library (the venv's onnxruntime/capi/libonnxruntime.so.*, or \
              `source /tmp/env.sh`) to run the model bench."
         );
