@@ -49,6 +49,48 @@ impl Parent {
     pub fn pid(&self) -> u32 {
         self.pid
     }
+
+    /// When the watched process is dying (its main thread has exited, the others are still
+    /// going), waits up to `limit` until all of it has ended, so that what it held (the lock of
+    /// its iceoryx2 node, by which others tell a dead node) is released. Returns at once when it
+    /// is alive and well, or gone.
+    pub fn wait_until_it_has_ended(&self, limit: std::time::Duration) {
+        let until = std::time::Instant::now() + limit;
+        while matches!(state(self.pid), Some(State::Dying)) && std::time::Instant::now() < until {
+            std::thread::sleep(std::time::Duration::from_millis(5));
+        }
+    }
+}
+
+/// How a process is, from `/proc`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum State {
+    /// Running (or sleeping, stopped: not exiting).
+    Alive,
+    /// Its main thread is a zombie while some other thread still runs.
+    Dying,
+    /// A zombie with no thread left, waiting to be reaped: it holds nothing any more.
+    Ended,
+}
+
+/// The state of process `pid`; `None` when there is no such process.
+fn state(pid: u32) -> Option<State> {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    let field = |name: &str| {
+        status
+            .lines()
+            .find_map(|l| l.strip_prefix(name))
+            .map(str::trim)
+            .unwrap_or_default()
+            .to_string()
+    };
+    let zombie = field("State:").starts_with(['Z', 'X']);
+    let threads: u32 = field("Threads:").parse().unwrap_or(0);
+    Some(match (zombie, threads) {
+        (false, _) => State::Alive,
+        (true, t) if t > 1 => State::Dying,
+        (true, _) => State::Ended,
+    })
 }
 
 fn parent_pid() -> u32 {
@@ -69,5 +111,36 @@ mod tests {
         assert!(!other.alive());
         let gone = Parent::watch(ppid + 1).unwrap_err();
         assert_eq!((gone.pid, gone.now), (ppid + 1, ppid));
+    }
+
+    #[test]
+    fn a_living_process_is_alive_and_a_reaped_one_is_gone() {
+        assert_eq!(state(std::process::id()), Some(State::Alive));
+        let mut child = std::process::Command::new("true").spawn().unwrap();
+        child.wait().unwrap();
+        assert_eq!(state(child.id()), None);
+        // Waiting for a living process returns at once.
+        let t = std::time::Instant::now();
+        Parent {
+            pid: std::process::id(),
+        }
+        .wait_until_it_has_ended(std::time::Duration::from_secs(5));
+        assert!(t.elapsed() < std::time::Duration::from_secs(1));
+    }
+
+    #[test]
+    fn an_exited_child_not_yet_reaped_has_ended() {
+        let mut child = std::process::Command::new("true").spawn().unwrap();
+        let pid = child.id();
+        let until = std::time::Instant::now() + std::time::Duration::from_secs(10);
+        while state(pid) != Some(State::Ended) {
+            assert!(
+                std::time::Instant::now() < until,
+                "watchdog: {:?}",
+                state(pid)
+            );
+            std::thread::sleep(std::time::Duration::from_millis(5));
+        }
+        child.wait().unwrap();
     }
 }

@@ -360,8 +360,13 @@ impl Server {
         })
     }
 
-    /// Removes what dead processes (a killed bridge) left in shared memory.
+    /// Removes what dead processes (a killed bridge) left in shared memory. A parent whose death
+    /// ends hilod may still be dying when its signal arrives: its node is cleaned once it has
+    /// ended.
     fn clean_up_after_the_dead(&self) {
+        if let Some(p) = self.parent {
+            p.wait_until_it_has_ended(Duration::from_secs(2));
+        }
         let cleaned = self.node.try_cleanup_dead_nodes();
         debug!(?cleaned, "cleaned up dead nodes");
     }
