@@ -7,7 +7,7 @@
 //! Needs ONNX Runtime: `ORT_DYLIB_PATH` names the library (`source /tmp/env.sh`, or the venv's
 //! `onnxruntime/capi/libonnxruntime.so.*`). Without it the bench says so and runs nothing.
 //!
-//! `HILO_ORT_SWEEP=1 cargo bench --bench model` runs the ONNX Runtime tuning sweep of
+//! `HILO_ORT_SWEEP=1 cargo bench -p hilo-daemon --bench model` runs the ONNX Runtime tuning sweep of
 //! `docs/ort-tuning.md` instead: p50 / p99 of a run per session setting at B = 300, B = 1000
 //! and batch sizes varying step to step, printed as a Markdown table (`HILO_ORT_SWEEP_ROUNDS`,
 //! default 2, repeats the whole sweep; `HILO_ORT_SWEEP_CONFIGS=0,7,8` runs only those
