@@ -72,24 +72,6 @@ fn signal(pid: u32, signal: &str) {
     assert!(ok, "kill {signal} {pid} failed");
 }
 
-/// Rows of a CSV file: header and cells.
-fn csv_rows(path: &std::path::Path) -> (Vec<String>, Vec<Vec<String>>) {
-    let text = std::fs::read_to_string(path).unwrap();
-    let mut lines = text.lines();
-    let split = |l: &str| l.split(',').map(str::to_string).collect::<Vec<_>>();
-    let header = split(lines.next().expect("a header line"));
-    (header, lines.map(split).collect())
-}
-
-/// The values of column `name` as numbers.
-fn column(header: &[String], rows: &[Vec<String>], name: &str) -> Vec<f64> {
-    let k = header
-        .iter()
-        .position(|h| h == name)
-        .unwrap_or_else(|| panic!("no column {name} in {header:?}"));
-    rows.iter().map(|r| r[k].parse().unwrap()).collect()
-}
-
 #[test]
 fn a_daemon_the_bridge_started_is_restarted_when_it_is_killed() {
     let _serial = one_at_a_time();
@@ -134,9 +116,9 @@ fn a_daemon_the_bridge_started_is_restarted_when_it_is_killed() {
     // The model drove before the kill and drives again within 10 steps of the first answer
     // of the new daemon.
     let (h, rows) = csv_rows(&run.join("steps.csv"));
-    let answered = column(&h, &rows, "answered");
-    let model = column(&h, &rows, "model");
-    let controlled = column(&h, &rows, "controlled");
+    let answered = numbers(&h, &rows, "answered");
+    let model = numbers(&h, &rows, "model");
+    let controlled = numbers(&h, &rows, "controlled");
     let gap = answered
         .iter()
         .position(|a| *a == 0.0)
@@ -145,19 +127,7 @@ fn a_daemon_the_bridge_started_is_restarted_when_it_is_killed() {
         model[..gap].iter().sum::<f64>() > 0.0,
         "the model drove before the kill"
     );
-    let back = gap
-        + answered[gap..]
-            .iter()
-            .position(|a| *a == 1.0)
-            .expect("answered again after the restart");
-    let serving = (back..(back + 10).min(rows.len()))
-        .find(|&k| controlled[k] > 0.0 && model[k] == controlled[k]);
-    assert!(
-        serving.is_some(),
-        "the model did not drive every controlled vehicle within 10 steps of step {back}: model {:?} of {:?}",
-        &model[back..(back + 10).min(rows.len())],
-        &controlled[back..(back + 10).min(rows.len())]
-    );
+    assert_model_back_within_10_steps(&answered, &model, &controlled);
 }
 
 #[test]
@@ -253,6 +223,24 @@ fn recoveries(answered: &[f64]) -> Vec<usize> {
         .collect()
 }
 
+/// After each recovery (see [`recoveries`]; there must be one) the model drives every
+/// controlled vehicle on some step within 10 steps.
+fn assert_model_back_within_10_steps(answered: &[f64], model: &[f64], controlled: &[f64]) {
+    let back = recoveries(answered);
+    assert!(!back.is_empty(), "no step went unanswered");
+    for &k in &back {
+        let window = k..(k + 10).min(answered.len());
+        assert!(
+            window
+                .clone()
+                .any(|j| controlled[j] > 0.0 && model[j] == controlled[j]),
+            "the model did not drive every controlled vehicle within 10 steps of step {k}: model {:?} of {:?}",
+            &model[window.clone()],
+            &controlled[window]
+        );
+    }
+}
+
 /// Checks a finished run that met faults: every step accounted for, no vehicle lost, and the
 /// model driving every controlled vehicle again within 10 steps of each recovery. Returns the
 /// summary.
@@ -275,7 +263,7 @@ fn check_recovered_run(run: &std::path::Path, steps: u64) -> serde_json::Value {
         "each late step's answer arrived late or never: {d}"
     );
     let (h, rows) = csv_rows(&run.join("steps.csv"));
-    let answered = column(&h, &rows, "answered");
+    let answered = numbers(&h, &rows, "answered");
     assert_eq!(answered.iter().sum::<f64>() as u64, n("answered"));
     // No vehicle lost: SUMO teleported none away (a jam, a contact or a lost lane would).
     let sumo_log = std::fs::read_to_string(run.join("sumo/sumo.log")).unwrap();
@@ -287,21 +275,9 @@ fn check_recovered_run(run: &std::path::Path, steps: u64) -> serde_json::Value {
         teleports.is_empty(),
         "SUMO teleported vehicles: {teleports:#?}"
     );
-    let model = column(&h, &rows, "model");
-    let controlled = column(&h, &rows, "controlled");
-    let back = recoveries(&answered);
-    assert!(!back.is_empty(), "no step went unanswered");
-    for &k in &back {
-        let window = k..(k + 10).min(rows.len());
-        assert!(
-            window
-                .clone()
-                .any(|j| controlled[j] > 0.0 && model[j] == controlled[j]),
-            "the model did not drive every controlled vehicle within 10 steps of step {k}: model {:?} of {:?}",
-            &model[window.clone()],
-            &controlled[window]
-        );
-    }
+    let model = numbers(&h, &rows, "model");
+    let controlled = numbers(&h, &rows, "controlled");
+    assert_model_back_within_10_steps(&answered, &model, &controlled);
     s
 }
 
@@ -483,7 +459,7 @@ fn sumo_s_drivers_take_over_from_a_killed_daemon_without_contact() {
     let status = wait_with_watchdog(&mut bridge, Duration::from_secs(600));
     assert!(status.success(), "the bridge failed");
     let (h, rows) = csv_rows(&run.join("steps.csv"));
-    let answered = column(&h, &rows, "answered");
+    let answered = numbers(&h, &rows, "answered");
     let kill = answered
         .iter()
         .position(|a| *a == 0.0)
@@ -498,7 +474,7 @@ fn sumo_s_drivers_take_over_from_a_killed_daemon_without_contact() {
         rows.len() - kill
     );
     let (ch, contacts) = csv_rows(&run.join("collisions.csv"));
-    let step = column(&ch, &contacts, "step");
+    let step = numbers(&ch, &contacts, "step");
     let after: Vec<f64> = step
         .iter()
         .filter(|s| **s >= kill as f64)

@@ -16,7 +16,6 @@ use crate::python::{self, PythonError};
 use crate::scenario::ScenarioError;
 use crate::scene::{Scene, sumo_angle};
 use crate::selection::{SelectionError, Selector};
-use crate::spawn::SpawnError;
 use crate::summary::{
     BridgeSplit, CollisionParty, DaemonSummary, Percentiles, StepCsv, StepRow, Summary,
     SummaryError, VehicleCounts, write_collisions,
@@ -68,28 +67,15 @@ pub enum RunError {
     /// The daemon connection failed.
     #[error(transparent)]
     Client(#[from] ClientError),
-    /// The daemon could not be started.
+    /// No session with a daemon: none answered and none could be started, or none can be used.
     #[error(transparent)]
-    Spawn(#[from] SpawnError),
-    /// No daemon answered and starting one is disabled, or none can be used.
-    #[error("{0}")]
-    NoDaemon(String),
+    Daemon(#[from] DaemonError),
     /// The bridge's iceoryx2 node could not be created.
     #[error("cannot create the iceoryx2 node: {0}")]
     Node(String),
     /// A result file could not be written.
     #[error(transparent)]
     Summary(#[from] SummaryError),
-}
-
-impl From<DaemonError> for RunError {
-    fn from(e: DaemonError) -> Self {
-        match e {
-            DaemonError::Client(e) => Self::Client(e),
-            DaemonError::Spawn(e) => Self::Spawn(e),
-            DaemonError::NoDaemon(why) => Self::NoDaemon(why),
-        }
-    }
 }
 
 /// What a finished run produced.
@@ -775,9 +761,10 @@ fn controller_name(
         return Ok(controller);
     }
     if !daemon.is_some_and(Daemon::started_here) {
-        return Err(RunError::NoDaemon(
+        return Err(DaemonError::NoDaemon(
             "record mode needs a hilod of its own, but one already answers on its prefix".into(),
-        ));
+        )
+        .into());
     }
     Ok(if drive {
         tracing::info!("recording: {controller} drives; hilod writes the data");

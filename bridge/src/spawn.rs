@@ -217,6 +217,29 @@ impl Drop for DaemonProcess {
     }
 }
 
+/// A fake `hilod` for tests: a shell script in `dir` running `body`, and the configuration that
+/// starts it with its log in `dir`.
+#[cfg(test)]
+pub(crate) fn fake_daemon(dir: &Path, body: &str) -> SpawnConfig {
+    std::fs::create_dir_all(dir).unwrap();
+    let hilod = dir.join("hilod");
+    std::fs::write(&hilod, format!("#!/bin/sh\n{body}\n")).unwrap();
+    Command::new("chmod")
+        .arg("+x")
+        .arg(&hilod)
+        .status()
+        .unwrap();
+    SpawnConfig {
+        hilod,
+        service_prefix: "t".into(),
+        budget_ms: 40,
+        model: None,
+        ort_lib: None,
+        log: dir.join("hilod.log"),
+        extra_args: Vec::new(),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -225,12 +248,10 @@ mod tests {
     fn a_missing_executable_is_reported_with_a_hint() {
         let cfg = SpawnConfig {
             hilod: PathBuf::from("/nonexistent/hilod"),
-            service_prefix: "t".into(),
-            budget_ms: 40,
-            model: None,
-            ort_lib: None,
-            log: std::env::temp_dir().join("hilo-bridge-spawn-test.log"),
-            extra_args: Vec::new(),
+            ..fake_daemon(
+                &std::env::temp_dir().join("hilo-bridge-spawn-missing"),
+                "exit 0",
+            )
         };
         let e = DaemonProcess::spawn(&cfg).unwrap_err();
         assert!(matches!(e, SpawnError::NotFound(_)));
@@ -240,23 +261,7 @@ mod tests {
     #[test]
     fn a_daemon_that_dies_at_once_is_reported_with_its_log() {
         let dir = std::env::temp_dir().join(format!("hilo-bridge-spawn-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let fake = dir.join("hilod");
-        std::fs::write(&fake, "#!/bin/sh\necho \"bad flag $1\" >&2\nexit 3\n").unwrap();
-        std::process::Command::new("chmod")
-            .arg("+x")
-            .arg(&fake)
-            .status()
-            .unwrap();
-        let cfg = SpawnConfig {
-            hilod: fake,
-            service_prefix: "t".into(),
-            budget_ms: 40,
-            model: None,
-            ort_lib: None,
-            log: dir.join("hilod.log"),
-            extra_args: Vec::new(),
-        };
+        let cfg = fake_daemon(&dir, "echo \"bad flag $1\" >&2\nexit 3");
         let mut d = DaemonProcess::spawn(&cfg).unwrap();
         let deadline = Instant::now() + Duration::from_secs(10);
         let err = loop {

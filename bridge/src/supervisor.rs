@@ -194,7 +194,7 @@ impl Supervisor {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use std::path::PathBuf;
+    use crate::spawn::fake_daemon;
 
     #[test]
     fn the_backoff_doubles_up_to_its_limit_and_starts_over_after_a_stable_daemon() {
@@ -210,31 +210,11 @@ mod tests {
         assert_eq!(b.after_exit(quick), FIRST_BACKOFF * 2);
     }
 
-    fn script(dir: &std::path::Path, body: &str) -> PathBuf {
-        std::fs::create_dir_all(dir).unwrap();
-        let path = dir.join("hilod");
-        std::fs::write(&path, format!("#!/bin/sh\n{body}\n")).unwrap();
-        std::process::Command::new("chmod")
-            .arg("+x")
-            .arg(&path)
-            .status()
-            .unwrap();
-        path
-    }
-
     #[test]
     fn a_daemon_that_exits_is_reaped_and_started_again_after_the_backoff() {
         let dir = std::env::temp_dir().join(format!("hilo-supervisor-{}", std::process::id()));
         // Each start appends a line to its log and exits at once.
-        let cfg = SpawnConfig {
-            hilod: script(&dir, "echo started; exit 7"),
-            service_prefix: "t".into(),
-            budget_ms: 40,
-            model: None,
-            ort_lib: None,
-            log: dir.join("hilod.log"),
-            extra_args: Vec::new(),
-        };
+        let cfg = fake_daemon(&dir, "echo started; exit 7");
         let first = DaemonProcess::spawn(&cfg).unwrap();
         let mut s = Supervisor::new(cfg, first, true);
         let deadline = Instant::now() + Duration::from_secs(20);
@@ -272,15 +252,7 @@ mod tests {
     #[test]
     fn a_daemon_not_to_be_restarted_is_reaped_and_left_gone() {
         let dir = std::env::temp_dir().join(format!("hilo-supervisor-gone-{}", std::process::id()));
-        let cfg = SpawnConfig {
-            hilod: script(&dir, "exit 0"),
-            service_prefix: "t".into(),
-            budget_ms: 40,
-            model: None,
-            ort_lib: None,
-            log: dir.join("hilod.log"),
-            extra_args: Vec::new(),
-        };
+        let cfg = fake_daemon(&dir, "exit 0");
         let first = DaemonProcess::spawn(&cfg).unwrap();
         let mut s = Supervisor::new(cfg, first, false);
         let deadline = Instant::now() + Duration::from_secs(20);

@@ -118,6 +118,29 @@ pub fn last_sim_time(csv: &str) -> Option<f64> {
         .find_map(|l| l.split(',').nth(k)?.parse().ok())
 }
 
+/// The header line and the last few KiB of a growing CSV file, as one text (the file is read at
+/// its two ends only, however long the run has made it).
+fn head_and_tail(path: &std::path::Path) -> Option<String> {
+    use std::io::{BufRead, Read, Seek, SeekFrom};
+    const TAIL: u64 = 4096;
+    let mut f = std::io::BufReader::new(std::fs::File::open(path).ok()?);
+    let mut header = String::new();
+    f.read_line(&mut header).ok()?;
+    let len = f.get_ref().metadata().ok()?.len();
+    let from = len.saturating_sub(TAIL).max(header.len() as u64);
+    f.seek(SeekFrom::Start(from)).ok()?;
+    let mut tail = Vec::new();
+    f.read_to_end(&mut tail).ok()?;
+    let tail = String::from_utf8_lossy(&tail);
+    // From the first whole line of the tail on (unless the tail starts right after the header).
+    let lines = if from == header.len() as u64 {
+        &tail[..]
+    } else {
+        tail.split_once('\n').map_or("", |(_, rest)| rest)
+    };
+    Some(format!("{header}{lines}"))
+}
+
 /// The pid in the bridge's `started hilod (pid N)` log line.
 pub fn daemon_pid(log: &str) -> Option<u32> {
     log.split("started hilod (pid ")
@@ -180,7 +203,7 @@ impl Soak {
             if daemon.is_none() {
                 daemon = daemon_pid(&std::fs::read_to_string(&log).unwrap_or_default());
             }
-            let t = last_sim_time(&std::fs::read_to_string(&steps_csv).unwrap_or_default());
+            let t = head_and_tail(&steps_csv).and_then(|text| last_sim_time(&text));
             if let Some(t) = t {
                 for (name, pid, series) in [
                     ("bridge", Some(bridge), &mut samples.bridge),
@@ -243,6 +266,21 @@ mod tests {
         let csv = "step,sim_time,vehicles\n0,0.0,3\n1,0.1,3\n2,0.2,4\n3,0.";
         assert_eq!(last_sim_time(csv), Some(0.2));
         assert_eq!(last_sim_time(""), None);
+        let dir = std::env::temp_dir().join(format!("hilo-soak-csv-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("steps.csv");
+        let mut long = String::from("step,sim_time,vehicles\n");
+        for k in 0..5000 {
+            long += &format!("{k},{:.1},{}\n", k as f64 * 0.1, k % 7);
+        }
+        long += "5000,500.";
+        std::fs::write(&path, &long).unwrap();
+        let text = head_and_tail(&path).unwrap();
+        assert!(text.len() < 5000, "{} bytes read", text.len());
+        assert_eq!(last_sim_time(&text), Some(499.9));
+        std::fs::write(&path, csv).unwrap();
+        assert_eq!(last_sim_time(&head_and_tail(&path).unwrap()), Some(0.2));
+        std::fs::remove_dir_all(&dir).unwrap();
         let log = "INFO map: …\nINFO started hilod (pid 4242), log out/hilod.log\n";
         assert_eq!(daemon_pid(log), Some(4242));
         assert_eq!(daemon_pid("INFO nothing"), None);

@@ -316,3 +316,28 @@ impl Npy {
             .collect()
     }
 }
+
+/// Rows of a CSV file (`steps.csv`, `collisions.csv`): header and cells.
+pub fn csv_rows(path: &Path) -> (Vec<String>, Vec<Vec<String>>) {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let mut lines = text.lines();
+    let header: Vec<String> = lines.next().unwrap().split(',').map(String::from).collect();
+    let rows = lines
+        .map(|l| l.split(',').map(String::from).collect())
+        .collect();
+    (header, rows)
+}
+
+/// The index of column `name`.
+pub fn column(header: &[String], name: &str) -> usize {
+    header
+        .iter()
+        .position(|h| h == name)
+        .unwrap_or_else(|| panic!("no column {name} in {header:?}"))
+}
+
+/// The values of column `name` as numbers.
+pub fn numbers(header: &[String], rows: &[Vec<String>], name: &str) -> Vec<f64> {
+    let k = column(header, name);
+    rows.iter().map(|r| r[k].parse().unwrap()).collect()
+}
