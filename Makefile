@@ -194,15 +194,15 @@ lint: $(VENV)/.runtime
 
 # Unit and integration tests (real hilod, real hilo-sumo, real SUMO, real shared memory).
 integration: build $(SCENARIO) models
-	rm -rf build/recorded
+	rm -rf build/dumped-inputs
 	HILO_BIN_DIR=$(abspath $(BIN)) HILO_SCENARIO=$(abspath $(SCENARIO)) HILO_MODELS=$(abspath $(MODELS)) \
-	HILO_RECORD_DIR=$(abspath build/recorded) HILO_DATASET_DIR=$(abspath build/dataset-ci) \
+	HILO_DUMP_DIR=$(abspath build/dumped-inputs) HILO_DATASET_DIR=$(abspath build/dataset-ci) \
 	$(CARGO) test --release --workspace -- --test-threads 2
 
 # Python tests, on the inputs and the small dataset the integration tests recorded: parity on
 # real inputs, and the tiny training configuration (loss falls, export, parity).
 pytest: $(VENV)/.train models cotrain-ci
-	HILO_RECORDED_INPUTS=$(abspath build/recorded) HILO_DATASET=$(abspath build/dataset-ci) \
+	HILO_DUMPED_INPUTS=$(abspath build/dumped-inputs) HILO_DATASET=$(abspath build/dataset-ci) \
 	HILO_COTRAIN_REPORT=$(abspath $(COTRAIN_CI)/run/report.json) \
 	$(PY) -m pytest models/tests scripts -q
 

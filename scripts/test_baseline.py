@@ -164,7 +164,7 @@ def test_match_ranked_accepts_only_reorderings_within_equal_keys():
 # ---- (a) parity -------------------------------------------------------------------------------
 
 
-def test_numpy_features_reproduce_hilods_recorded_inputs(recording, observed):
+def test_numpy_features_reproduce_hilods_dumped_inputs(recording, observed):
     manifest, data = recording
     _, dump = observed
     stats = {"scenes": 0, "rows": 0, "nbr_rows_stable": 0, "map_rows_stable": 0, "nbr_tied": 0, "map_tied": 0,
@@ -233,7 +233,7 @@ def test_numpy_features_reproduce_hilods_recorded_inputs(recording, observed):
 
 def test_the_model_gives_the_same_controls_on_the_baselines_features(recording, observed):
     """End to end: the ONNX model run on the baseline's tensors (with hilod's commands, which the
-    baseline ports only in part) gives the controls it gives on hilod's recorded tensors.
+    baseline ports only in part) gives the controls it gives on hilod's dumped tensors.
 
     Left out: agents that see other polylines or neighbours than hilod's (the parity test checks
     that those differ only inside a group of exactly equal distances cut at M or K: the daemon's

@@ -294,15 +294,17 @@ fn bad_requests_from_one_client_get_errors_while_a_real_bridge_goes_on() {
 }
 
 #[test]
-fn an_exported_model_drives_sumo_through_the_daemon_and_its_inputs_are_recorded() {
+fn an_exported_model_drives_sumo_through_the_daemon_and_its_inputs_are_dumped() {
     let out = out_dir("closed-loop-model");
     let p = prefix("model-loop");
-    // The recorded inputs are the real ones the Python parity test checks (HILO_RECORDED_INPUTS).
-    let rec = std::env::var_os("HILO_RECORD_DIR")
-        .map_or_else(|| root().join("build/recorded"), std::path::PathBuf::from);
+    // The dumped inputs are the real ones the Python parity test checks (HILO_DUMPED_INPUTS).
+    let rec = std::env::var_os("HILO_DUMP_DIR").map_or_else(
+        || root().join("build/dumped-inputs"),
+        std::path::PathBuf::from,
+    );
     let _ = std::fs::remove_dir_all(&rec);
     let model = model("wayformer-untrained.onnx");
-    let _d = Daemon::recording(&p, &model, &rec, 50, &[], &out.join("hilod.log"));
+    let _d = Daemon::dumping_inputs(&p, &model, &rec, 50, &[], &out.join("hilod.log"));
     let run_dir = out.join("run");
     let run = run_with_watchdog(
         bridge(&p, &default_scenario(), 300, &run_dir).arg("--no-spawn"),
@@ -326,10 +328,10 @@ fn an_exported_model_drives_sumo_through_the_daemon_and_its_inputs_are_recorded(
         model_answers > 1000,
         "the model answered the controlled vehicles: {s}"
     );
-    let recorded = std::fs::read_dir(&rec).unwrap().count();
+    let dumped = std::fs::read_dir(&rec).unwrap().count();
     assert!(
-        recorded >= 5,
-        "expected a recording every 50 steps, found {recorded} in {}",
+        dumped >= 5,
+        "expected a dump every 50 steps, found {dumped} in {}",
         rec.display()
     );
 }

@@ -1,5 +1,5 @@
 //! ONNX models in a real `hilod`: an exported model answers steps through ONNX Runtime and its
-//! inputs can be recorded; a model with the wrong schema is refused with a message that names
+//! inputs can be dumped; a model with the wrong schema is refused with a message that names
 //! the mismatch.
 
 mod common;
@@ -19,12 +19,12 @@ fn road() -> Vec<MapElement> {
 }
 
 #[test]
-fn an_exported_model_answers_every_controlled_agent_and_records_its_inputs() {
+fn an_exported_model_answers_every_controlled_agent_and_dumps_its_inputs() {
     let p = prefix("model");
     let dir = out_dir("models-answer");
-    let rec = dir.join("recorded");
+    let rec = dir.join("dumped");
     let model = model("wayformer-untrained.onnx");
-    let _d = Daemon::recording(
+    let _d = Daemon::dumping_inputs(
         &p,
         &model,
         &rec,
@@ -87,7 +87,7 @@ fn an_exported_model_answers_every_controlled_agent_and_records_its_inputs() {
         );
         assert!(r.times.motion_us > 0 && r.times.featurize_us > 0);
     }
-    // Steps 2, 4, 6 recorded with every schema input and the model's output.
+    // Steps 2, 4, 6 dumped with every schema input and the model's output.
     let mut steps: Vec<_> = std::fs::read_dir(&rec)
         .unwrap()
         .map(|e| e.unwrap().file_name())

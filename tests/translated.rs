@@ -1,7 +1,7 @@
 //! A network far from (0, 0): the default scenario moved by (+450 km, +5600 km), where UTM
 //! coordinates lie and f32 world coordinates resolve only 0.5 m, drives exactly as the original.
 //! Both run closed loop with the shipped model through real hilod, SUMO and shared memory; the
-//! daemon records its model inputs and outputs, which must match, and so must the metrics.
+//! daemon dumps its model inputs and outputs, which must match, and so must the metrics.
 
 mod common;
 
@@ -15,7 +15,7 @@ use std::time::Duration;
 const DX: i64 = 450_000;
 const DY: i64 = 5_600_000;
 const STEPS: u64 = 300;
-const RECORD_EVERY: u64 = 25;
+const DUMP_EVERY: u64 = 25;
 /// The summary's closed-loop metrics, which must agree.
 const METRICS: [&str; 6] = [
     "km_driven",
@@ -37,16 +37,16 @@ fn python() -> PathBuf {
 /// answers never depends on the machine's speed and both runs see the model answer alike.
 const BUDGET_MS: &str = "1000";
 
-/// Runs `scenario` closed loop with its own hilod recording inputs under `out/inputs`.
+/// Runs `scenario` closed loop with its own hilod dumping its inputs under `out/inputs`.
 fn drive(test: &str, scenario: &Path, out: &Path) -> serde_json::Value {
     let p = prefix(test);
     std::fs::create_dir_all(out).unwrap();
     let inputs = out.join("inputs");
-    let _daemon = Daemon::recording(
+    let _daemon = Daemon::dumping_inputs(
         &p,
         &shipped_model("wayformer-command.onnx"),
         &inputs,
-        RECORD_EVERY,
+        DUMP_EVERY,
         &["--budget-ms", BUDGET_MS],
         &out.join("hilod.log"),
     );
@@ -65,7 +65,7 @@ fn drive(test: &str, scenario: &Path, out: &Path) -> serde_json::Value {
     summary(&out.join("run"))
 }
 
-/// The recorded step folders under `dir`.
+/// The dumped step folders under `dir`.
 fn steps(dir: &Path) -> BTreeSet<String> {
     std::fs::read_dir(dir)
         .unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
@@ -113,15 +113,11 @@ fn a_network_moved_to_utm_coordinates_gives_the_same_features_controls_and_metri
         "{log}"
     );
 
-    let recorded = steps(&out.join("home/inputs"));
-    assert!(
-        recorded.len() >= 10,
-        "only {} steps recorded",
-        recorded.len()
-    );
-    assert_eq!(recorded, steps(&out.join("far/inputs")));
+    let dumped = steps(&out.join("home/inputs"));
+    assert!(dumped.len() >= 10, "only {} steps dumped", dumped.len());
+    assert_eq!(dumped, steps(&out.join("far/inputs")));
     let (mut features, mut controls) = (0.0f32, 0.0f32);
-    for step in &recorded {
+    for step in &dumped {
         let (a, b) = (
             out.join("home/inputs").join(step),
             out.join("far/inputs").join(step),

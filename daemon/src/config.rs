@@ -58,12 +58,12 @@ pub struct Args {
     /// own run passes its pid: no orphaned daemon outlives it).
     #[arg(long, value_name = "PID")]
     pub exit_with_parent: Option<u32>,
-    /// Write model inputs of steps flagged `STEP_RECORD` under this folder (as .npy).
+    /// Write model inputs of steps flagged `STEP_DUMP` under this folder (as .npy).
     #[arg(long)]
-    pub record_inputs: Option<PathBuf>,
-    /// With `--record-inputs`, also record every N-th step of every session (0 = only flagged steps).
+    pub dump_inputs: Option<PathBuf>,
+    /// With `--dump-inputs`, also dump every N-th step of every session (0 = only flagged steps).
     #[arg(long, default_value_t = 0)]
-    pub record_every: u64,
+    pub dump_every: u64,
     /// No safety shield over the motion model (by default its acceleration is capped where the
     /// vehicle is faster than it may be to still stop behind a leader, a red light or a give-way
     /// point; see `expert::shield`).
@@ -124,10 +124,10 @@ pub struct Config {
     pub session_timeout: Duration,
     /// Exit when this process, hilod's parent, is gone.
     pub exit_with_parent: Option<u32>,
-    /// Where to record inputs.
-    pub record_inputs: Option<PathBuf>,
-    /// Record every N-th step too (0 = only flagged steps).
-    pub record_every: u64,
+    /// Where to dump model inputs.
+    pub dump_inputs: Option<PathBuf>,
+    /// Dump every N-th step too (0 = only flagged steps).
+    pub dump_every: u64,
     /// Record mode.
     pub dataset: Option<crate::dataset::DatasetConfig>,
     /// Cap the model's acceleration with the safety shield.
@@ -183,8 +183,8 @@ impl Args {
             max_sessions: self.max_sessions,
             session_timeout: Duration::from_secs_f64(self.session_timeout_s),
             exit_with_parent: self.exit_with_parent,
-            record_inputs: self.record_inputs.clone(),
-            record_every: self.record_every,
+            dump_inputs: self.dump_inputs.clone(),
+            dump_every: self.dump_every,
             shield: !self.no_shield,
             dataset: self
                 .record_dataset

@@ -5,8 +5,8 @@
 //! controls that reproduce them through the bicycle model) and its hindsight command, and the scene
 //! joins the session's current shard. Format: `docs/dataset.md` (`hilo.dataset.v1`).
 
+use crate::npy::{npy_bytes, write_file};
 use crate::planner::hindsight::{self, FutureState};
-use crate::record::{npy_bytes, write_file};
 use crate::scene::featurizer::{FeatureBatch, Frame};
 use crate::scene::map::MapIndex;
 use crate::scene::path::Path;

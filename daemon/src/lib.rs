@@ -5,7 +5,9 @@
 //! - [`planner`]: ordering H, dependency levels and the command policy (rule-based for now);
 //! - [`motion`]: the ONNX motion model behind the [`motion::MotionModel`] seam, on its own thread;
 //! - [`expert`]: the rule-based expert (car following + Stanley steering) and the safety shield, last rung of the fallback ladder;
-//! - [`server`]: the serving loop, batching and the budget guard;
+//! - [`server`]: the serving loop, which wires the stages;
+//! - [`queue`]: every session's pending step and the batch window;
+//! - [`budget`]: a batch's deadlines; [`ladder`]: the fallback ladder;
 //! - [`cost`]: what each stage costs per agent lately, robust to a stall, for the budget guard;
 //! - [`dataset`]: record mode, the training data written by the daemon itself;
 //! - [`parent`]: a daemon started by another process ends with it;
@@ -19,12 +21,13 @@ pub mod dataset;
 pub mod expert;
 pub mod ladder;
 pub mod motion;
+pub mod npy;
 pub mod parent;
 pub mod planner;
 pub mod priority;
 #[cfg(test)]
 mod proptests;
-pub mod record;
+pub mod queue;
 pub mod scene;
 pub mod schema;
 pub mod server;

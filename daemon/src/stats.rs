@@ -48,7 +48,7 @@ impl Stats {
     }
 
     /// Counts one answered step that took `total` from arrival to send.
-    pub fn record_step(&mut self, total: Duration, tally: &Tally, has_model: bool) {
+    pub fn count_step(&mut self, total: Duration, tally: &Tally, has_model: bool) {
         let c = &mut self.counters;
         c.steps += 1;
         c.has_model = has_model as u32;
@@ -69,7 +69,7 @@ impl Stats {
     }
 
     /// Counts one batch of `sessions` sessions.
-    pub fn record_batch(&mut self, sessions: u32) {
+    pub fn count_batch(&mut self, sessions: u32) {
         let c = &mut self.counters;
         if sessions > 1 {
             c.multi_session_batches += 1;

@@ -87,6 +87,8 @@ pub struct Soak {
     pub scenario: PathBuf,
     /// The model hilod serves.
     pub model: PathBuf,
+    /// Which vehicles hilo drives, as `hilo-sumo run --control` takes it.
+    pub control: String,
     /// Steps (36,000 at 0.1 s: one simulated hour).
     pub steps: u64,
     /// Wall time between samples.
@@ -158,7 +160,7 @@ impl Soak {
         let log = std::fs::File::create(self.out.join("bridge.log"))?;
         Command::new(&self.hilo_sumo)
             .arg("run")
-            .args(["--control", "all", "--no-progress"])
+            .args(["--control", &self.control, "--no-progress"])
             .arg("--scenario")
             .arg(&self.scenario)
             .arg("--steps")

@@ -6,7 +6,7 @@
 The torch model is rebuilt from --checkpoint, or from --seed (variant from the
 ONNX metadata, config from its doc_string), or, with neither, from the
 provenance the export wrote into the ONNX doc_string (untrained exports only).
---inputs DIR holds the daemon's recorded inputs (step_<session>_<step>/*.npy), or is a
+--inputs DIR holds the daemon's dumped inputs (step_<session>_<step>/*.npy), or is a
 recorded-data shard (shards/shard_NNNNN) or dataset folder, whose scenes are checked one
 by one (at most --max-scenes); without it, seeded synthetic batches are used. Exit
 status 0 iff every batch's max |torch - onnxruntime| <= tol.
@@ -28,7 +28,7 @@ from . import schema
 from .checkpoint import CheckpointError, load_checkpoint, model_from_provenance
 from .config import WayformerConfig
 from .onnx_io import ort_session, run_session
-from .recorded import RecordedInputError, load_recorded
+from .model_inputs import InputsError, load_inputs
 from .synthetic import synthetic_inputs
 from .wayformer import Wayformer, build_model
 
@@ -106,7 +106,7 @@ def run_parity(
     if inputs_dir is not None:
         return [
             compare(model, sess, step.inputs, step.name, step.controls)
-            for step in load_recorded(inputs_dir, model.variant, max_scenes)
+            for step in load_inputs(inputs_dir, model.variant, max_scenes)
         ]
     return [
         compare(model, sess, synthetic_inputs(b, model.variant, seed=b), f"synthetic B={b}")
@@ -123,7 +123,7 @@ def _parser() -> argparse.ArgumentParser:
     src.add_argument("--checkpoint-or-seed", dest="checkpoint_or_seed",
                      help="an integer seed or a checkpoint path")
     p.add_argument("--inputs", type=Path,
-                   help="recorded inputs DIR (step_<session>_<step>/*.npy), or a dataset shard/folder")
+                   help="dumped inputs DIR (step_<session>_<step>/*.npy), or a dataset shard/folder")
     p.add_argument("--max-scenes", type=int, help="scenes of a dataset shard/folder to check at most")
     p.add_argument("--synthetic", default="1,7,300", help="batch sizes without --inputs")
     p.add_argument("--tol", type=float, default=DEFAULT_TOL, help="max abs difference allowed")
@@ -143,7 +143,7 @@ def main(argv: list[str] | None = None) -> int:
         model = rebuild_torch_model(args.onnx, checkpoint, seed)
         batches = tuple(int(b) for b in args.synthetic.split(",") if b)
         results = run_parity(args.onnx, model, args.inputs, batches, args.threads, args.max_scenes)
-    except (ParityError, CheckpointError, RecordedInputError) as err:
+    except (ParityError, CheckpointError, InputsError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     worst = 0.0

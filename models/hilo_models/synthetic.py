@@ -1,6 +1,6 @@
 """Synthetic inputs of schema v1: plausible values with padding, for tests, export and benchmarks.
 
-Not training data (training data are the daemon's recorded inputs).
+Not training data (training data are recorded by the daemon, docs/dataset.md).
 """
 
 from __future__ import annotations

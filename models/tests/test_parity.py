@@ -1,4 +1,4 @@
-"""Torch vs onnxruntime parity (<= 1e-4) on synthetic and on recorded inputs."""
+"""Torch vs onnxruntime parity (<= 1e-4) on synthetic and on dumped inputs."""
 
 from __future__ import annotations
 
@@ -10,10 +10,10 @@ import pytest
 
 from hilo_models import schema
 from hilo_models.parity import DEFAULT_TOL, main as parity_main, rebuild_torch_model, run_parity
-from hilo_models.recorded import RecordedInputError, find_steps, load_recorded
+from hilo_models.model_inputs import InputsError, find_steps, load_inputs
 from hilo_models.synthetic import synthetic_inputs
 
-RECORDED_ENV = "HILO_RECORDED_INPUTS"  # set by the Makefile to the daemon's recorded inputs
+DUMPED_ENV = "HILO_DUMPED_INPUTS"  # set by the Makefile to the daemon's dumped inputs
 
 
 def write_step(root: Path, name: str, inputs: dict[str, np.ndarray]) -> Path:
@@ -81,14 +81,14 @@ def test_rebuilding_from_seed_uses_the_variant_of_the_onnx_file(onnx_paths):
 def test_broken_recordings_are_reported_clearly(tmp_path, breakage, message):
     step = write_step(tmp_path, "step_0_0", synthetic_inputs(3, "passive"))
     breakage(step)
-    with pytest.raises(RecordedInputError, match=message):
-        load_recorded(tmp_path, "passive")
+    with pytest.raises(InputsError, match=message):
+        load_inputs(tmp_path, "passive")
 
 
 def test_a_folder_without_steps_is_an_error(tmp_path):
-    with pytest.raises(RecordedInputError, match="no step_"):
+    with pytest.raises(InputsError, match="no step_"):
         find_steps(tmp_path)
-    with pytest.raises(RecordedInputError, match="does not exist"):
+    with pytest.raises(InputsError, match="does not exist"):
         find_steps(tmp_path / "nope")
 
 
@@ -96,22 +96,22 @@ def test_big_endian_files_are_accepted(tmp_path):
     x = synthetic_inputs(2, "passive")
     x["agent_hist"] = x["agent_hist"].astype(">f4")
     write_step(tmp_path, "step_a_1", x)
-    (step,) = load_recorded(tmp_path, "passive")
+    (step,) = load_inputs(tmp_path, "passive")
     assert step.inputs["agent_hist"].dtype == np.float32 and step.session == "a" and step.step == 1
 
 
-def test_parity_on_recorded_inputs(onnx_paths, models):
-    """The daemon's own recorded inputs (HILO_RECORDED_INPUTS, set by the Makefile)."""
-    value = os.environ.get(RECORDED_ENV)
+def test_parity_on_dumped_inputs(onnx_paths, models):
+    """The daemon's own dumped inputs (HILO_DUMPED_INPUTS, set by the Makefile)."""
+    value = os.environ.get(DUMPED_ENV)
     if value is None:
-        pytest.skip(f"{RECORDED_ENV} is not set (the Makefile sets it to hilod's recorded inputs)")
+        pytest.skip(f"{DUMPED_ENV} is not set (the Makefile sets it to hilod's dumped inputs)")
     root = Path(value)
     if not root.is_dir():
-        pytest.fail(f"{RECORDED_ENV}={root} does not exist: record inputs with hilod --record-inputs")
+        pytest.fail(f"{DUMPED_ENV}={root} does not exist: dump inputs with hilod --dump-inputs")
     try:
         steps = find_steps(root)
-    except RecordedInputError as err:
-        pytest.fail(f"{RECORDED_ENV}={root}: {err}")
+    except InputsError as err:
+        pytest.fail(f"{DUMPED_ENV}={root}: {err}")
     variants = ["passive"] + (["command"] if (steps[0] / "cmd_maneuver.npy").exists() else [])
     for variant in variants:
         results = run_parity(onnx_paths[variant], models[variant], inputs_dir=root)

@@ -13,7 +13,7 @@ import torch
 
 from hilo_models import card, evaluate, export, parity, train
 from hilo_models.checkpoint import load_checkpoint
-from hilo_models.recorded import load_recorded
+from hilo_models.model_inputs import load_inputs
 
 
 @pytest.fixture(scope="module")
@@ -151,8 +151,8 @@ def test_parity_of_a_checkpoint_export_on_dataset_scenes(training_dataset, train
                         "--max-scenes", "2"]) == 0
 
 
-def test_dataset_scenes_as_recorded_inputs_have_scene_local_indices(training_dataset):
-    steps = load_recorded(training_dataset / "shards/shard_00000", "passive")
+def test_dataset_scenes_as_model_inputs_have_scene_local_indices(training_dataset):
+    steps = load_inputs(training_dataset / "shards/shard_00000", "passive")
     assert len(steps) == 8 and all("cmd_maneuver" not in s.inputs for s in steps)
     for s in steps:
         assert 0 <= s.inputs["nbr_idx"].min() and s.inputs["nbr_idx"].max() < s.batch

@@ -166,8 +166,8 @@ impl Daemon {
     }
 
     /// Starts `hilod` with `model`, writing the model inputs and outputs of every `every`-th
-    /// step under `dir` (`--record-inputs`), plus `args`.
-    pub fn recording(
+    /// step under `dir` (`--dump-inputs`), plus `args`.
+    pub fn dumping_inputs(
         prefix: &str,
         model: &Path,
         dir: &Path,
@@ -179,9 +179,9 @@ impl Daemon {
         let mut all = vec![
             "--model",
             model.to_str().expect("a UTF-8 model path"),
-            "--record-inputs",
-            dir.to_str().expect("a UTF-8 record folder"),
-            "--record-every",
+            "--dump-inputs",
+            dir.to_str().expect("a UTF-8 dump folder"),
+            "--dump-every",
             &every,
         ];
         all.extend_from_slice(args);

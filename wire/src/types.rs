@@ -512,8 +512,8 @@ impl Default for ControlReplyHeader {
     }
 }
 
-/// Step request flag: the daemon records model inputs for this step (when started with a record folder).
-pub const STEP_RECORD: u32 = 1;
+/// Step request flag: the daemon dumps this step's model inputs (when started with `--dump-inputs`).
+pub const STEP_DUMP: u32 = 1;
 /// Step request flag: the command policy may explore (sample instead of argmax).
 pub const STEP_EXPLORE: u32 = 2;
 

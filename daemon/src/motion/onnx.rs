@@ -257,6 +257,13 @@ impl OnnxMotion {
 
 /// Checks metadata and signature; returns the variant.
 fn validate(session: &Session, path: &str) -> Result<Variant, ModelError> {
+    let variant = check_metadata(session, path)?;
+    check_signature(session, path, variant)?;
+    Ok(variant)
+}
+
+/// Checks the `hilo.*` metadata against this build's schema; returns the variant.
+fn check_metadata(session: &Session, path: &str) -> Result<Variant, ModelError> {
     let meta_err =
         |key: &'static str, found: Option<String>, expected: &str| ModelError::Metadata {
             path: path.to_string(),
@@ -294,6 +301,12 @@ fn validate(session: &Session, path: &str) -> Result<Variant, ModelError> {
             ));
         }
     };
+    Ok(variant)
+}
+
+/// Checks the inputs and the output against the variant's schema: names, element types, shapes,
+/// a dynamic batch axis.
+fn check_signature(session: &Session, path: &str, variant: Variant) -> Result<(), ModelError> {
     let sig = |msg: String| ModelError::Signature {
         path: path.to_string(),
         msg,
@@ -364,7 +377,7 @@ fn validate(session: &Session, path: &str) -> Result<Variant, ModelError> {
             )));
         }
     }
-    Ok(variant)
+    Ok(())
 }
 
 fn run_err(e: ort::Error) -> MotionError {

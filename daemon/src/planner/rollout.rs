@@ -65,7 +65,7 @@ impl Rollout {
         out.resize(from.agents.len(), [None; H]);
         for k in 0..H {
             self.step(from, follow, dt);
-            self.record(k, out);
+            self.store(k, out);
         }
     }
 
@@ -126,7 +126,7 @@ impl Rollout {
     }
 
     /// Writes every agent's state as step `k` of its future.
-    fn record<const H: usize>(&self, k: usize, out: &mut [[Option<FutureState>; H]]) {
+    fn store<const H: usize>(&self, k: usize, out: &mut [[Option<FutureState>; H]]) {
         for (a, f) in self.agents.iter().zip(out.iter_mut()) {
             if a.error == ErrorCode::None {
                 f[k] = Some(FutureState::of(&a.state));

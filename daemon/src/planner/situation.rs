@@ -3,7 +3,7 @@
 //! a lane change.
 
 use super::junction::{self, Approach, Party, Verdict};
-use crate::scene::map::MapIndex;
+use crate::scene::map::{Lane, MapIndex};
 use crate::scene::neighbors::AgentGrid;
 use crate::scene::path::{Path, Samples};
 use crate::scene::session::Agent;
@@ -188,103 +188,151 @@ const CONFLICT_HORIZON: f32 = 40.0;
 
 /// The situation of agent `i` of `scene`.
 pub fn assess(scene: &Scene<'_>, i: usize, scratch: &mut Scratch) -> Situation {
-    let Scene {
-        map,
-        agents,
-        tracks,
-        grid,
-        signals,
-        wait_until_left,
-    } = *scene;
-    let me = &agents[i].state;
-    let h = horizon(me.speed);
-    let route = &me.route[..(me.route_len as usize).min(me.route.len())];
-    let path = tracks.paths[i];
-    let mine = &tracks.samples[i];
-    let lane = map.lane(me.lane);
-
-    // A lane change is needed when the route continues from a neighbour lane, not from this one.
-    let mut change = None;
-    if let Some(&next) = route.first()
-        && next != NONE_U32
-        && lane.link_to(next).is_none()
-    {
-        for (side, mut cur) in [(Side::Left, lane.left), (Side::Right, lane.right)] {
-            for _ in 0..3 {
-                let Some(c) = cur else { break };
-                if map.lane(c).link_to(next).is_some() {
-                    let first = match side {
-                        Side::Left => lane.left,
-                        Side::Right => lane.right,
-                    };
-                    change = first.map(|f| (side, f));
-                    break;
-                }
-                cur = match side {
-                    Side::Left => map.lane(c).left,
-                    Side::Right => map.lane(c).right,
-                };
-            }
-            if change.is_some() {
-                break;
-            }
-        }
-    }
-
-    // Stop lines: the end of each path lane whose connection to the next path lane is red or amber
-    // (amber only when there is room to stop comfortably).
-    let mut stop = None;
-    let lanes = path.lanes();
-    for k in 0..lanes.len() {
-        let end = path.end_of(map, k);
-        if end > h.max(STOP_HORIZON) {
-            break;
-        }
-        let here = map.lane(lanes[k]);
-        let link = match lanes.get(k + 1) {
-            Some(&n) => here.link_to(n).copied(),
-            None => here.succ.first().copied(),
-        };
-        if let Some(link) = link
-            && link.slot != NONE_U32
-        {
-            let s = signals.get(link.slot as usize).copied().unwrap_or(0);
-            if s == SIGNAL_RED || (s == SIGNAL_YELLOW && junction::stops_for_amber(me.speed, end)) {
-                stop = Some(end.max(0.0));
-                break;
-            }
-        }
-    }
+    let me = Me::of(scene, i);
+    let route = &me.state.route[..(me.state.route_len as usize).min(me.state.route.len())];
+    let change = lane_change_for(scene.map, me.lane, route);
+    let stop = red_stop_line(scene, &me);
 
     // Leader: the nearest agent ahead whose footprint overlaps the path's corridor. Crossing
     // traffic: the first point where another path crosses ours, and who goes first there.
     scratch.near.clear();
-    let p = Vector2::new(me.x, me.y);
-    let mine_approach = tracks.approaches[i];
     // Vehicles arriving at a conflicting connection are looked for further out than leaders.
-    let radius = if mine_approach.is_some_and(|a| !a.inside()) {
-        h.max(JUNCTION_RADIUS)
+    let radius = if me.approach.is_some_and(|a| !a.inside()) {
+        me.horizon.max(JUNCTION_RADIUS)
     } else {
-        h
+        me.horizon
     };
-    grid.near(p, radius, i as u32, &mut scratch.near);
+    scene
+        .grid
+        .near(me.position, radius, i as u32, &mut scratch.near);
     let mut leader: Option<Leader> = None;
     let mut yield_at: Option<f32> = None;
-    let (me_inside, me_priority) = junction_priority(map, &path, signals);
-    let near_junction = me_inside || path.lanes().iter().any(|&l| map.lane(l).internal);
-    for k in 0..scratch.near.len() {
-        let (dist, j) = scratch.near[k];
-        let other = &agents[j as usize];
-        if other.error != ErrorCode::None {
+    for &(dist, j) in &scratch.near {
+        if scene.agents[j as usize].error != ErrorCode::None {
             continue;
         }
-        let o: &AgentState = &other.state;
-        // Its footprint's front and rear: either inside our corridor makes it a leader.
+        match me.meets(scene, j as usize, dist) {
+            Meeting::Ahead(gap) => {
+                if leader.is_none_or(|l| gap < l.gap) {
+                    let o = &scene.agents[j as usize].state;
+                    let (_, dir, _) = me.path.at(scene.map, gap);
+                    let v = o.speed * (dir.x * o.heading.cos() + dir.y * o.heading.sin());
+                    leader = Some(Leader {
+                        agent: j,
+                        gap,
+                        speed: v.max(0.0),
+                    });
+                }
+            }
+            Meeting::GiveWayAt(at) => {
+                if yield_at.is_none_or(|y| at < y) {
+                    yield_at = Some(at);
+                }
+            }
+            Meeting::Nothing => {}
+        }
+    }
+    let (change_blocked, change_leader) = match change {
+        Some((_, target)) => gap_beside(scene, &me, target, &scratch.near),
+        None => (false, None),
+    };
+    Situation {
+        path: me.path,
+        leader,
+        stop,
+        speed_limit: me
+            .lane
+            .speed_limit
+            .min(me.samples.curve_speed(CURVE_LATERAL_ACCEL, CURVE_DECEL))
+            .max(1.0),
+        change,
+        change_blocked,
+        change_leader,
+        yield_at,
+    }
+}
+
+/// The agent being assessed, with what every look at another agent needs.
+struct Me<'a> {
+    state: &'a AgentState,
+    id: u64,
+    position: Vector2<f32>,
+    /// Look-ahead along the path for leaders and signals, m.
+    horizon: f32,
+    path: Path,
+    samples: &'a Samples,
+    lane: &'a Lane,
+    approach: Option<Approach>,
+    /// Inside a junction now.
+    inside: bool,
+    /// Its way into (or through) the next junction has priority.
+    priority: bool,
+    /// Inside a junction, or its path goes through one.
+    near_junction: bool,
+}
+
+/// What another agent is to the one assessed.
+enum Meeting {
+    /// On its path, this far ahead (bumper to bumper), m.
+    Ahead(f32),
+    /// It must give way to the other, waiting this far along its path, m.
+    GiveWayAt(f32),
+    /// Neither: beside, behind, or a conflict it goes first at.
+    Nothing,
+}
+
+impl<'a> Me<'a> {
+    fn of(scene: &Scene<'a>, i: usize) -> Self {
+        let state = &scene.agents[i].state;
+        let path = scene.tracks.paths[i];
+        let (inside, priority) = junction_priority(scene.map, &path, scene.signals);
+        Self {
+            state,
+            id: state.id,
+            position: Vector2::new(state.x, state.y),
+            horizon: horizon(state.speed),
+            path,
+            samples: &scene.tracks.samples[i],
+            lane: scene.map.lane(state.lane),
+            approach: scene.tracks.approaches[i],
+            inside,
+            priority,
+            near_junction: inside || path.lanes().iter().any(|&l| scene.map.lane(l).internal),
+        }
+    }
+
+    /// What agent `j`, `dist` away, is to this one.
+    fn meets(&self, scene: &Scene<'_>, j: usize, dist: f32) -> Meeting {
+        let me = self.state;
+        let o = &scene.agents[j].state;
         let front = Vector2::new(o.x, o.y);
-        let rear = front - Vector2::new(o.heading.cos(), o.heading.sin()) * o.length;
         let corridor = 0.5 * (me.width + o.width) + 0.2;
         // Two paths closer than this cross.
         let clearance = 0.5 * (me.width + o.width) + 0.3;
+        if let Some(gap) = self.gap_to(o, corridor) {
+            return Meeting::Ahead(gap);
+        }
+        if self.samples.locate_within(front, corridor).is_some() {
+            return Meeting::Nothing; // behind us on our path: a follower
+        }
+        let at = match (self.approach, scene.tracks.approaches[j]) {
+            (Some(ma), Some(oa)) => self.junction_wait(scene, j, ma, oa, clearance),
+            // No way through a junction: no conflict there.
+            (Some(_), None) => None,
+            _ if !self.near_junction || dist > CONFLICT_HORIZON => None,
+            _ => self.crossing_wait(scene, j, clearance),
+        };
+        at.map_or(Meeting::Nothing, Meeting::GiveWayAt)
+    }
+
+    /// The gap along our path to `o` when its footprint is in our corridor: either end of it,
+    /// or, across the path at a junction, its middle or a corner.
+    fn gap_to(&self, o: &AgentState, corridor: f32) -> Option<f32> {
+        let me = self.state;
+        let mine = self.samples;
+        // Its footprint's front and rear: either inside our corridor makes it a leader.
+        let front = Vector2::new(o.x, o.y);
+        let rear = front - Vector2::new(o.heading.cos(), o.heading.sin()) * o.length;
         let on_front = mine
             .locate_within(front, corridor)
             .filter(|&(s, _)| s >= 0.5);
@@ -302,7 +350,7 @@ pub fn assess(scene: &Scene<'_>, i: usize, scratch: &mut Scratch) -> Situation {
         // Across the path (at a junction), its middle or a corner may stand in the way while its
         // front and rear are beside it: the nearest such point in the corridor is where it starts.
         // Only a vehicle at an angle to us can stand so (not one beside us in a lane of its own).
-        let gap = gap.or_else(|| {
+        gap.or_else(|| {
             if (o.heading - me.heading).sin().abs() <= ACROSS_SIN {
                 return None;
             }
@@ -316,174 +364,200 @@ pub fn assess(scene: &Scene<'_>, i: usize, scratch: &mut Scratch) -> Situation {
                 .map(|(s, _)| s)
                 .filter(|&s| s >= 0.5)
                 .min_by(f32::total_cmp)
-        });
-        if let Some(gap) = gap {
-            if leader.is_none_or(|l| gap < l.gap) {
-                let (_, dir, _) = path.at(map, gap);
-                let v = o.speed * (dir.x * o.heading.cos() + dir.y * o.heading.sin());
-                leader = Some(Leader {
-                    agent: j,
-                    gap,
-                    speed: v.max(0.0),
-                });
+        })
+    }
+
+    /// Where to wait for agent `j` by the network's junction logic, both having a way through a
+    /// junction (`ma`, ours; `oa`, its).
+    fn junction_wait(
+        &self,
+        scene: &Scene<'_>,
+        j: usize,
+        ma: Approach,
+        oa: Approach,
+        clearance: f32,
+    ) -> Option<f32> {
+        let me = self.state;
+        let o = &scene.agents[j].state;
+        let theirs = &scene.tracks.samples[j];
+        let me_party = Party {
+            approach: ma,
+            speed: me.speed,
+            length: me.length,
+            id: me.id,
+        };
+        let other = Party {
+            approach: oa,
+            speed: o.speed,
+            length: o.length,
+            id: o.id,
+        };
+        // A vehicle driving inside the junction on a conflicting way whose way ahead no
+        // longer comes near ours has passed the point where they cross: it holds nobody up.
+        if !scene.wait_until_left
+            && oa.inside()
+            && !ma.inside()
+            && o.speed >= junction::STANDING
+            && scene.map.lane(ma.lane).foe(oa.lane).is_some()
+            && self.samples.crossing(theirs, clearance).is_none()
+        {
+            return None;
+        }
+        // Where to wait short of the point where the other's way crosses ours, if it is ahead.
+        let short_of_crossing = || {
+            self.samples
+                .crossing(theirs, clearance)
+                .filter(|&(s_me, _)| s_me >= 0.0)
+                .map(|(s_me, _)| (s_me - 0.5 * o.width - 1.0).max(0.0))
+        };
+        match junction::judge(scene.map, &me_party, &other, self.lane.speed_limit) {
+            // At a wait point inside the junction: before the other's way, which the end of the
+            // first internal lane may already touch.
+            Verdict::GiveWay if ma.waits_inside => {
+                Some(short_of_crossing().map_or(ma.entry, |c| c.min(ma.entry)))
             }
-            continue;
+            Verdict::GiveWay => Some(ma.entry),
+            // Wait before the crossing point; ways that only merge are sorted out by following
+            // whoever gets ahead.
+            Verdict::GiveWayInside => short_of_crossing(),
+            Verdict::Go | Verdict::NoConflict => None,
         }
-        if mine.locate_within(front, corridor).is_some() {
-            continue; // behind us on our path: a follower
-        }
-        if let (Some(ma), Some(oa)) = (mine_approach, tracks.approaches[j as usize]) {
-            let me_party = Party {
-                approach: ma,
-                speed: me.speed,
-                length: me.length,
-                id: me.id,
-            };
-            let other = Party {
-                approach: oa,
-                speed: o.speed,
-                length: o.length,
-                id: o.id,
-            };
-            // A vehicle driving inside the junction on a conflicting way whose way ahead no
-            // longer comes near ours has passed the point where they cross: it holds nobody up.
-            if !wait_until_left
-                && oa.inside()
-                && !ma.inside()
-                && o.speed >= junction::STANDING
-                && map.lane(ma.lane).foe(oa.lane).is_some()
-                && mine
-                    .crossing(&tracks.samples[j as usize], clearance)
-                    .is_none()
-            {
-                continue;
-            }
-            // Where to wait short of the point where the other's way crosses ours, if it is ahead.
-            let short_of_crossing = || {
-                mine.crossing(&tracks.samples[j as usize], clearance)
-                    .filter(|&(s_me, _)| s_me >= 0.0)
-                    .map(|(s_me, _)| (s_me - 0.5 * o.width - 1.0).max(0.0))
-            };
-            match junction::judge(map, &me_party, &other, lane.speed_limit) {
-                Verdict::GiveWay => {
-                    // At a wait point inside the junction: before the other's way, which the
-                    // end of the first internal lane may already touch.
-                    let at = if ma.waits_inside {
-                        short_of_crossing().map_or(ma.entry, |c| c.min(ma.entry))
-                    } else {
-                        ma.entry
-                    };
-                    if yield_at.is_none_or(|y| at < y) {
-                        yield_at = Some(at);
-                    }
-                    continue;
-                }
-                Verdict::GiveWayInside => {
-                    // Wait before the crossing point; ways that only merge are sorted out by
-                    // following whoever gets ahead.
-                    if let Some(at) = short_of_crossing()
-                        && yield_at.is_none_or(|y| at < y)
-                    {
-                        yield_at = Some(at);
-                    }
-                    continue;
-                }
-                Verdict::Go | Verdict::NoConflict => continue,
-            }
-        } else if mine_approach.is_some() {
-            continue; // no way through a junction: no conflict there
-        }
-        if !near_junction || dist > CONFLICT_HORIZON {
-            continue;
-        }
+    }
+
+    /// Where to wait for agent `j` whose path crosses ours near a junction the map has no
+    /// junction logic for: who is committed, inside, on the priority way, or first there goes
+    /// first.
+    fn crossing_wait(&self, scene: &Scene<'_>, j: usize, clearance: f32) -> Option<f32> {
+        let me = self.state;
+        let o = &scene.agents[j].state;
+        let theirs = &scene.tracks.samples[j];
         // Followers on our own path are not conflicts.
         let beside = 0.5 * (me.width + o.width);
-        if tracks.samples[j as usize]
-            .locate_within(p, beside)
+        if theirs
+            .locate_within(self.position, beside)
             .is_some_and(|(_, lat)| lat.abs() < beside)
         {
-            continue;
+            return None;
         }
         let hb = (o.speed * 4.0 + 10.0).clamp(10.0, CONFLICT_HORIZON);
-        let Some((s_me, s_o)) = mine.crossing(&tracks.samples[j as usize], clearance) else {
-            continue;
-        };
+        let (s_me, s_o) = self.samples.crossing(theirs, clearance)?;
         if !(1.0..=CONFLICT_HORIZON).contains(&s_me) || s_o > hb {
-            continue; // already side by side at the crossing: too late to yield, braking does not help
+            return None; // already side by side at the crossing: too late to yield, braking does not help
         }
         let t_me = s_me / me.speed.max(1.0);
         let t_o = s_o / o.speed.max(1.0);
         if t_me > 6.0 {
-            continue;
+            return None;
         }
-        let (o_inside, o_priority) = junction_priority(map, &tracks.paths[j as usize], signals);
-        let o_committed = s_o < o.length + 1.0 || (o_inside && !me_inside);
+        let (o_inside, o_priority) =
+            junction_priority(scene.map, &scene.tracks.paths[j], scene.signals);
+        let o_committed = s_o < o.length + 1.0 || (o_inside && !self.inside);
         let give_way = if o_committed {
             true
-        } else if me_inside && !o_inside {
+        } else if self.inside && !o_inside {
             false
-        } else if o_priority != me_priority {
+        } else if o_priority != self.priority {
             o_priority
         } else if (t_me - t_o).abs() > 0.5 {
             t_o < t_me
         } else {
-            o.id < me.id
+            o.id < self.id
         };
-        if give_way {
-            let at = (s_me - 0.5 * o.width - 2.0).max(0.0);
-            if yield_at.is_none_or(|y| at < y) {
-                yield_at = Some(at);
+        give_way.then(|| (s_me - 0.5 * o.width - 2.0).max(0.0))
+    }
+}
+
+/// A lane change the route needs: when it continues from a neighbour lane (up to three over),
+/// not from this one, the side and the first lane over.
+fn lane_change_for(map: &MapIndex, lane: &Lane, route: &[u32]) -> Option<(Side, u32)> {
+    let &next = route.first()?;
+    if next == NONE_U32 || lane.link_to(next).is_some() {
+        return None;
+    }
+    for side in [Side::Left, Side::Right] {
+        let over = |l: &Lane| match side {
+            Side::Left => l.left,
+            Side::Right => l.right,
+        };
+        let mut cur = over(lane);
+        for _ in 0..3 {
+            let Some(c) = cur else { break };
+            if map.lane(c).link_to(next).is_some() {
+                return over(lane).map(|f| (side, f));
+            }
+            cur = over(map.lane(c));
+        }
+    }
+    None
+}
+
+/// The nearest stop line ahead whose signal says stop: the end of a path lane whose connection
+/// to the next path lane is red, or amber with room to stop comfortably.
+fn red_stop_line(scene: &Scene<'_>, me: &Me<'_>) -> Option<f32> {
+    let map = scene.map;
+    let lanes = me.path.lanes();
+    for k in 0..lanes.len() {
+        let end = me.path.end_of(map, k);
+        if end > me.horizon.max(STOP_HORIZON) {
+            break;
+        }
+        let here = map.lane(lanes[k]);
+        let link = match lanes.get(k + 1) {
+            Some(&n) => here.link_to(n).copied(),
+            None => here.succ.first().copied(),
+        };
+        if let Some(link) = link
+            && link.slot != NONE_U32
+        {
+            let s = scene.signals.get(link.slot as usize).copied().unwrap_or(0);
+            if s == SIGNAL_RED
+                || (s == SIGNAL_YELLOW && junction::stops_for_amber(me.state.speed, end))
+            {
+                return Some(end.max(0.0));
             }
         }
     }
+    None
+}
 
-    // A needed lane change waits for a gap beside: room ahead and behind on the target lane for
-    // the two speeds (a closing speed needs the distance to brake it away). The nearest vehicle
-    // ahead there becomes a leader too while the change is made.
-    let mut change_blocked = false;
-    let mut change_leader: Option<Leader> = None;
-    if let Some((_, target)) = change {
-        let t = map.lane(target);
-        let (s_me, _, _) = t.project(p);
-        for &(_, j) in &scratch.near {
-            let o = &agents[j as usize].state;
-            if agents[j as usize].error != ErrorCode::None {
-                continue;
+/// Whether a needed lane change to `target` waits for a gap beside — room ahead and behind on
+/// the target lane for the two speeds (a closing speed needs the distance to brake it away) —
+/// and the nearest vehicle ahead there, a leader too while the change is made.
+fn gap_beside(
+    scene: &Scene<'_>,
+    me: &Me<'_>,
+    target: u32,
+    near: &[(f32, u32)],
+) -> (bool, Option<Leader>) {
+    let t = scene.map.lane(target);
+    let (s_me, _, _) = t.project(me.position);
+    let mut blocked = false;
+    let mut leader: Option<Leader> = None;
+    for &(_, j) in near {
+        let o = &scene.agents[j as usize].state;
+        if scene.agents[j as usize].error != ErrorCode::None {
+            continue;
+        }
+        let (s_o, lat, _) = t.project(Vector2::new(o.x, o.y));
+        if lat.abs() > 0.5 * t.width + 0.5 * o.width {
+            continue;
+        }
+        if s_o >= s_me {
+            let ahead = (s_o - o.length - s_me).max(0.0);
+            blocked |= ahead < change_gap(me.state.speed, o.speed);
+            if leader.is_none_or(|l| ahead < l.gap) {
+                leader = Some(Leader {
+                    agent: j,
+                    gap: ahead,
+                    speed: o.speed,
+                });
             }
-            let (s_o, lat, _) = t.project(Vector2::new(o.x, o.y));
-            if lat.abs() > 0.5 * t.width + 0.5 * o.width {
-                continue;
-            }
-            if s_o >= s_me {
-                let ahead = (s_o - o.length - s_me).max(0.0);
-                change_blocked |= ahead < change_gap(me.speed, o.speed);
-                if change_leader.is_none_or(|l| ahead < l.gap) {
-                    change_leader = Some(Leader {
-                        agent: j,
-                        gap: ahead,
-                        speed: o.speed,
-                    });
-                }
-            } else {
-                let behind = s_me - me.length - s_o;
-                change_blocked |= behind < change_gap(o.speed, me.speed);
-            }
+        } else {
+            let behind = s_me - me.state.length - s_o;
+            blocked |= behind < change_gap(o.speed, me.state.speed);
         }
     }
-
-    Situation {
-        path,
-        leader,
-        stop,
-        speed_limit: lane
-            .speed_limit
-            .min(mine.curve_speed(CURVE_LATERAL_ACCEL, CURVE_DECEL))
-            .max(1.0),
-        change,
-        change_blocked,
-        change_leader,
-        yield_at,
-    }
+    (blocked, leader)
 }
 
 /// Gap a lane change needs between a follower at `v_back` and a leader at `v_front`, m: a

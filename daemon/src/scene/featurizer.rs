@@ -241,39 +241,25 @@ impl Featurizer {
     }
 
     fn fill_row(&mut self, view: &SessionView<'_>, i: usize, row: usize, out: &mut FeatureBatch) {
-        let sess = view.session;
-        let map = &sess.map;
-        let me = &sess.agents[i].state;
+        let me = &view.session.agents[i].state;
         let f = Frame::new(me.x, me.y, me.heading);
+        fill_history(view, i, row, &f, out);
+        self.fill_neighbours(view, i, row, &f, out);
+        self.fill_lanes(view, i, row, &f, out);
+        fill_command(view, i, row, &f, out);
+    }
 
-        // History, oldest first.
-        let hist = sess.history(sess.agents[i].slot);
-        let hb = row * T_H * D_HIST;
-        for t in 0..T_H {
-            if let Some(s) = hist.ago(T_H - 1 - t) {
-                let p = f.point(Vector2::new(s.x, s.y));
-                let dh = s.heading - f.h;
-                out.agent_hist[hb + t * D_HIST..hb + (t + 1) * D_HIST].copy_from_slice(&[
-                    p[0],
-                    p[1],
-                    dh.cos(),
-                    dh.sin(),
-                    s.speed,
-                    s.accel,
-                    s.yaw_rate,
-                    1.0,
-                ]);
-            }
-        }
-        let lane = map.lane(me.lane);
-        out.agent_attr[row * D_ATTR..(row + 1) * D_ATTR].copy_from_slice(&[
-            me.length,
-            me.width,
-            lane.speed_limit,
-            if sess.agents[i].controlled { 1.0 } else { 0.0 },
-        ]);
-
-        // Neighbours, nearest first; padding points at the agent itself.
+    /// Neighbours, nearest first; padding points at the agent itself.
+    fn fill_neighbours(
+        &mut self,
+        view: &SessionView<'_>,
+        i: usize,
+        row: usize,
+        f: &Frame,
+        out: &mut FeatureBatch,
+    ) {
+        let sess = view.session;
+        let me = &sess.agents[i].state;
         self.near.clear();
         view.grid.near(
             Vector2::new(me.x, me.y),
@@ -307,8 +293,20 @@ impl Featurizer {
                 1.0,
             ]);
         }
+    }
 
-        // Lanes: the path (current lane, then route) first, then the nearest others.
+    /// Lanes: the path (current lane, then route) first, then the nearest others.
+    fn fill_lanes(
+        &mut self,
+        view: &SessionView<'_>,
+        i: usize,
+        row: usize,
+        f: &Frame,
+        out: &mut FeatureBatch,
+    ) {
+        let sess = view.session;
+        let map = &sess.map;
+        let me = &sess.agents[i].state;
         let sit = &view.situations[i];
         let path = sit.path.lanes();
         self.ranked.clear();
@@ -358,16 +356,49 @@ impl Featurizer {
                 1.0,
             ]);
         }
+    }
+}
 
-        // The command.
-        let cmd = &view.commands[i];
-        if cmd.valid {
-            out.cmd_maneuver[row] = cmd.maneuver as i64;
-            for (w, p) in cmd.waypoints.iter().enumerate() {
-                let q = f.point(Vector2::new(p[0], p[1]));
-                out.cmd_waypoints[(row * W + w) * 2..(row * W + w) * 2 + 2].copy_from_slice(&q);
-            }
-            out.cmd_attr[row * 2..row * 2 + 2].copy_from_slice(&[cmd.target_speed, 1.0]);
+/// The agent's history, oldest first, and its attributes.
+fn fill_history(view: &SessionView<'_>, i: usize, row: usize, f: &Frame, out: &mut FeatureBatch) {
+    let sess = view.session;
+    let me = &sess.agents[i].state;
+    let hist = sess.history(sess.agents[i].slot);
+    let hb = row * T_H * D_HIST;
+    for t in 0..T_H {
+        if let Some(s) = hist.ago(T_H - 1 - t) {
+            let p = f.point(Vector2::new(s.x, s.y));
+            let dh = s.heading - f.h;
+            out.agent_hist[hb + t * D_HIST..hb + (t + 1) * D_HIST].copy_from_slice(&[
+                p[0],
+                p[1],
+                dh.cos(),
+                dh.sin(),
+                s.speed,
+                s.accel,
+                s.yaw_rate,
+                1.0,
+            ]);
         }
+    }
+    let lane = sess.map.lane(me.lane);
+    out.agent_attr[row * D_ATTR..(row + 1) * D_ATTR].copy_from_slice(&[
+        me.length,
+        me.width,
+        lane.speed_limit,
+        if sess.agents[i].controlled { 1.0 } else { 0.0 },
+    ]);
+}
+
+/// The agent's command, in its frame.
+fn fill_command(view: &SessionView<'_>, i: usize, row: usize, f: &Frame, out: &mut FeatureBatch) {
+    let cmd = &view.commands[i];
+    if cmd.valid {
+        out.cmd_maneuver[row] = cmd.maneuver as i64;
+        for (w, p) in cmd.waypoints.iter().enumerate() {
+            let q = f.point(Vector2::new(p[0], p[1]));
+            out.cmd_waypoints[(row * W + w) * 2..(row * W + w) * 2 + 2].copy_from_slice(&q);
+        }
+        out.cmd_attr[row * 2..row * 2 + 2].copy_from_slice(&[cmd.target_speed, 1.0]);
     }
 }

@@ -285,138 +285,192 @@ fn cell_of(p: Vector2<f32>) -> (i32, i32) {
     ((p.x / CELL).floor() as i32, (p.y / CELL).floor() as i32)
 }
 
+/// The lanes of an upload, each with what its records attach to it, and the length each lane
+/// record states.
+fn read_records(
+    records: &[MapElement],
+    signal_slots: u32,
+) -> Result<(Vec<Lane>, Vec<f32>), MapError> {
+    let mut lanes: Vec<Lane> = Vec::new();
+    let mut stated_length: Vec<f32> = Vec::new();
+    for (r, e) in records.iter().enumerate() {
+        let kind = match e.kind {
+            1 => MapElementKind::Lane,
+            2 => MapElementKind::Point,
+            3 => MapElementKind::Successor,
+            4 => MapElementKind::Neighbour,
+            5 => MapElementKind::Foe,
+            k => return Err(MapError::UnknownKind { record: r, kind: k }),
+        };
+        if kind == MapElementKind::Lane {
+            if e.index as usize != lanes.len() {
+                return Err(MapError::LaneOrder {
+                    record: r,
+                    got: e.index,
+                    expected: lanes.len() as u32,
+                });
+            }
+            stated_length.push(e.c);
+            lanes.push(lane_of_record(r, e)?);
+            continue;
+        }
+        let what = match kind {
+            MapElementKind::Point => "point",
+            MapElementKind::Successor => "successor",
+            MapElementKind::Foe => "foe",
+            _ => "neighbour",
+        };
+        let lane = lanes
+            .last_mut()
+            .ok_or(MapError::Orphan { record: r, what })?;
+        attach(lane, kind, r, e, signal_slots)?;
+    }
+    Ok((lanes, stated_length))
+}
+
+fn bad_value(record: usize, lane: &str, field: &'static str, value: f32) -> MapError {
+    MapError::BadValue {
+        record,
+        lane: lane.to_string(),
+        field,
+        value,
+    }
+}
+
+/// A lane from its record `r`, its values checked.
+fn lane_of_record(r: usize, e: &MapElement) -> Result<Lane, MapError> {
+    let name = read_str(&e.name);
+    if !(e.a.is_finite() && e.a >= 0.0 && e.a < 100.0) {
+        return Err(bad_value(r, &name, "speed_limit", e.a));
+    }
+    if !(e.b.is_finite() && e.b > 0.0 && e.b < 50.0) {
+        return Err(bad_value(r, &name, "width", e.b));
+    }
+    if !(e.c.is_finite() && e.c >= 0.0) {
+        return Err(bad_value(r, &name, "length", e.c));
+    }
+    Ok(Lane {
+        name,
+        pts: Vec::new(),
+        cum: Vec::new(),
+        speed_limit: e.a,
+        width: e.b,
+        internal: e.flags & LANE_INTERNAL != 0,
+        succ: Vec::new(),
+        foes: Vec::new(),
+        left: None,
+        right: None,
+        wait_into: None,
+        wait_at: 0.0,
+    })
+}
+
+/// Attaches record `r` (a point, successor, foe or neighbour) to the lane it follows.
+fn attach(
+    lane: &mut Lane,
+    kind: MapElementKind,
+    r: usize,
+    e: &MapElement,
+    signal_slots: u32,
+) -> Result<(), MapError> {
+    match kind {
+        MapElementKind::Point => {
+            if !e.a.is_finite() || e.a.abs() > 1e7 {
+                return Err(bad_value(r, &lane.name, "x", e.a));
+            }
+            if !e.b.is_finite() || e.b.abs() > 1e7 {
+                return Err(bad_value(r, &lane.name, "y", e.b));
+            }
+            let p = Vector2::new(e.a, e.b);
+            // Drop repeated points: they carry no direction.
+            if lane
+                .pts
+                .last()
+                .is_none_or(|q| (p - q).norm() > SAME_POINT_M)
+            {
+                lane.pts.push(p);
+            }
+        }
+        MapElementKind::Successor => {
+            if e.slot != NONE_U32 && e.slot >= signal_slots {
+                return Err(MapError::BadSlot {
+                    lane: lane.name.clone(),
+                    slot: e.slot,
+                    slots: signal_slots,
+                });
+            }
+            lane.succ.push(Link {
+                lane: e.index,
+                slot: e.slot,
+                priority: e.flags & LINK_PRIORITY != 0,
+            });
+        }
+        MapElementKind::Foe => lane.foes.push(Foe {
+            lane: e.index,
+            yields: e.flags & FOE_YIELD != 0,
+        }),
+        MapElementKind::Neighbour => {
+            if e.flags & NEIGHBOUR_LEFT != 0 {
+                lane.left = Some(e.index);
+            } else if e.flags & NEIGHBOUR_RIGHT != 0 {
+                lane.right = Some(e.index);
+            }
+        }
+        MapElementKind::Lane => unreachable!("lane records start a lane, they are not attached"),
+    }
+    Ok(())
+}
+
+/// Refuses a successor, foe or neighbour that names no lane of the map.
+fn check_references(lanes: &[Lane]) -> Result<(), MapError> {
+    let n = lanes.len();
+    for lane in lanes {
+        let refs = lane
+            .succ
+            .iter()
+            .map(|l| ("successor", l.lane))
+            .chain(lane.foes.iter().map(|f| ("foe", f.lane)))
+            .chain(lane.left.map(|l| ("neighbour", l)))
+            .chain(lane.right.map(|l| ("neighbour", l)));
+        for (what, index) in refs {
+            if index as usize >= n {
+                return Err(MapError::UnknownLane {
+                    lane: lane.name.clone(),
+                    what,
+                    index,
+                    lanes: n,
+                });
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Which lanes cross each grid cell: every lane sampled every half cell, so that every cell it
+/// crosses knows it.
+fn cell_grid(lanes: &[Lane]) -> HashMap<(i32, i32), Vec<u32>> {
+    let mut grid: HashMap<(i32, i32), Vec<u32>> = HashMap::new();
+    for (i, lane) in lanes.iter().enumerate() {
+        let steps = (lane.length() / (0.5 * CELL)).ceil() as usize + 1;
+        for k in 0..=steps {
+            let (p, _) = lane.at(lane.length() * k as f32 / steps as f32);
+            let cell = grid.entry(cell_of(p)).or_default();
+            if cell.last() != Some(&(i as u32)) && !cell.contains(&(i as u32)) {
+                cell.push(i as u32);
+            }
+        }
+    }
+    grid
+}
+
 impl MapIndex {
     /// Builds the map from upload records; `signal_slots` is the session's declared slot count.
     pub fn build(records: &[MapElement], signal_slots: u32) -> Result<Self, MapError> {
-        let mut lanes: Vec<Lane> = Vec::new();
-        let mut stated_length: Vec<f32> = Vec::new();
-        let bad = |record: usize, lane: &str, field: &'static str, value: f32| MapError::BadValue {
-            record,
-            lane: lane.to_string(),
-            field,
-            value,
-        };
-        for (r, e) in records.iter().enumerate() {
-            let kind = match e.kind {
-                1 => MapElementKind::Lane,
-                2 => MapElementKind::Point,
-                3 => MapElementKind::Successor,
-                4 => MapElementKind::Neighbour,
-                5 => MapElementKind::Foe,
-                k => return Err(MapError::UnknownKind { record: r, kind: k }),
-            };
-            if kind == MapElementKind::Lane {
-                if e.index as usize != lanes.len() {
-                    return Err(MapError::LaneOrder {
-                        record: r,
-                        got: e.index,
-                        expected: lanes.len() as u32,
-                    });
-                }
-                let name = read_str(&e.name);
-                if !(e.a.is_finite() && e.a >= 0.0 && e.a < 100.0) {
-                    return Err(bad(r, &name, "speed_limit", e.a));
-                }
-                if !(e.b.is_finite() && e.b > 0.0 && e.b < 50.0) {
-                    return Err(bad(r, &name, "width", e.b));
-                }
-                if !(e.c.is_finite() && e.c >= 0.0) {
-                    return Err(bad(r, &name, "length", e.c));
-                }
-                stated_length.push(e.c);
-                lanes.push(Lane {
-                    name,
-                    pts: Vec::new(),
-                    cum: Vec::new(),
-                    speed_limit: e.a,
-                    width: e.b,
-                    internal: e.flags & LANE_INTERNAL != 0,
-                    succ: Vec::new(),
-                    foes: Vec::new(),
-                    left: None,
-                    right: None,
-                    wait_into: None,
-                    wait_at: 0.0,
-                });
-                continue;
-            }
-            let what = match kind {
-                MapElementKind::Point => "point",
-                MapElementKind::Successor => "successor",
-                MapElementKind::Foe => "foe",
-                _ => "neighbour",
-            };
-            let lane = lanes
-                .last_mut()
-                .ok_or(MapError::Orphan { record: r, what })?;
-            match kind {
-                MapElementKind::Point => {
-                    if !e.a.is_finite() || e.a.abs() > 1e7 {
-                        return Err(bad(r, &lane.name, "x", e.a));
-                    }
-                    if !e.b.is_finite() || e.b.abs() > 1e7 {
-                        return Err(bad(r, &lane.name, "y", e.b));
-                    }
-                    let p = Vector2::new(e.a, e.b);
-                    // Drop repeated points: they carry no direction.
-                    if lane
-                        .pts
-                        .last()
-                        .is_none_or(|q| (p - q).norm() > SAME_POINT_M)
-                    {
-                        lane.pts.push(p);
-                    }
-                }
-                MapElementKind::Successor => {
-                    if e.slot != NONE_U32 && e.slot >= signal_slots {
-                        return Err(MapError::BadSlot {
-                            lane: lane.name.clone(),
-                            slot: e.slot,
-                            slots: signal_slots,
-                        });
-                    }
-                    lane.succ.push(Link {
-                        lane: e.index,
-                        slot: e.slot,
-                        priority: e.flags & LINK_PRIORITY != 0,
-                    });
-                }
-                MapElementKind::Foe => lane.foes.push(Foe {
-                    lane: e.index,
-                    yields: e.flags & FOE_YIELD != 0,
-                }),
-                _ => {
-                    if e.flags & NEIGHBOUR_LEFT != 0 {
-                        lane.left = Some(e.index);
-                    } else if e.flags & NEIGHBOUR_RIGHT != 0 {
-                        lane.right = Some(e.index);
-                    }
-                }
-            }
-        }
+        let (mut lanes, stated_length) = read_records(records, signal_slots)?;
         if lanes.is_empty() {
             return Err(MapError::Empty);
         }
-        let n = lanes.len();
-        for lane in &lanes {
-            let refs = lane
-                .succ
-                .iter()
-                .map(|l| ("successor", l.lane))
-                .chain(lane.foes.iter().map(|f| ("foe", f.lane)))
-                .chain(lane.left.map(|l| ("neighbour", l)))
-                .chain(lane.right.map(|l| ("neighbour", l)));
-            for (what, index) in refs {
-                if index as usize >= n {
-                    return Err(MapError::UnknownLane {
-                        lane: lane.name.clone(),
-                        what,
-                        index,
-                        lanes: n,
-                    });
-                }
-            }
-        }
+        check_references(&lanes)?;
         let waits: Vec<Option<u32>> = lanes.iter().map(|l| wait_into(l, &lanes)).collect();
         for (lane, w) in lanes.iter_mut().zip(waits) {
             lane.wait_into = w;
@@ -437,23 +491,11 @@ impl MapIndex {
         for (lane, w) in lanes.iter_mut().zip(wait_at) {
             lane.wait_at = w;
         }
-        let mut grid: HashMap<(i32, i32), Vec<u32>> = HashMap::new();
-        for (i, lane) in lanes.iter().enumerate() {
-            // Sample the lane every half cell so every cell it crosses knows it.
-            let steps = (lane.length() / (0.5 * CELL)).ceil() as usize + 1;
-            for k in 0..=steps {
-                let (p, _) = lane.at(lane.length() * k as f32 / steps as f32);
-                let cell = grid.entry(cell_of(p)).or_default();
-                if cell.last() != Some(&(i as u32)) && !cell.contains(&(i as u32)) {
-                    cell.push(i as u32);
-                }
-            }
-        }
         Ok(Self {
             junction_logic: lanes.iter().any(|l| !l.foes.is_empty()),
+            grid: cell_grid(&lanes),
             lanes,
             repairs,
-            grid,
         })
     }
 

@@ -142,8 +142,8 @@ pub struct Session {
     pub signals: Vec<u8>,
     /// The current step number.
     pub step: u64,
-    /// Whether the current step asked for recording.
-    pub record: bool,
+    /// Whether the current step asked for its model inputs to be dumped (`STEP_DUMP`).
+    pub dump: bool,
     slots: HashMap<u64, u32>,
     histories: Vec<History>,
     plans: Vec<Option<Plan>>,
@@ -175,7 +175,7 @@ impl Session {
             agents: Vec::with_capacity(max_agents),
             signals: vec![0; signal_slots],
             step: 0,
-            record: false,
+            dump: false,
             slots: HashMap::with_capacity(slots),
             histories: vec![History::default(); slots],
             plans: vec![None; slots],
@@ -278,103 +278,107 @@ impl Session {
         self.last_step = Some(h.step);
         self.last_seen = now;
         self.step = h.step;
-        self.record = h.flags & hilo_wire::types::STEP_RECORD != 0;
+        self.dump = h.flags & hilo_wire::types::STEP_DUMP != 0;
         let count = (h.signal_count as usize).min(self.signals.len());
         self.signals[..count].copy_from_slice(&h.signals[..count]);
         self.signals[count..].fill(0);
         self.agents.clear();
         let mut first: Option<Refusal> = None;
         for (i, a) in agents.iter().enumerate() {
-            // An agent reported off any lane is matched to the nearest lane going its way.
-            let mut matched = *a;
-            if a.lane == NONE_U32 && a.x.is_finite() && a.y.is_finite() && a.heading.is_finite() {
-                matched.lane = self
-                    .map
-                    .match_lane(nalgebra::Vector2::new(a.x, a.y), a.heading, OFF_LANE_MATCH)
-                    .unwrap_or(NONE_U32);
+            let a = self.on_its_lane(a);
+            let (agent, refusal) = self.take_in(i, &a, h.step);
+            self.agents.push(agent);
+            if first.is_none() {
+                first = refusal;
             }
-            // A lane that runs against the agent's heading (the simulator mapped a swerving vehicle
-            // onto a neighbouring or opposite lane) is replaced by the best lane going its way;
-            // its route then no longer applies. A vehicle turning through a sharp corner of its
-            // own lane faces the lane just behind its projection, and keeps it.
-            if (a.lane as usize) < self.map.len()
-                && a.x.is_finite()
-                && a.y.is_finite()
-                && a.heading.is_finite()
+        }
+        self.free_the_unseen(h.step);
+        first
+    }
+
+    /// The agent with its lane matched: an agent reported off any lane is matched to the nearest
+    /// lane going its way. A lane that runs against the agent's heading (the simulator mapped a
+    /// swerving vehicle onto a neighbouring or opposite lane) is replaced by the best lane going
+    /// its way; its route then no longer applies. A vehicle turning through a sharp corner of its
+    /// own lane faces the lane just behind its projection, and keeps it.
+    fn on_its_lane(&self, a: &AgentState) -> AgentState {
+        let mut matched = *a;
+        if !(a.x.is_finite() && a.y.is_finite() && a.heading.is_finite()) {
+            return matched;
+        }
+        let p = nalgebra::Vector2::new(a.x, a.y);
+        if a.lane == NONE_U32 {
+            matched.lane = self
+                .map
+                .match_lane(p, a.heading, OFF_LANE_MATCH)
+                .unwrap_or(NONE_U32);
+        }
+        if (a.lane as usize) < self.map.len() {
+            let lane = self.map.lane(a.lane);
+            let (s, _, _) = lane.project(p);
+            let heading = nalgebra::Vector2::new(a.heading.cos(), a.heading.sin());
+            if !lane.runs_along(s, heading)
+                && let Some(l) = self.map.match_lane(p, a.heading, OFF_LANE_MATCH)
             {
-                let p = nalgebra::Vector2::new(a.x, a.y);
-                let lane = self.map.lane(a.lane);
-                let (s, _, _) = lane.project(p);
-                let heading = nalgebra::Vector2::new(a.heading.cos(), a.heading.sin());
-                if !lane.runs_along(s, heading)
-                    && let Some(l) = self.map.match_lane(p, a.heading, OFF_LANE_MATCH)
-                {
-                    matched.lane = l;
-                    matched.route_len = 0;
-                }
+                matched.lane = l;
+                matched.route_len = 0;
             }
-            let a = &matched;
-            let check = validate(a, self.map.len());
-            let error = match &check {
-                Ok(()) => ErrorCode::None,
-                Err((code, _)) => *code,
+        }
+        matched
+    }
+
+    /// Agent `i` of step `step`, validated; a valid one gets its history slot and this step's
+    /// snapshot. An invalid or duplicate one is kept with its error code, and its refusal.
+    fn take_in(&mut self, i: usize, a: &AgentState, step: u64) -> (Agent, Option<Refusal>) {
+        let controlled = a.flags & AGENT_CONTROLLED != 0;
+        let refused = |error: ErrorCode, msg: &str| {
+            let agent = Agent {
+                state: *a,
+                slot: NONE_U32,
+                controlled,
+                error,
             };
-            let mut slot = NONE_U32;
-            if error == ErrorCode::None {
-                match self.slot_for(a.id) {
-                    Some(s) if self.seen[s as usize] == h.step => {
-                        if first.is_none() {
-                            first = Some(Refusal::new(
-                                ErrorCode::DuplicateAgent,
-                                i as u32,
-                                format!(
-                                    "agent {i} (id {}): field `id` appears twice in the step",
-                                    a.id
-                                ),
-                            ));
-                        }
-                        self.agents.push(Agent {
-                            state: *a,
-                            slot: NONE_U32,
-                            controlled: a.flags & AGENT_CONTROLLED != 0,
-                            error: ErrorCode::DuplicateAgent,
-                        });
-                        continue;
-                    }
-                    Some(s) => slot = s,
-                    None => {}
-                }
-            } else if first.is_none() {
-                let (_, msg) = check.unwrap_err();
-                first = Some(Refusal::new(
-                    error,
-                    i as u32,
-                    format!("agent {i} (id {}): {msg}", a.id),
-                ));
-            }
-            if slot != NONE_U32 {
-                self.seen[slot as usize] = h.step;
-                self.histories[slot as usize].push(
-                    h.step,
-                    Snapshot {
-                        x: a.x,
-                        y: a.y,
-                        heading: a.heading,
-                        speed: a.speed,
-                        accel: a.accel,
-                        yaw_rate: a.yaw_rate,
-                    },
+            let why = Refusal::new(error, i as u32, format!("agent {i} (id {}): {msg}", a.id));
+            (agent, Some(why))
+        };
+        if let Err((code, msg)) = validate(a, self.map.len()) {
+            return refused(code, &msg);
+        }
+        let slot = match self.slot_for(a.id) {
+            Some(s) if self.seen[s as usize] == step => {
+                return refused(
+                    ErrorCode::DuplicateAgent,
+                    "field `id` appears twice in the step",
                 );
             }
-            self.agents.push(Agent {
-                state: *a,
-                slot,
-                controlled: a.flags & AGENT_CONTROLLED != 0,
-                error,
-            });
+            Some(s) => s,
+            None => NONE_U32,
+        };
+        if slot != NONE_U32 {
+            self.seen[slot as usize] = step;
+            self.histories[slot as usize].push(
+                step,
+                Snapshot {
+                    x: a.x,
+                    y: a.y,
+                    heading: a.heading,
+                    speed: a.speed,
+                    accel: a.accel,
+                    yaw_rate: a.yaw_rate,
+                },
+            );
         }
-        // Free the slots of agents not seen this step.
-        let step = h.step;
+        let agent = Agent {
+            state: *a,
+            slot,
+            controlled,
+            error: ErrorCode::None,
+        };
+        (agent, None)
+    }
+
+    /// Frees the slots of agents not seen in step `step`.
+    fn free_the_unseen(&mut self, step: u64) {
         let seen = &self.seen;
         let free = &mut self.free;
         let histories = &mut self.histories;
@@ -388,7 +392,6 @@ impl Session {
             }
             keep
         });
-        first
     }
 
     fn slot_for(&mut self, id: u64) -> Option<u32> {

@@ -3,6 +3,7 @@
 //! and the running model kept.
 
 use super::*;
+use crate::scene::repair::LaneRepair;
 
 /// A model being loaded off the serving path, and the request waiting for the outcome (none when
 /// the watcher reloads the active file).
@@ -158,93 +159,101 @@ impl Server {
 
     pub(super) fn serve_control(&mut self) {
         loop {
-            let req = match self.control.receive() {
-                Ok(Some(r)) => r,
+            match self.control.receive() {
+                Ok(Some(req)) => self.serve_control_request(req),
                 Ok(None) => return,
                 Err(e) => {
                     warn!("control receive failed: {e:?}");
                     return;
                 }
-            };
-            let h = *req.user_header();
-            let refuse = |h: &mut ControlReplyHeader, code: ErrorCode, msg: &str| {
-                h.status = Status::Error as u32;
-                h.error = code as u32;
-                write_str(&mut h.message, msg);
-            };
-            if h.layout_version != LAYOUT_VERSION {
-                let msg = format!(
-                    "layout version {} does not match the daemon's {LAYOUT_VERSION}",
-                    h.layout_version
-                );
-                warn!("{msg}");
-                self.reply_control(req, |r| refuse(r, ErrorCode::WrongVersion, &msg));
-                continue;
             }
-            match ControlKind::from_u32(h.kind) {
-                Some(ControlKind::Open) => {
-                    let result = self.open_session(&h, req.payload());
-                    match result {
-                        Ok(opened) => self.reply_control(req, |r| {
-                            r.session = opened.session;
-                            r.max_agents = opened.max_agents;
-                            r.sessions += 1;
-                            write_str(&mut r.message, &opened.message);
-                        }),
-                        Err((code, msg)) => {
-                            warn!(name = %read_str(&h.name), "session refused: {msg}");
-                            self.reply_control(req, |r| refuse(r, code, &msg));
-                        }
-                    }
+        }
+    }
+
+    fn serve_control_request(&mut self, req: ControlRequest) {
+        let h = *req.user_header();
+        if h.layout_version != LAYOUT_VERSION {
+            let msg = format!(
+                "layout version {} does not match the daemon's {LAYOUT_VERSION}",
+                h.layout_version
+            );
+            warn!("{msg}");
+            self.reply_control(req, |r| refuse(r, ErrorCode::WrongVersion, &msg));
+            return;
+        }
+        match ControlKind::from_u32(h.kind) {
+            Some(ControlKind::Open) => match self.open_session(&h, req.payload()) {
+                Ok(opened) => self.reply_control(req, |r| {
+                    r.session = opened.session;
+                    r.max_agents = opened.max_agents;
+                    r.sessions += 1;
+                    write_str(&mut r.message, &opened.message);
+                }),
+                Err((code, msg)) => {
+                    warn!(name = %read_str(&h.name), "session refused: {msg}");
+                    self.reply_control(req, |r| refuse(r, code, &msg));
                 }
-                Some(ControlKind::Close) => {
-                    let before = self.slots.len();
-                    self.slots.retain(|s| s.session.id != h.session);
-                    if let Some(d) = self.dataset.as_mut() {
-                        d.close(h.session);
-                    }
-                    if self.slots.len() < before {
-                        info!(session = h.session, "session closed");
-                        self.reply_control(req, |r| write_str(&mut r.message, "session closed"));
-                    } else {
-                        let msg = format!("session {} is not open", h.session);
-                        self.reply_control(req, |r| refuse(r, ErrorCode::UnknownSession, &msg));
-                    }
-                }
-                Some(ControlKind::Status) => {
-                    let counters = self.stats.counters(self.slots.len());
-                    let msg = format!(
-                        "model={} late={} fallback={:.4}",
-                        read_str(&self.motion_id),
-                        counters.late,
-                        counters.fallback_fraction()
-                    );
-                    self.reply_control(req, |r| {
-                        r.counters = counters;
-                        write_str(&mut r.message, &msg);
-                    });
-                }
-                Some(ControlKind::Swap) => {
-                    let name = read_str(&h.name);
-                    let path = if name.contains('/') {
-                        PathBuf::from(&name)
-                    } else {
-                        self.cfg.model_dir.join(&name)
-                    };
-                    if name.is_empty() {
-                        self.stats.counters.swaps_refused += 1;
-                        let msg = "header field `name` is empty: name the model to swap in";
-                        self.reply_control(req, |r| refuse(r, ErrorCode::BadModel, msg));
-                    } else if let Err(msg) = self.begin_swap(path) {
-                        self.stats.counters.swaps_refused += 1;
-                        self.reply_control(req, |r| refuse(r, ErrorCode::BadModel, &msg));
-                    } else if let Some(s) = self.swap.as_mut() {
-                        s.req = Some(req);
-                    }
-                }
-                None => {
-                    let msg = format!("header field `kind` = {} is not a control request", h.kind);
-                    self.reply_control(req, |r| refuse(r, ErrorCode::BadHeader, &msg));
+            },
+            Some(ControlKind::Close) => self.close_session(req, h.session),
+            Some(ControlKind::Status) => {
+                let counters = self.stats.counters(self.slots.len());
+                let msg = format!(
+                    "model={} late={} fallback={:.4}",
+                    read_str(&self.motion_id),
+                    counters.late,
+                    counters.fallback_fraction()
+                );
+                self.reply_control(req, |r| {
+                    r.counters = counters;
+                    write_str(&mut r.message, &msg);
+                });
+            }
+            Some(ControlKind::Swap) => self.swap_on_request(req, &read_str(&h.name)),
+            None => {
+                let msg = format!("header field `kind` = {} is not a control request", h.kind);
+                self.reply_control(req, |r| refuse(r, ErrorCode::BadHeader, &msg));
+            }
+        }
+    }
+
+    fn close_session(&mut self, req: ControlRequest, session: u64) {
+        let before = self.slots.len();
+        self.slots.retain(|s| s.session.id != session);
+        // A step still waiting is dropped with its session, unanswered.
+        self.queue.take(session);
+        if let Some(d) = self.dataset.as_mut() {
+            d.close(session);
+        }
+        if self.slots.len() < before {
+            info!(session, "session closed");
+            self.reply_control(req, |r| write_str(&mut r.message, "session closed"));
+        } else {
+            let msg = format!("session {session} is not open");
+            self.reply_control(req, |r| refuse(r, ErrorCode::UnknownSession, &msg));
+        }
+    }
+
+    /// `hiloctl swap NAME`: a bare name is looked up in `--model-dir`; the reply waits for the
+    /// load's outcome (see [`Server::finish_swap`]).
+    fn swap_on_request(&mut self, req: ControlRequest, name: &str) {
+        let path = if name.contains('/') {
+            PathBuf::from(name)
+        } else {
+            self.cfg.model_dir.join(name)
+        };
+        let refused = if name.is_empty() {
+            Err("header field `name` is empty: name the model to swap in".to_string())
+        } else {
+            self.begin_swap(path)
+        };
+        match refused {
+            Err(msg) => {
+                self.stats.counters.swaps_refused += 1;
+                self.reply_control(req, |r| refuse(r, ErrorCode::BadModel, &msg));
+            }
+            Ok(()) => {
+                if let Some(s) = self.swap.as_mut() {
+                    s.req = Some(req);
                 }
             }
         }
@@ -264,42 +273,7 @@ impl Server {
                 format!("{} sessions already open", self.slots.len()),
             ));
         }
-        if c.max_agents == 0 || c.max_agents > self.cfg.max_agents {
-            return Err((
-                ErrorCode::BadHeader,
-                format!(
-                    "config field `max_agents` = {} is not in 1..={}",
-                    c.max_agents, self.cfg.max_agents
-                ),
-            ));
-        }
-        if c.signal_slots as usize > MAX_SIGNAL_SLOTS {
-            return Err((
-                ErrorCode::BadHeader,
-                format!(
-                    "config field `signal_slots` = {} exceeds {MAX_SIGNAL_SLOTS}",
-                    c.signal_slots
-                ),
-            ));
-        }
-        if !(c.dt.is_finite() && (c.dt - crate::schema::DT).abs() < 1e-4) {
-            return Err((
-                ErrorCode::BadHeader,
-                format!(
-                    "config field `dt` = {} s; the models are trained for {} s steps",
-                    c.dt,
-                    crate::schema::DT
-                ),
-            ));
-        }
-        for (field, v) in [("origin_x", c.origin_x), ("origin_y", c.origin_y)] {
-            if !(v.is_finite() && v.abs() < 1e9) {
-                return Err((
-                    ErrorCode::BadHeader,
-                    format!("config field `{field}` = {v} is not a world coordinate in metres"),
-                ));
-            }
-        }
+        check_session_config(&c, self.cfg.max_agents)?;
         let index =
             MapIndex::build(map, c.signal_slots).map_err(|e| (ErrorCode::BadMap, e.to_string()))?;
         let id = self.next_session;
@@ -308,18 +282,7 @@ impl Server {
         for r in &index.repairs {
             warn!(session = id, %name, "map: {r}");
         }
-        let message = match index.repairs.as_slice() {
-            [] => "session open".to_string(),
-            repairs => format!(
-                "session open; {} degenerate lane(s) kept as short segments: {}",
-                repairs.len(),
-                repairs
-                    .iter()
-                    .map(|r| format!("{} ({:.2} m)", r.lane, r.length))
-                    .collect::<Vec<_>>()
-                    .join(", ")
-            ),
-        };
+        let message = opened_message(&index.repairs);
         info!(
             session = id,
             %name,
@@ -330,23 +293,136 @@ impl Server {
             "session open"
         );
         let n = c.max_agents as usize;
-        self.slots.push(Slot {
-            session: Session::new(id, name, index, n, c.signal_slots as usize, c.dt),
-            tracks: situation::Tracks::default(),
-            situations: Vec::with_capacity(n),
-            commands: vec![Command::none(); n],
-            grid: AgentGrid::default(),
-            controls: Vec::with_capacity(n),
-            pending: None,
-            refusal: None,
-            times: StageTimes::default(),
-            planner_split: PlannerSplit::default(),
-            unassessed: Vec::with_capacity(n),
-        });
+        let session = Session::new(id, name, index, n, c.signal_slots as usize, c.dt);
+        self.slots.push(Slot::new(session, n));
         Ok(Opened {
             session: id,
             max_agents: c.max_agents,
             message,
         })
+    }
+}
+
+/// Marks a control reply as a refusal with `code` and `msg`.
+fn refuse(h: &mut ControlReplyHeader, code: ErrorCode, msg: &str) {
+    h.status = Status::Error as u32;
+    h.error = code as u32;
+    write_str(&mut h.message, msg);
+}
+
+/// Refuses a session configuration that cannot be served, naming the field.
+fn check_session_config(c: &SessionConfig, max_agents: u32) -> Result<(), (ErrorCode, String)> {
+    let bad = |msg: String| Err((ErrorCode::BadHeader, msg));
+    if c.max_agents == 0 || c.max_agents > max_agents {
+        return bad(format!(
+            "config field `max_agents` = {} is not in 1..={max_agents}",
+            c.max_agents
+        ));
+    }
+    if c.signal_slots as usize > MAX_SIGNAL_SLOTS {
+        return bad(format!(
+            "config field `signal_slots` = {} exceeds {MAX_SIGNAL_SLOTS}",
+            c.signal_slots
+        ));
+    }
+    if !(c.dt.is_finite() && (c.dt - crate::schema::DT).abs() < 1e-4) {
+        return bad(format!(
+            "config field `dt` = {} s; the models are trained for {} s steps",
+            c.dt,
+            crate::schema::DT
+        ));
+    }
+    for (field, v) in [("origin_x", c.origin_x), ("origin_y", c.origin_y)] {
+        if !(v.is_finite() && v.abs() < 1e9) {
+            return bad(format!(
+                "config field `{field}` = {v} is not a world coordinate in metres"
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// The open reply's message: "session open", with the map's repairs when there were any.
+fn opened_message(repairs: &[LaneRepair]) -> String {
+    if repairs.is_empty() {
+        return "session open".to_string();
+    }
+    let listed: Vec<String> = repairs
+        .iter()
+        .map(|r| format!("{} ({:.2} m)", r.lane, r.length))
+        .collect();
+    format!(
+        "session open; {} degenerate lane(s) kept as short segments: {}",
+        repairs.len(),
+        listed.join(", ")
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::scene::repair::Toward;
+
+    fn config() -> SessionConfig {
+        SessionConfig {
+            max_agents: 64,
+            signal_slots: 4,
+            dt: crate::schema::DT,
+            origin_x: 100.0,
+            origin_y: -50.0,
+            ..SessionConfig::default()
+        }
+    }
+
+    #[test]
+    fn a_servable_configuration_is_accepted() {
+        assert_eq!(check_session_config(&config(), 64), Ok(()));
+    }
+
+    #[test]
+    fn each_bad_configuration_field_is_refused_by_name() {
+        type Spoil = fn(&mut SessionConfig);
+        let cases: [(&str, Spoil); 6] = [
+            ("max_agents", |c| c.max_agents = 0),
+            ("max_agents", |c| c.max_agents = 65),
+            ("signal_slots", |c| {
+                c.signal_slots = MAX_SIGNAL_SLOTS as u32 + 1
+            }),
+            ("dt", |c| c.dt = 0.05),
+            ("dt", |c| c.dt = f32::NAN),
+            ("origin_y", |c| c.origin_y = f64::INFINITY),
+        ];
+        for (field, spoil) in cases {
+            let mut c = config();
+            spoil(&mut c);
+            let (code, msg) = check_session_config(&c, 64).unwrap_err();
+            assert_eq!(code, ErrorCode::BadHeader);
+            assert!(msg.contains(&format!("`{field}`")), "{field}: {msg}");
+        }
+    }
+
+    #[test]
+    fn the_open_message_lists_each_repaired_lane() {
+        assert_eq!(opened_message(&[]), "session open");
+        let repairs = [
+            LaneRepair {
+                lane: "e1_0".into(),
+                points: 1,
+                length: 0.004,
+                toward: Toward::Successor,
+                neighbour: "e2_0".into(),
+            },
+            LaneRepair {
+                lane: ":j_2_0".into(),
+                points: 1,
+                length: 0.0,
+                toward: Toward::Nothing,
+                neighbour: String::new(),
+            },
+        ];
+        assert_eq!(
+            opened_message(&repairs),
+            "session open; 2 degenerate lane(s) kept as short segments: e1_0 (0.00 m), :j_2_0 (0.00 m)"
+        );
     }
 }

@@ -15,6 +15,7 @@ use crate::motion::MotionModel;
 use crate::motion::mailbox::Mailbox;
 use crate::motion::onnx::{ModelError, OnnxMotion, OrtSettings, init_runtime};
 use crate::motion::worker::{Job, MotionWorker, Wait};
+use crate::npy;
 use crate::parent::{Parent, ParentGone};
 use crate::planner::hindsight::FutureState;
 use crate::planner::rollout::{self, Rollout};
@@ -22,7 +23,7 @@ use crate::planner::rules::RulePolicy;
 use crate::planner::situation::{self, Situation};
 use crate::planner::{Command, CommandPolicy, Planner};
 use crate::priority::{self, RtBudget, RtChange, Serving};
-use crate::record;
+use crate::queue::{BatchWindow, Pending, StepQueue};
 use crate::scene::featurizer::{FeatureBatch, Featurizer, SessionView};
 use crate::scene::map::MapIndex;
 use crate::scene::neighbors::AgentGrid;
@@ -41,9 +42,9 @@ use std::time::{Duration, Instant, SystemTime};
 use tracing::{debug, info, warn};
 
 mod control;
+mod intake;
 mod motion;
 mod plan;
-mod queue;
 mod respond;
 
 use control::{PendingSwap, modified};
@@ -82,7 +83,6 @@ struct Slot {
     commands: Vec<Command>,
     grid: AgentGrid,
     controls: Vec<AgentControl>,
-    pending: Option<(StepRequest, Instant)>,
     refusal: Option<Refusal>,
     times: StageTimes,
     /// Where the planner's time went this step (for the warning on a late step).
@@ -151,6 +151,22 @@ impl LateLog {
 }
 
 impl Slot {
+    /// A just opened session with its buffers sized for `n` agents.
+    fn new(session: Session, n: usize) -> Self {
+        Self {
+            session,
+            tracks: situation::Tracks::default(),
+            situations: Vec::with_capacity(n),
+            commands: vec![Command::none(); n],
+            grid: AgentGrid::default(),
+            controls: Vec::with_capacity(n),
+            refusal: None,
+            times: StageTimes::default(),
+            planner_split: PlannerSplit::default(),
+            unassessed: Vec::with_capacity(n),
+        }
+    }
+
     /// This session's part of a feature batch.
     fn view(&self) -> SessionView<'_> {
         SessionView {
@@ -195,8 +211,10 @@ pub struct Server {
     active: Option<(PathBuf, Option<SystemTime>)>,
     /// Niceness of model threads (see [`crate::priority`]).
     model_nice: i32,
-    /// Step requests that arrived while a batch was served, with their arrival.
-    incoming: Vec<(StepRequest, Instant)>,
+    /// Every session's pending step, and the requests that came while a batch was served.
+    queue: StepQueue<StepRequest>,
+    /// How long a batch waits for the sessions that step together.
+    window: BatchWindow,
     /// What the planner's work after the situations (command policy, controls) costs per agent
     /// lately: reserved before the planner's cutoff.
     post_cost: StageCost,
@@ -214,71 +232,20 @@ const STASH_EVERY: Duration = Duration::from_micros(200);
 /// `apply_model` looks at the response deadline every this many rows.
 const APPLY_DEADLINE_EVERY: usize = 32;
 
+/// What the planner's work after the situations costs per agent before it was measured, µs.
+const POST_PRIOR_US: f64 = 5.0;
+/// What featurizing costs per agent before it was measured, µs.
+const FEATURIZE_PRIOR_US: f64 = 3.0;
+/// What a model run costs per agent before it was measured, µs.
+const MODEL_PRIOR_US: f64 = 15.0;
+
 impl Server {
     /// Loads the model (if any), cleans up after dead peers and opens the services.
     pub fn start(cfg: Config) -> Result<Self, ServeError> {
         let parent = cfg.exit_with_parent.map(Parent::watch).transpose()?;
         // Before any thread is started: those started later are normal ones (reset on fork).
-        let serving = priority::make_current_thread_realtime(cfg.rt_priority);
-        match &serving {
-            Serving::Realtime(p) => info!("serving thread: SCHED_FIFO priority {p}"),
-            Serving::Normal => info!("serving thread: normal scheduling (--rt-priority 0)"),
-            Serving::Refused(why) => warn!(
-                "serving thread: SCHED_FIFO refused ({why}); normal scheduling, the model thread \
-                 runs at nice {}: grant CAP_SYS_NICE or an rtprio limit for a hard budget on a \
-                 busy machine",
-                priority::MODEL_NICE_WITHOUT_RT
-            ),
-        }
-        let model_nice = serving.model_nice();
-        let rt_budget = match (&serving, priority::rt_throttle()) {
-            (Serving::Realtime(_), Some((runtime, period))) => {
-                info!(
-                    runtime_ms = runtime.as_secs_f64() * 1e3,
-                    period_ms = period.as_secs_f64() * 1e3,
-                    "the kernel throttles real-time threads: the serving thread steps down to \
-                     normal scheduling before it reaches the throttle"
-                );
-                Some(RtBudget::new(runtime, period))
-            }
-            _ => None,
-        };
-        if cfg.lock_memory {
-            match priority::lock_memory() {
-                Ok(()) => info!("memory locked in RAM (mlockall)"),
-                Err(e) => warn!(
-                    "mlockall refused ({e}): pages evicted under I/O pressure can stall the \
-                     serving path; grant CAP_IPC_LOCK or a memlock limit, or pass --no-mlock"
-                ),
-            }
-        }
-        let worker = match &cfg.model {
-            Some(path) => {
-                let lib = cfg
-                    .ort_lib
-                    .clone()
-                    .or_else(crate::config::find_ort_lib)
-                    .ok_or(ServeError::NoRuntime)?;
-                let env = init_runtime(&lib)?;
-                let model = OnnxMotion::load(
-                    env,
-                    path,
-                    OrtSettings {
-                        intra_threads: cfg.threads,
-                        spinning: false,
-                    },
-                )?;
-                info!(model = model.id(), variant = ?model.variant(), "motion model loaded and warmed up");
-                Some(MotionWorker::spawn(
-                    Box::new(model) as Box<dyn MotionModel>,
-                    model_nice,
-                ))
-            }
-            None => {
-                info!("no --model: the rule-based expert drives every controlled vehicle");
-                None
-            }
-        };
+        let scheduling = Scheduling::set_up(&cfg);
+        let worker = load_motion_worker(&cfg, scheduling.model_nice)?;
         let active = cfg.model.clone().map(|p| {
             let m = modified(&p);
             (p, m)
@@ -289,36 +256,7 @@ impl Server {
             })?),
             None => None,
         };
-        let node = service::node("hilod", true).map_err(ipc("node"))?;
-        let cleaned = node.try_cleanup_dead_nodes();
-        debug!(?cleaned, "cleaned up dead nodes");
-        let names = ServiceNames::new(&cfg.prefix);
-        let control_svc =
-            service::control_service(&node, &names).map_err(ipc("control service"))?;
-        let step_svc = service::step_service(&node, &names).map_err(ipc("step service"))?;
-        let wake_svc = service::wake_service(&node, &names).map_err(ipc("wake service"))?;
-        let control = control_svc
-            .server_builder()
-            .initial_max_slice_len(1)
-            .backpressure_strategy(BackpressureStrategy::DiscardData)
-            .create()
-            .map_err(|e| {
-                ServeError::Ipc(format!(
-                    "cannot serve prefix `{}` (is another hilod serving it?): {e:?}",
-                    cfg.prefix
-                ))
-            })?;
-        let step = step_svc
-            .server_builder()
-            .initial_max_slice_len(cfg.max_agents as usize)
-            .allocation_strategy(AllocationStrategy::Static)
-            .backpressure_strategy(BackpressureStrategy::DiscardData)
-            .create()
-            .map_err(ipc("step server"))?;
-        let listener = wake_svc
-            .listener_builder()
-            .create()
-            .map_err(ipc("wake listener"))?;
+        let ports = Ports::open(&cfg)?;
         let policy: Box<dyn CommandPolicy> = Box::new(RulePolicy);
         let mut motion_id = [0u8; MODEL_ID_LEN];
         write_str(&mut motion_id, worker.as_ref().map_or("expert", |w| w.id()));
@@ -328,11 +266,12 @@ impl Server {
         Ok(Self {
             stats: Stats::new(cfg.budget),
             shield: cfg.shield.then(CarFollowing::shield),
+            window: BatchWindow::new(cfg.batch_window),
             cfg,
-            node,
-            control,
-            step,
-            listener,
+            node: ports.node,
+            control: ports.control,
+            step: ports.step,
+            listener: ports.listener,
             slots: Vec::new(),
             next_session: 1,
             planner: Planner::default(),
@@ -350,12 +289,12 @@ impl Server {
             dataset_batch: FeatureBatch::default(),
             swap: None,
             late_log: LateLog::default(),
-            rt_budget,
+            rt_budget: scheduling.rt_budget,
             active,
-            model_nice,
-            incoming: Vec::new(),
-            post_cost: StageCost::new(5.0),
-            model_gate: ModelGate::new(3.0, 15.0),
+            model_nice: scheduling.model_nice,
+            queue: StepQueue::default(),
+            post_cost: StageCost::new(POST_PRIOR_US),
+            model_gate: ModelGate::new(FEATURIZE_PRIOR_US, MODEL_PRIOR_US),
             parent,
         })
     }
@@ -384,7 +323,7 @@ impl Server {
             let _ = self.listener.timed_wait(|_| {}, Duration::from_millis(5));
             self.serve_control();
             self.receive_steps();
-            if self.slots.iter().any(|s| s.pending.is_some()) {
+            if !self.queue.is_empty() {
                 self.wait_for_the_rest_of_the_batch();
                 self.serve_batch();
                 self.keep_clear_of_the_rt_throttle();
@@ -460,8 +399,9 @@ impl Server {
     fn housekeeping(&mut self) {
         let timeout = self.cfg.session_timeout;
         let before = self.slots.len();
+        let queue = &self.queue;
         self.slots.retain(|s| {
-            let keep = s.pending.is_some() || s.session.last_seen.elapsed() < timeout;
+            let keep = queue.is_waiting(s.session.id) || s.session.last_seen.elapsed() < timeout;
             if !keep {
                 warn!(session = s.session.id, name = %s.session.name, "session timed out: peer gone, resources freed");
                 if let Some(d) = self.dataset.as_mut() {
@@ -480,23 +420,18 @@ impl Server {
     /// Serves every session with a pending step in one batch.
     fn serve_batch(&mut self) {
         self.batch_order.clear();
-        self.batch_order
-            .extend((0..self.slots.len()).filter(|&k| self.slots[k].pending.is_some()));
+        self.batch_order.extend(
+            (0..self.slots.len()).filter(|&k| self.queue.is_waiting(self.slots[k].session.id)),
+        );
         let first_arrival = self
-            .batch_order
-            .iter()
-            .filter_map(|&k| self.slots[k].pending.as_ref().map(|p| p.1))
-            .min()
+            .queue
+            .first_arrival()
             .expect("serve_batch is called with at least one pending step: this is a bug");
         let batch_agents: u32 = self
             .batch_order
             .iter()
-            .filter_map(|&k| {
-                self.slots[k]
-                    .pending
-                    .as_ref()
-                    .map(|p| p.0.payload().len() as u32)
-            })
+            .filter_map(|&k| self.queue.get(self.slots[k].session.id))
+            .map(|p| p.req.payload().len() as u32)
             .sum();
         let batch_sessions = self.batch_order.len() as u32;
         let deadlines = Deadlines::of_batch(
@@ -506,7 +441,7 @@ impl Server {
             self.post_cost.predict(batch_agents as usize),
         );
         let planner_cutoff = deadlines.planner_cutoff;
-        self.stats.record_batch(batch_sessions);
+        self.stats.count_batch(batch_sessions);
 
         // Ingest, situations, commands and the expert's controls, per session.
         for idx in 0..self.batch_order.len() {
@@ -525,5 +460,131 @@ impl Server {
 
         // Record mode, off the response path: this step's scenes with the features they had.
         self.capture_dataset();
+    }
+}
+
+/// The serving thread's scheduling and what follows from it.
+struct Scheduling {
+    /// Keeps a real-time serving thread clear of the kernel's throttle.
+    rt_budget: Option<RtBudget>,
+    /// Niceness of model threads.
+    model_nice: i32,
+}
+
+impl Scheduling {
+    /// Makes the calling thread the real-time serving thread (`--rt-priority`) and locks memory
+    /// (`--mlock`), each logged; a refusal leaves normal scheduling and says how to grant it.
+    fn set_up(cfg: &Config) -> Self {
+        let serving = priority::make_current_thread_realtime(cfg.rt_priority);
+        match &serving {
+            Serving::Realtime(p) => info!("serving thread: SCHED_FIFO priority {p}"),
+            Serving::Normal => info!("serving thread: normal scheduling (--rt-priority 0)"),
+            Serving::Refused(why) => warn!(
+                "serving thread: SCHED_FIFO refused ({why}); normal scheduling, the model thread \
+                 runs at nice {}: grant CAP_SYS_NICE or an rtprio limit for a hard budget on a \
+                 busy machine",
+                priority::MODEL_NICE_WITHOUT_RT
+            ),
+        }
+        let rt_budget = match (&serving, priority::rt_throttle()) {
+            (Serving::Realtime(_), Some((runtime, period))) => {
+                info!(
+                    runtime_ms = runtime.as_secs_f64() * 1e3,
+                    period_ms = period.as_secs_f64() * 1e3,
+                    "the kernel throttles real-time threads: the serving thread steps down to \
+                     normal scheduling before it reaches the throttle"
+                );
+                Some(RtBudget::new(runtime, period))
+            }
+            _ => None,
+        };
+        if cfg.lock_memory {
+            match priority::lock_memory() {
+                Ok(()) => info!("memory locked in RAM (mlockall)"),
+                Err(e) => warn!(
+                    "mlockall refused ({e}): pages evicted under I/O pressure can stall the \
+                     serving path; grant CAP_IPC_LOCK or a memlock limit, or pass --no-mlock"
+                ),
+            }
+        }
+        Self {
+            rt_budget,
+            model_nice: serving.model_nice(),
+        }
+    }
+}
+
+/// Loads `--model` (validated and warmed up) onto its own thread; `None` without one: the expert
+/// drives.
+fn load_motion_worker(cfg: &Config, nice: i32) -> Result<Option<MotionWorker>, ServeError> {
+    let Some(path) = &cfg.model else {
+        info!("no --model: the rule-based expert drives every controlled vehicle");
+        return Ok(None);
+    };
+    let lib = cfg
+        .ort_lib
+        .clone()
+        .or_else(crate::config::find_ort_lib)
+        .ok_or(ServeError::NoRuntime)?;
+    let env = init_runtime(&lib)?;
+    let settings = OrtSettings {
+        intra_threads: cfg.threads,
+        spinning: false,
+    };
+    let model = OnnxMotion::load(env, path, settings)?;
+    info!(model = model.id(), variant = ?model.variant(), "motion model loaded and warmed up");
+    Ok(Some(MotionWorker::spawn(
+        Box::new(model) as Box<dyn MotionModel>,
+        nice,
+    )))
+}
+
+/// hilod's node and the ports of its three services.
+struct Ports {
+    node: Node<Ipc>,
+    control: IoxServer<Ipc, [MapElement], ControlHeader, [u8], ControlReplyHeader>,
+    step: IoxServer<Ipc, [AgentState], StepHeader, [AgentControl], StepReplyHeader>,
+    listener: Listener<Ipc>,
+}
+
+impl Ports {
+    /// Creates the node, cleans up after dead peers and opens the services of `--prefix`.
+    fn open(cfg: &Config) -> Result<Self, ServeError> {
+        let node = service::node("hilod", true).map_err(ipc("node"))?;
+        let cleaned = node.try_cleanup_dead_nodes();
+        debug!(?cleaned, "cleaned up dead nodes");
+        let names = ServiceNames::new(&cfg.prefix);
+        let control_svc =
+            service::control_service(&node, &names).map_err(ipc("control service"))?;
+        let step_svc = service::step_service(&node, &names).map_err(ipc("step service"))?;
+        let wake_svc = service::wake_service(&node, &names).map_err(ipc("wake service"))?;
+        let control = control_svc
+            .server_builder()
+            .initial_max_slice_len(1)
+            .backpressure_strategy(BackpressureStrategy::DiscardData)
+            .create()
+            .map_err(|e| {
+                ServeError::Ipc(format!(
+                    "cannot serve prefix `{}` (is another hilod serving it?): {e:?}",
+                    cfg.prefix
+                ))
+            })?;
+        let step = step_svc
+            .server_builder()
+            .initial_max_slice_len(cfg.max_agents as usize)
+            .allocation_strategy(AllocationStrategy::Static)
+            .backpressure_strategy(BackpressureStrategy::DiscardData)
+            .create()
+            .map_err(ipc("step server"))?;
+        let listener = wake_svc
+            .listener_builder()
+            .create()
+            .map_err(ipc("wake listener"))?;
+        Ok(Self {
+            node,
+            control,
+            step,
+            listener,
+        })
     }
 }

@@ -55,10 +55,10 @@ impl Server {
             self.fallback_shifted();
             return;
         }
-        let (step, incoming) = (&self.step, &mut self.incoming);
+        let (step, queue) = (&self.step, &mut self.queue);
         let outcome = worker.wait_until_with(deadline, STASH_EVERY, || {
             while let Ok(Some(req)) = step.receive() {
-                incoming.push((req, Instant::now()));
+                queue.stash(req, Instant::now());
             }
         });
         let motion_us = t1.elapsed().as_micros() as u32;
@@ -126,8 +126,8 @@ impl Server {
             slot.session
                 .set_plan(agent.slot, Some(Plan { step, controls }));
         }
-        if self.cfg.record_inputs.is_some() {
-            self.record(job);
+        if self.cfg.dump_inputs.is_some() {
+            self.dump_model_inputs(job);
         }
     }
 
@@ -154,17 +154,19 @@ impl Server {
         }
     }
 
-    pub(super) fn record(&self, job: &Job) {
-        let Some(dir) = &self.cfg.record_inputs else {
+    /// `--dump-inputs`: writes this run's inputs and outputs of the sessions whose step is
+    /// flagged `STEP_DUMP` (or every `--dump-every`-th).
+    pub(super) fn dump_model_inputs(&self, job: &Job) {
+        let Some(dir) = &self.cfg.dump_inputs else {
             return;
         };
         for (v, rows) in job.batch.session_rows() {
             let slot = &self.slots[self.batch_order[v]];
-            let every = self.cfg.record_every;
-            if slot.session.record || (every > 0 && slot.session.step.is_multiple_of(every)) {
+            let every = self.cfg.dump_every;
+            if slot.session.dump || (every > 0 && slot.session.step.is_multiple_of(every)) {
                 let d = dir.join(format!("step_{}_{}", slot.session.id, slot.session.step));
-                if let Err(e) = record::write_session_rows(&d, &job.batch, rows, Some(&job.out)) {
-                    warn!("recording to {} failed: {e}", d.display());
+                if let Err(e) = npy::write_session_rows(&d, &job.batch, rows, Some(&job.out)) {
+                    warn!("dumping model inputs to {} failed: {e}", d.display());
                 }
             }
         }

@@ -14,82 +14,16 @@ impl Server {
         batch_agents: u32,
         planner_cutoff: Instant,
     ) {
+        self.ingest(k, batch_sessions, batch_agents);
+        let learned = self.worker.is_some();
         let slot = &mut self.slots[k];
-        let (req, arrival) = slot
-            .pending
-            .as_ref()
-            .expect("pending checked above: this is a bug");
-        let t0 = Instant::now();
-        slot.times = StageTimes {
-            queue_us: t0.duration_since(*arrival).as_micros() as u32,
-            batch_sessions,
-            batch_agents,
-            ..StageTimes::default()
-        };
-        slot.refusal = slot.session.ingest(req.user_header(), req.payload(), t0);
         let t1 = Instant::now();
-        slot.times.ingest_us = t1.duration_since(t0).as_micros() as u32;
-        if let Some(d) = self.dataset.as_mut() {
-            d.observe(&slot.session);
-        }
-
-        let sess = &slot.session;
-        slot.grid.rebuild(sess.agents.iter().map(|a| {
-            (a.error == ErrorCode::None).then(|| nalgebra::Vector2::new(a.state.x, a.state.y))
-        }));
-        // Under a learned driver, connections give way at their stop lines, as the driver
-        // was taught.
-        slot.tracks.build(
-            &sess.map,
-            &sess.agents,
-            &sess.signals,
-            self.worker.is_none(),
-        );
+        build_paths(slot, learned);
         let t_paths = Instant::now();
-        let n = sess.agents.len();
-        slot.situations.clear();
-        slot.situations.resize(n, Situation::none());
-        slot.unassessed.clear();
-        slot.unassessed.resize(n, false);
-        let scene = situation::Scene {
-            map: &sess.map,
-            agents: &sess.agents,
-            tracks: &slot.tracks,
-            grid: &slot.grid,
-            signals: &sess.signals,
-            wait_until_left: self.worker.is_some(),
-        };
-        // Each step starts at another agent, so that when the budget cuts the pass short it
-        // is not always the same agents that go unassessed.
-        let start = if n == 0 {
-            0
-        } else {
-            (sess.step as usize).wrapping_mul(7919) % n
-        };
-        let mut out_of_time = false;
-        for (m, i) in (start..n).chain(0..start).enumerate() {
-            if m % 32 == 0 && !out_of_time && Instant::now() >= planner_cutoff {
-                out_of_time = true;
-            }
-            let a = &sess.agents[i];
-            // Context agents need only their path (for the features); leaders, stop lines
-            // and crossings are assessed for the agents hilo drives.
-            slot.situations[i] = if a.error != ErrorCode::None {
-                Situation::none()
-            } else if a.controlled && !out_of_time {
-                situation::assess(&scene, i, &mut self.scratch)
-            } else {
-                slot.unassessed[i] = a.controlled;
-                Situation::on_path(
-                    slot.tracks.paths[i],
-                    sess.map.lane(a.state.lane).speed_limit,
-                )
-            };
-        }
-        let cut = slot.unassessed.iter().filter(|&&u| u).count() as u64;
-        self.stats.counters.unassessed += cut;
+        self.stats.counters.unassessed +=
+            assess_situations(slot, &mut self.scratch, learned, planner_cutoff);
         let t_post = Instant::now();
-        let us = |a: Instant, b: Instant| b.duration_since(a).as_micros() as u32;
+        let sess = &slot.session;
         slot.commands.resize(sess.agents.len(), Command::none());
         if let Err(e) = self.planner.plan(
             &sess.map,
@@ -106,6 +40,7 @@ impl Server {
         }
         let t_commands = Instant::now();
         expert_controls(slot, &self.follow);
+        let us = |a: Instant, b: Instant| b.duration_since(a).as_micros() as u32;
         slot.times.planner_us = t1.elapsed().as_micros() as u32;
         slot.planner_split = PlannerSplit {
             paths_us: us(t1, t_paths),
@@ -113,9 +48,101 @@ impl Server {
             commands_us: us(t_post, t_commands),
             controls_us: us(t_commands, Instant::now()),
         };
-        self.post_cost
-            .observe(t_post.elapsed().as_secs_f64() * 1e6, n);
+        self.post_cost.observe(
+            t_post.elapsed().as_secs_f64() * 1e6,
+            slot.session.agents.len(),
+        );
     }
+
+    /// Takes session `k`'s pending step into its session (a bad agent is refused, the others
+    /// kept) and starts its stage times.
+    fn ingest(&mut self, k: usize, batch_sessions: u32, batch_agents: u32) {
+        let slot = &mut self.slots[k];
+        let pending = self
+            .queue
+            .get(slot.session.id)
+            .expect("only sessions with a pending step are planned: this is a bug");
+        let t0 = Instant::now();
+        slot.times = StageTimes {
+            queue_us: t0.duration_since(pending.arrival).as_micros() as u32,
+            batch_sessions,
+            batch_agents,
+            ..StageTimes::default()
+        };
+        let req = &pending.req;
+        slot.refusal = slot.session.ingest(req.user_header(), req.payload(), t0);
+        if let Some(d) = self.dataset.as_mut() {
+            d.observe(&slot.session);
+        }
+        slot.times.ingest_us = t0.elapsed().as_micros() as u32;
+    }
+}
+
+/// The neighbour grid and every agent's path. Under a learned driver, connections give way at
+/// their stop lines, as the driver was taught.
+fn build_paths(slot: &mut Slot, learned: bool) {
+    let sess = &slot.session;
+    slot.grid.rebuild(sess.agents.iter().map(|a| {
+        (a.error == ErrorCode::None).then(|| nalgebra::Vector2::new(a.state.x, a.state.y))
+    }));
+    slot.tracks
+        .build(&sess.map, &sess.agents, &sess.signals, !learned);
+}
+
+/// Every agent's situation until `cutoff`; returns how many controlled agents it did not reach
+/// (they are marked unassessed and brake). Context agents need only their path (for the
+/// features); leaders, stop lines and crossings are assessed for the agents hilo drives.
+fn assess_situations(
+    slot: &mut Slot,
+    scratch: &mut situation::Scratch,
+    learned: bool,
+    cutoff: Instant,
+) -> u64 {
+    let sess = &slot.session;
+    let n = sess.agents.len();
+    slot.situations.clear();
+    slot.situations.resize(n, Situation::none());
+    slot.unassessed.clear();
+    slot.unassessed.resize(n, false);
+    let scene = situation::Scene {
+        map: &sess.map,
+        agents: &sess.agents,
+        tracks: &slot.tracks,
+        grid: &slot.grid,
+        signals: &sess.signals,
+        wait_until_left: learned,
+    };
+    let mut out_of_time = false;
+    for (m, i) in assessment_order(sess.step, n).enumerate() {
+        if m % 32 == 0 && !out_of_time && Instant::now() >= cutoff {
+            out_of_time = true;
+        }
+        let a = &sess.agents[i];
+        slot.situations[i] = if a.error != ErrorCode::None {
+            Situation::none()
+        } else if a.controlled && !out_of_time {
+            situation::assess(&scene, i, scratch)
+        } else {
+            slot.unassessed[i] = a.controlled;
+            Situation::on_path(
+                slot.tracks.paths[i],
+                sess.map.lane(a.state.lane).speed_limit,
+            )
+        };
+    }
+    slot.unassessed.iter().filter(|&&u| u).count() as u64
+}
+
+/// The order in which step `step` assesses `n` agents: each step starts at another agent, so
+/// that when the budget cuts the pass short it is not always the same agents that go
+/// unassessed.
+fn assessment_order(step: u64, n: usize) -> impl Iterator<Item = usize> {
+    let start = if n == 0 {
+        0
+    } else {
+        (step as usize).wrapping_mul(7919) % n
+    };
+    (start..n).chain(0..start)
 }
 
 /// Every agent's row of the response with the expert's control for the agents hilo drives: the
@@ -141,5 +168,26 @@ fn expert_controls(slot: &mut Slot, follow: &CarFollowing) {
             c.source = Source::Expert as u32;
         }
         slot.controls.push(c);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn each_step_assesses_every_agent_once_from_another_start() {
+        let n = 10;
+        let starts: std::collections::HashSet<usize> = (0..20u64)
+            .map(|step| {
+                let order: Vec<usize> = assessment_order(step, n).collect();
+                let mut sorted = order.clone();
+                sorted.sort_unstable();
+                assert_eq!(sorted, (0..n).collect::<Vec<_>>(), "step {step}");
+                order[0]
+            })
+            .collect();
+        assert!(starts.len() > 5, "starts: {starts:?}");
+        assert_eq!(assessment_order(3, 0).count(), 0);
     }
 }

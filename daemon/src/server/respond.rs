@@ -5,7 +5,7 @@ use super::*;
 impl Server {
     pub(super) fn respond(&mut self, k: usize) {
         let slot = &mut self.slots[k];
-        let Some((req, arrival)) = slot.pending.take() else {
+        let Some(Pending { req, arrival, .. }) = self.queue.take(slot.session.id) else {
             return;
         };
         let tally = ladder::tally(
@@ -48,7 +48,7 @@ impl Server {
                     );
                 }
                 let sent = arrival.elapsed();
-                self.stats.record_step(sent, &tally, self.worker.is_some());
+                self.stats.count_step(sent, &tally, self.worker.is_some());
                 if sent > self.cfg.budget {
                     self.late_log.late(sent, &slot.times, &slot.planner_split);
                 }

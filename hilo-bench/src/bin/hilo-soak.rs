@@ -18,6 +18,10 @@ struct Args {
     /// Motion model hilod serves.
     #[arg(long, default_value = "models/onnx/wayformer-command.onnx")]
     model: PathBuf,
+    /// Which vehicles the model drives (`all`, `fraction:F`, `ids:FILE`); SUMO's drivers drive
+    /// the rest.
+    #[arg(long, default_value = "all")]
+    control: String,
     /// Steps (0.1 s each: 36,000 is an hour).
     #[arg(long, default_value_t = 36_000)]
     steps: u64,
@@ -50,6 +54,7 @@ fn main() -> Result<()> {
         hilod: bin_dir.join("hilod"),
         scenario: args.scenario.clone(),
         model: args.model.clone(),
+        control: args.control.clone(),
         steps: args.steps,
         every: Duration::from_secs_f64(args.every_s),
         out: args.out.clone(),
@@ -69,6 +74,7 @@ fn main() -> Result<()> {
         "format": "hilo.soak.v1",
         "scenario": args.scenario,
         "model": args.model,
+        "control": args.control,
         "steps": summary["steps"],
         "wall_s": wall_s,
         "warmup_s": args.warmup_s,

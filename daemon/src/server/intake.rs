@@ -1,34 +1,27 @@
-//! Taking in step requests: each is checked against its session and stamped on arrival; one
-//! per session waits for the batch, and the batch window holds the first for the others.
+//! Taking in step requests from shared memory: each is checked against its session and
+//! stamped on arrival, then waits in the [`StepQueue`] for the batch; a bad one is refused with
+//! its reason.
 
 use super::*;
 
 impl Server {
-    /// Cross-session batching: sessions that step together (their last step came within the
-    /// last 200 ms) are given `--batch-window-ms` after the first request of a step to send
-    /// theirs, so that one model run serves them all. The wait counts against the budget of the
-    /// request that came first.
+    /// Holds the batch for the other sessions that step together (see [`BatchWindow`]).
     pub(super) fn wait_for_the_rest_of_the_batch(&mut self) {
-        if self.cfg.batch_window.is_zero() || self.slots.len() < 2 {
+        if self.slots.len() < 2 {
             return;
         }
-        let Some(first) = self
-            .slots
-            .iter()
-            .filter_map(|s| s.pending.as_ref().map(|p| p.1))
-            .min()
-        else {
+        let Some(first) = self.queue.first_arrival() else {
             return;
         };
-        let until = first + self.cfg.batch_window;
         loop {
-            let expected = self.slots.iter().any(|s| {
-                s.pending.is_none() && s.session.last_seen.elapsed() < Duration::from_millis(200)
-            });
+            let sessions = self
+                .slots
+                .iter()
+                .map(|s| (self.queue.is_waiting(s.session.id), s.session.last_seen));
             let now = Instant::now();
-            if !expected || now >= until {
+            let Some(until) = self.window.wait_until(first, now, sessions) else {
                 return;
-            }
+            };
             let _ = self.listener.timed_wait(|_| {}, until - now);
             self.receive_steps();
         }
@@ -85,11 +78,9 @@ impl Server {
 
     pub(super) fn receive_steps(&mut self) {
         // Requests that came while a batch was being served, stamped when they came.
-        let mut stashed = std::mem::take(&mut self.incoming);
-        for (req, arrival) in stashed.drain(..) {
+        for (req, arrival) in self.queue.take_stashed() {
             self.accept_step(req, arrival);
         }
-        self.incoming = stashed;
         loop {
             match self.step.receive() {
                 Ok(Some(req)) => self.accept_step(req, Instant::now()),
@@ -128,8 +119,7 @@ impl Server {
             self.stats.counters.refused += 1;
             return;
         }
-        if let Some((old, old_arrival)) = self.slots[k].pending.take() {
-            // A client sent a new step before this one was served: the newer one wins.
+        if let Some((old, old_arrival)) = self.queue.admit(h.session, req, arrival) {
             self.refuse_step(
                 old,
                 ErrorCode::OutOfOrderStep,
@@ -137,6 +127,5 @@ impl Server {
                 old_arrival,
             );
         }
-        self.slots[k].pending = Some((req, arrival));
     }
 }

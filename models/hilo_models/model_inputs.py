@@ -1,12 +1,12 @@
-"""Load the daemon's recorded inputs: DIR/step_<session>_<step>/<input_name>.npy, or the
+"""Load model inputs: the daemon's dumped inputs, DIR/step_<session>_<step>/<input_name>.npy, or the
 scenes of recorded training data (a `hilo.dataset.v1` shard or dataset folder).
 
-Written by `hilod --record-inputs DIR` (docs/features.md, "Recorded inputs"):
-one folder per recorded batched run, one little-endian C-order .npy per input
+Written by `hilod --dump-inputs DIR` (docs/features.md, "Dumped inputs"):
+one folder per dumped batched run, one little-endian C-order .npy per input
 tensor, plus `controls.npy` with what the daemon's model returned. A dataset shard
 (`shards/shard_NNNNN`, docs/dataset.md) has the same input names for many scenes with
 shard-global `nbr_idx`; each scene becomes one step with `nbr_idx` re-based to it (a
-dataset folder: every scene of every shard). Every problem is a `RecordedInputError`
+dataset folder: every scene of every shard). Every problem is an `InputsError`
 naming the file and what is wrong.
 """
 
@@ -25,12 +25,12 @@ STEP_DIR = re.compile(r"^step_(?P<session>.+)_(?P<step>\d+)$")  # step_<session>
 CONTROLS_FILE = "controls.npy"  # the model output the daemon recorded with the inputs
 
 
-class RecordedInputError(ValueError):
+class InputsError(ValueError):
     """A recorded-input folder or file is missing, unreadable or breaks the schema."""
 
 
 @dataclass(frozen=True)
-class RecordedStep:
+class InputBatch:
     """The inputs of one recorded batched run."""
 
     path: Path  # the step_<session>_<step> folder
@@ -54,10 +54,10 @@ class RecordedStep:
 def find_steps(root: Path) -> list[Path]:
     """The step_<session>_<step> folders under `root`, sorted by (session, step)."""
     if not root.is_dir():
-        raise RecordedInputError(f"recorded-inputs folder {root} does not exist or is not a folder")
+        raise InputsError(f"dumped-inputs folder {root} does not exist or is not a folder")
     steps = [p for p in root.iterdir() if p.is_dir() and STEP_DIR.match(p.name)]
     if not steps:
-        raise RecordedInputError(f"no step_<session>_<step>/ folders in {root}")
+        raise InputsError(f"no step_<session>_<step>/ folders in {root}")
 
     def key(p: Path) -> tuple[str, int]:
         m = STEP_DIR.match(p.name)
@@ -69,57 +69,57 @@ def find_steps(root: Path) -> list[Path]:
 
 def _load_array(path: Path) -> np.ndarray:
     if not path.is_file():
-        raise RecordedInputError(f"missing file {path}")
+        raise InputsError(f"missing file {path}")
     try:
         arr = np.load(path, allow_pickle=False)
     except Exception as err:  # numpy raises ValueError/OSError/EOFError for corrupt files
-        raise RecordedInputError(f"cannot read {path}: {err}") from err
+        raise InputsError(f"cannot read {path}: {err}") from err
     if not isinstance(arr, np.ndarray):
-        raise RecordedInputError(f"{path} holds no single array")
+        raise InputsError(f"{path} holds no single array")
     return arr
 
 
 def _check(path: Path, arr: np.ndarray, spec: schema.TensorSpec) -> np.ndarray:
     """Dtype (any byte order), rank and non-batch dims; returns a native-order C array."""
     if arr.dtype.kind != spec.dtype.kind or arr.dtype.itemsize != spec.dtype.itemsize:
-        raise RecordedInputError(f"{path}: dtype {arr.dtype}, expected {spec.dtype}")
+        raise InputsError(f"{path}: dtype {arr.dtype}, expected {spec.dtype}")
     if arr.ndim != 1 + len(spec.shape) or tuple(arr.shape[1:]) != spec.shape:
         want = ("B", *spec.shape)
-        raise RecordedInputError(f"{path}: shape {arr.shape}, expected {want}")
+        raise InputsError(f"{path}: shape {arr.shape}, expected {want}")
     return np.ascontiguousarray(arr.astype(spec.dtype, copy=False))
 
 
-def load_step(path: Path, specs: tuple[schema.TensorSpec, ...]) -> RecordedStep:
+def load_step(path: Path, specs: tuple[schema.TensorSpec, ...]) -> InputBatch:
     """Load and validate the inputs `specs` (and controls.npy if present) of one step folder."""
     m = STEP_DIR.match(path.name)
     if m is None:
-        raise RecordedInputError(f"{path} is not named step_<session>_<step>")
+        raise InputsError(f"{path} is not named step_<session>_<step>")
     inputs: dict[str, np.ndarray] = {}
     for spec in specs:
         file = path / f"{spec.name}.npy"
         inputs[spec.name] = _check(file, _load_array(file), spec)
     batches = {name: a.shape[0] for name, a in inputs.items()}
     if len(set(batches.values())) != 1:
-        raise RecordedInputError(f"{path}: inputs disagree on the batch size: {batches}")
+        raise InputsError(f"{path}: inputs disagree on the batch size: {batches}")
     b = next(iter(batches.values()))
     if b == 0:
-        raise RecordedInputError(f"{path}: empty batch")
+        raise InputsError(f"{path}: empty batch")
     for name, arr in inputs.items():
         if arr.dtype == schema.F32 and not np.isfinite(arr).all():
-            raise RecordedInputError(f"{path / (name + '.npy')}: contains NaN or inf")
+            raise InputsError(f"{path / (name + '.npy')}: contains NaN or inf")
     idx = inputs["nbr_idx"]
     if idx.min() < 0 or idx.max() >= b:
-        raise RecordedInputError(f"{path / 'nbr_idx.npy'}: row index outside [0, {b})")
+        raise InputsError(f"{path / 'nbr_idx.npy'}: row index outside [0, {b})")
     if "cmd_maneuver" in inputs:
         code = inputs["cmd_maneuver"]
         if code.min() < 0 or code.max() >= schema.N_MAN:
-            raise RecordedInputError(f"{path / 'cmd_maneuver.npy'}: code outside [0, {schema.N_MAN})")
+            raise InputsError(f"{path / 'cmd_maneuver.npy'}: code outside [0, {schema.N_MAN})")
     controls = None
     if (path / CONTROLS_FILE).exists():
         controls = _check(path / CONTROLS_FILE, _load_array(path / CONTROLS_FILE), schema.OUTPUT)
         if controls.shape[0] != b:
-            raise RecordedInputError(f"{path / CONTROLS_FILE}: batch {controls.shape[0]}, inputs have {b}")
-    return RecordedStep(path, m["session"], int(m["step"]), inputs, controls)
+            raise InputsError(f"{path / CONTROLS_FILE}: batch {controls.shape[0]}, inputs have {b}")
+    return InputBatch(path, m["session"], int(m["step"]), inputs, controls)
 
 
 def is_dataset_folder(root: Path) -> bool:
@@ -128,7 +128,7 @@ def is_dataset_folder(root: Path) -> bool:
     return (root / "manifest.json").is_file() or (root / "scene_offsets.npy").is_file()
 
 
-def load_dataset_scenes(root: Path, variant: str, max_scenes: int | None = None) -> list[RecordedStep]:
+def load_dataset_scenes(root: Path, variant: str, max_scenes: int | None = None) -> list[InputBatch]:
     """The scenes of a shard or dataset folder as steps (inputs of `variant`, nbr_idx re-based)."""
     try:
         if (root / "manifest.json").is_file():
@@ -136,7 +136,7 @@ def load_dataset_scenes(root: Path, variant: str, max_scenes: int | None = None)
         else:
             data = Dataset(root, {}, (load_shard(root),))
     except DatasetError as err:
-        raise RecordedInputError(str(err)) from err
+        raise InputsError(str(err)) from err
     steps = []
     for s, shard in enumerate(data.shards):
         for j in range(shard.scenes):
@@ -144,12 +144,12 @@ def load_dataset_scenes(root: Path, variant: str, max_scenes: int | None = None)
                 return steps
             batch = make_batch([data], [SceneRef(0, s, j)])
             inputs = {name: batch[name] for name in schema.input_names(variant)}
-            steps.append(RecordedStep(shard.path, str(shard.meta.get("session", "")), int(batch["step"][0]),
+            steps.append(InputBatch(shard.path, str(shard.meta.get("session", "")), int(batch["step"][0]),
                                       inputs, None, label=f"{shard.path.name}/scene_{j}"))
     return steps
 
 
-def load_recorded(root: Path, variant: str, max_scenes: int | None = None) -> list[RecordedStep]:
+def load_inputs(root: Path, variant: str, max_scenes: int | None = None) -> list[InputBatch]:
     """Every step under `root` with the inputs of `variant` (the passive variant ignores cmd_*);
     for a dataset shard or folder, its scenes (at most `max_scenes`)."""
     if is_dataset_folder(root):
