@@ -209,6 +209,45 @@ fn schedule(seed: u64, n: usize) -> Vec<(Duration, Fault)> {
         .collect()
 }
 
+/// The state letter (`R` running, `S` sleeping, …) of thread `tid` of `pid`.
+fn thread_state(pid: u32, tid: &str) -> Option<char> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/task/{tid}/stat")).ok()?;
+    // "tid (comm) S …": the state follows the command's closing parenthesis.
+    stat.rsplit_once(") ")?.1.chars().next()
+}
+
+/// The thread id of `pid`'s thread named `name`.
+fn thread_named(pid: u32, name: &str) -> Option<String> {
+    std::fs::read_dir(format!("/proc/{pid}/task"))
+        .ok()?
+        .flatten()
+        .map(|t| t.file_name().to_string_lossy().into_owned())
+        .find(|tid| {
+            std::fs::read_to_string(format!("/proc/{pid}/task/{tid}/comm"))
+                .is_ok_and(|c| c.trim() == name)
+        })
+}
+
+/// Stops `pid` for `d` while its model thread is running a model: the stall falls inside a
+/// model run, whose time then includes it (the case that must not count as the model's cost).
+/// Panics if no model run is caught within 30 s.
+fn stall_inside_a_model_run(pid: u32, d: Duration) {
+    let tid = thread_named(pid, "hilod-motion").expect("hilod has no model thread");
+    let limit = Instant::now() + Duration::from_secs(30);
+    while thread_state(pid, &tid) != Some('R') {
+        assert!(
+            Instant::now() < limit,
+            "the model thread never ran within 30 s"
+        );
+        std::hint::spin_loop();
+    }
+    // SAFETY: kill(2) with a valid signal; the pid is hilod's, a child of the bridge under test.
+    let stopped = unsafe { libc::kill(pid as i32, libc::SIGSTOP) };
+    assert_eq!(stopped, 0, "SIGSTOP {pid} failed");
+    std::thread::sleep(d);
+    signal(pid, "-CONT");
+}
+
 /// Stops `pid` for `d`.
 fn stall(pid: u32, d: Duration) {
     signal(pid, "-STOP");
@@ -309,10 +348,28 @@ fn a_stalled_daemon_drives_with_the_model_again_within_10_steps() {
         bridge.try_wait().unwrap().is_none(),
         "the run ended before the stall"
     );
-    stall(pid, Duration::from_millis(1500));
+    stall_inside_a_model_run(pid, Duration::from_millis(1500));
     let status = wait_with_watchdog(&mut bridge, Duration::from_secs(600));
     let text = std::fs::read_to_string(&log).unwrap();
     assert!(status.success(), "the bridge failed:\n{text}");
+    // The stall fell inside a model run: its late reply says the model stage took it.
+    let daemon_log = std::fs::read_to_string(run.join("hilod.log")).unwrap();
+    let stalled_run = daemon_log
+        .lines()
+        .filter(|l| l.contains("a response went out after the budget"))
+        .filter_map(|l| {
+            l.split("motion_ms=")
+                .nth(1)?
+                .split(' ')
+                .next()?
+                .parse::<f64>()
+                .ok()
+        })
+        .any(|ms| ms >= 1000.0);
+    assert!(
+        stalled_run,
+        "no late reply with the stall in its model stage:\n{daemon_log}"
+    );
     let s = check_recovered_run(&run, steps);
     assert_eq!(
         s["daemon"]["restarts"], 0,
