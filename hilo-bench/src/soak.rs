@@ -99,7 +99,7 @@ pub struct Soak {
     pub prefix: String,
 }
 
-/// Samples of both processes: (simulated seconds, usage).
+/// Samples of both processes: (simulated seconds since the scenario began, usage).
 #[derive(Debug, Default, Clone)]
 pub struct Samples {
     /// The bridge.
@@ -118,6 +118,17 @@ pub fn last_sim_time(csv: &str) -> Option<f64> {
         .rev()
         .skip(1)
         .find_map(|l| l.split(',').nth(k)?.parse().ok())
+}
+
+/// The simulated time of the first row of a `steps.csv`, s: where the scenario begins (a RESCO
+/// network's hour starts hours into the day).
+pub fn first_sim_time(csv: &str) -> Option<f64> {
+    let mut lines = csv.lines();
+    let k = lines.next()?.split(',').position(|h| h == "sim_time")?;
+    let row = lines.next()?;
+    // Only a complete line: the file is being written.
+    csv.lines().nth(2)?;
+    row.split(',').nth(k)?.parse().ok()
 }
 
 /// The header line and the last few KiB of a growing CSV file, as one text (the file is read at
@@ -193,6 +204,7 @@ impl Soak {
         let log = self.out.join("bridge.log");
         let steps_csv = self.out.join("run/steps.csv");
         let mut daemon = None;
+        let mut begin = None;
         let mut samples = Samples::default();
         let started = Instant::now();
         loop {
@@ -205,8 +217,15 @@ impl Soak {
             if daemon.is_none() {
                 daemon = daemon_pid(&std::fs::read_to_string(&log).unwrap_or_default());
             }
+            if begin.is_none() {
+                begin = std::fs::read_to_string(&steps_csv)
+                    .ok()
+                    .and_then(|text| first_sim_time(&text));
+            }
             let t = head_and_tail(&steps_csv).and_then(|text| last_sim_time(&text));
-            if let Some(t) = t {
+            // Simulated seconds since the scenario began.
+            if let (Some(t), Some(begin)) = (t, begin) {
+                let t = t - begin;
                 for (name, pid, series) in [
                     ("bridge", Some(bridge), &mut samples.bridge),
                     ("daemon", daemon, &mut samples.daemon),
@@ -268,6 +287,10 @@ mod tests {
         let csv = "step,sim_time,vehicles\n0,0.0,3\n1,0.1,3\n2,0.2,4\n3,0.";
         assert_eq!(last_sim_time(csv), Some(0.2));
         assert_eq!(last_sim_time(""), None);
+        assert_eq!(first_sim_time(csv), Some(0.0));
+        let late = "step,sim_time\n0,25200.1\n1,25200.2\n";
+        assert_eq!(first_sim_time(late), Some(25200.1));
+        assert_eq!(first_sim_time("step,sim_time\n0,25200.1"), None);
         let dir = std::env::temp_dir().join(format!("hilo-soak-csv-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join("steps.csv");
