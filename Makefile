@@ -183,10 +183,12 @@ bench: build $(SCENARIO) models
 	  --swap-model $(PASSIVE_MODEL) $(BENCH_ARGS)
 
 # The soak run (docs/soak.md): one simulated hour with the model, memory and open files of both
-# processes sampled -> out/soak/soak.{json,csv}. SOAK_ARGS=... passes flags (e.g. --steps).
+# processes sampled -> out/soak/soak.{json,csv}. On RESCO cologne1, whose traffic stays level over
+# its hour; SOAK_SCENARIO=... another, SOAK_ARGS=... passes flags (e.g. --steps, --control).
+SOAK_SCENARIO ?= resco:cologne1
 SOAK_ARGS ?=
-soak: build $(SCENARIO)
-	$(BIN)/hilo-soak --scenario $(SCENARIO) --model $(COMMAND_MODEL) $(SOAK_ARGS)
+soak: build
+	$(BIN)/hilo-soak --scenario $(SOAK_SCENARIO) --model $(COMMAND_MODEL) $(SOAK_ARGS)
 
 lint: $(VENV)/.runtime
 	$(CARGO) fmt --all --check
