@@ -114,7 +114,6 @@ fn plan(session: &Session) -> Vec<(f32, f32)> {
         tracks: &tracks,
         grid: &grid,
         signals: &session.signals,
-        wait_until_left: false,
     };
     let mut scratch = Scratch::default();
     let situations: Vec<Situation> = (0..agents.len())

@@ -87,7 +87,6 @@ impl Rollout {
             grid: &self.grid,
             signals,
             // The expert's own rollout: its judgement, whoever drives.
-            wait_until_left: false,
         };
         self.situations.clear();
         self.next.clear();

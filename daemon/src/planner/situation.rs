@@ -143,10 +143,6 @@ pub struct Scene<'a> {
     pub grid: &'a AgentGrid,
     /// Signal states.
     pub signals: &'a [u8],
-    /// Whether an approaching vehicle waits for a conflicting one driving inside the junction
-    /// until it has left the junction, rather than until it has passed the point where their
-    /// ways cross: the caution kept under a learned driver, whose way through is its own.
-    pub wait_until_left: bool,
 }
 
 /// Whether the agent is inside a junction, and whether its way into (or through) the next
@@ -394,8 +390,7 @@ impl<'a> Me<'a> {
         };
         // A vehicle driving inside the junction on a conflicting way whose way ahead no
         // longer comes near ours has passed the point where they cross: it holds nobody up.
-        if !scene.wait_until_left
-            && oa.inside()
+        if oa.inside()
             && !ma.inside()
             && o.speed >= junction::STANDING
             && scene.map.lane(ma.lane).foe(oa.lane).is_some()
@@ -618,7 +613,7 @@ pub mod tests {
     }
 
     fn run(map: &MapIndex, agents: &[Agent], signals: &[u8], i: usize) -> Situation {
-        run_with(map, agents, signals, i, false)
+        run_with(map, agents, signals, i, true)
     }
 
     fn run_with(
@@ -626,10 +621,10 @@ pub mod tests {
         agents: &[Agent],
         signals: &[u8],
         i: usize,
-        wait_until_left: bool,
+        wait_points: bool,
     ) -> Situation {
         let mut tracks = Tracks::default();
-        tracks.build(map, agents, signals, !wait_until_left);
+        tracks.build(map, agents, signals, wait_points);
         let g = grid(agents);
         let scene = Scene {
             map,
@@ -637,7 +632,6 @@ pub mod tests {
             tracks: &tracks,
             grid: &g,
             signals,
-            wait_until_left,
         };
         assess(&scene, i, &mut Scratch::default())
     }
@@ -768,11 +762,9 @@ pub mod tests {
         // Short of the crossing point it is committed: the northbound car waits at its line.
         let s = run(&map, &[north, inside_at(95.0)], &[], 0);
         assert!(s.yield_at.is_some_and(|y| y < 6.0), "{:?}", s.yield_at);
-        // Past it, the way north is free; under a learned driver's caution it still waits.
+        // Past it, the way north is free.
         let s = run(&map, &[north, inside_at(108.0)], &[], 0);
         assert_eq!(s.yield_at, None);
-        let s = run_with(&map, &[north, inside_at(108.0)], &[], 0, true);
-        assert!(s.yield_at.is_some());
     }
 
     #[test]

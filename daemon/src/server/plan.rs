@@ -21,7 +21,7 @@ impl Server {
         build_paths(slot, learned);
         let t_paths = Instant::now();
         self.stats.counters.unassessed +=
-            assess_situations(slot, &mut self.scratch, learned, planner_cutoff);
+            assess_situations(slot, &mut self.scratch, planner_cutoff);
         let t_post = Instant::now();
         let sess = &slot.session;
         slot.commands.resize(sess.agents.len(), Command::none());
@@ -92,12 +92,7 @@ fn build_paths(slot: &mut Slot, learned: bool) {
 /// Every agent's situation until `cutoff`; returns how many controlled agents it did not reach
 /// (they are marked unassessed and brake). Context agents need only their path (for the
 /// features); leaders, stop lines and crossings are assessed for the agents hilo drives.
-fn assess_situations(
-    slot: &mut Slot,
-    scratch: &mut situation::Scratch,
-    learned: bool,
-    cutoff: Instant,
-) -> u64 {
+fn assess_situations(slot: &mut Slot, scratch: &mut situation::Scratch, cutoff: Instant) -> u64 {
     let sess = &slot.session;
     let n = sess.agents.len();
     slot.situations.clear();
@@ -110,7 +105,6 @@ fn assess_situations(
         tracks: &slot.tracks,
         grid: &slot.grid,
         signals: &sess.signals,
-        wait_until_left: learned,
     };
     let mut out_of_time = false;
     for (m, i) in assessment_order(sess.step, n).enumerate() {
