@@ -424,7 +424,6 @@ impl BenchScene {
             tracks: &self.tracks,
             grid: &self.grid,
             signals: &sess.signals,
-            wait_until_left: false,
         };
         for (i, a) in sess.agents.iter().enumerate() {
             let sit = if a.error != ErrorCode::None {
