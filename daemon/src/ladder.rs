@@ -13,6 +13,12 @@ use hilo_wire::types::{AgentControl, ErrorCode, Source};
 /// The acceleration an agent the planner did not assess brakes with at least, m/s².
 pub const UNASSESSED_BRAKE: f32 = -2.0;
 
+/// How far above the shield's cap the model's acceleration may be and still be applied, m/s².
+/// The cap returns the agent to its safe speed within one control step, so this leaves it at most
+/// `SHIELD_TOLERANCE · dt` above that speed after any step, never more: a vehicle standing at its
+/// line that asks for a few hundredths of a m/s² is not corrected, one that drives on is.
+pub const SHIELD_TOLERANCE: f32 = 0.05;
+
 /// The expert's acceleration, for an agent assessed or not.
 pub fn expert_accel(accel: f32, assessed: bool) -> f32 {
     if assessed {
@@ -38,7 +44,7 @@ pub fn model_rung(
     }
     let (accel, steer) = clamp_control(controls[0][0], controls[0][1]);
     Some(match shield_cap() {
-        Some(cap) if cap < accel => (cap, steer, Source::Shielded, controls),
+        Some(cap) if accel > cap + SHIELD_TOLERANCE => (cap, steer, Source::Shielded, controls),
         _ => (accel, steer, Source::Model, controls),
     })
 }
@@ -95,6 +101,27 @@ mod tests {
         assert_eq!((a, src), (0.5, Source::Shielded));
         let (a, _, src, _) = model_rung(&rollout(-1.0), || Some(0.5)).unwrap();
         assert_eq!((a, src), (-1.0, Source::Model));
+    }
+
+    #[test]
+    fn the_shield_lets_through_what_is_within_its_tolerance_and_no_more() {
+        // Creeping at a line (cap −0.1): up to the tolerance above the cap is applied, no more.
+        let cap = -0.1;
+        let (a, _, src, _) = model_rung(&rollout(cap + SHIELD_TOLERANCE), || Some(cap)).unwrap();
+        assert_eq!((a, src), (cap + SHIELD_TOLERANCE, Source::Model));
+        let (a, _, src, _) =
+            model_rung(&rollout(cap + 2.0 * SHIELD_TOLERANCE), || Some(cap)).unwrap();
+        assert_eq!((a, src), (cap, Source::Shielded));
+        // Step after step at the most it lets through, the speed stays within `TOLERANCE · dt` of
+        // the safe speed: the excess does not add up.
+        let (dt, safe) = (0.1f32, 0.0f32);
+        let mut v = 0.3f32;
+        for _ in 0..100 {
+            let cap = (safe - v) / dt;
+            let (a, _, _, _) = model_rung(&rollout(cap + SHIELD_TOLERANCE), || Some(cap)).unwrap();
+            v = (v + a * dt).max(0.0);
+            assert!(v <= safe + SHIELD_TOLERANCE * dt + 1e-6, "{v}");
+        }
     }
 
     #[test]
