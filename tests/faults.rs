@@ -34,6 +34,34 @@ fn wait_for_text(path: &std::path::Path, what: &str, limit: Duration) -> String 
     }
 }
 
+/// Waits until the daemon on `prefix` has answered `steps` steps (`hiloctl status --json`).
+fn wait_for_steps(prefix: &str, steps: u64, limit: Duration) {
+    let until = Instant::now() + limit;
+    loop {
+        let o = run_with_watchdog(
+            std::process::Command::new(bin("hiloctl")).args([
+                "status",
+                "--json",
+                "--service-prefix",
+                prefix,
+            ]),
+            Duration::from_secs(60),
+        );
+        let answered = serde_json::from_slice::<serde_json::Value>(&o.stdout)
+            .ok()
+            .and_then(|st| st["steps"].as_u64());
+        if answered.is_some_and(|n| n >= steps) {
+            return;
+        }
+        assert!(
+            Instant::now() < until,
+            "watchdog: {answered:?} of {steps} steps answered after {limit:?}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
 /// The pid in the first `{marker}N)` of `text`.
 fn pid_after(text: &str, marker: &str) -> u32 {
     text.split(marker)
@@ -500,14 +528,14 @@ fn sumo_s_drivers_take_over_from_a_killed_daemon_without_contact() {
         .stderr(std::fs::File::create(out.join("bridge.log")).unwrap())
         .spawn()
         .unwrap();
-    // The expert drives every vehicle (hundreds by now), then SUMO's drivers do, from wherever
-    // the expert left each one, for the rest of the run.
+    // The expert drives every vehicle (hundreds by step 600), then SUMO's drivers do, from
+    // wherever the expert left each one, for the rest of the run.
     wait_for_text(
         &out.join("bridge.log"),
         "session 1 open",
         Duration::from_secs(120),
     );
-    std::thread::sleep(Duration::from_secs(4));
+    wait_for_steps(&p, 600, Duration::from_secs(300));
     assert!(
         bridge.try_wait().unwrap().is_none(),
         "the run ended before the kill"
