@@ -34,33 +34,43 @@ fn wait_for_text(path: &std::path::Path, what: &str, limit: Duration) -> String 
     }
 }
 
-/// Waits until the daemon on `prefix` has answered `steps` steps (`hiloctl status --json`).
-fn wait_for_steps(prefix: &str, steps: u64, limit: Duration) {
+/// Steps the daemon on `prefix` has answered (`hiloctl status --json`), if it answers.
+fn answered_steps(prefix: &str) -> Option<u64> {
+    let o = run_with_watchdog(
+        std::process::Command::new(bin("hiloctl")).args([
+            "status",
+            "--json",
+            "--timeout-s",
+            "2",
+            "--service-prefix",
+            prefix,
+        ]),
+        Duration::from_secs(60),
+    );
+    serde_json::from_slice::<serde_json::Value>(&o.stdout)
+        .ok()
+        .and_then(|st| st["steps"].as_u64())
+}
+
+/// Waits until the daemon on `prefix` has answered at least `steps` steps; returns how many.
+fn wait_for_steps(prefix: &str, steps: u64, limit: Duration) -> u64 {
     let until = Instant::now() + limit;
     loop {
-        let o = run_with_watchdog(
-            std::process::Command::new(bin("hiloctl")).args([
-                "status",
-                "--json",
-                "--service-prefix",
-                prefix,
-            ]),
-            Duration::from_secs(60),
-        );
-        let answered = serde_json::from_slice::<serde_json::Value>(&o.stdout)
-            .ok()
-            .and_then(|st| st["steps"].as_u64());
-        if answered.is_some_and(|n| n >= steps) {
-            return;
+        let answered = answered_steps(prefix);
+        if let Some(n) = answered.filter(|&n| n >= steps) {
+            return n;
         }
         assert!(
             Instant::now() < until,
-            "watchdog: {answered:?} of {steps} steps answered after {limit:?}: {}",
-            String::from_utf8_lossy(&o.stderr)
+            "watchdog: {answered:?} of {steps} steps answered after {limit:?}"
         );
         std::thread::sleep(Duration::from_millis(100));
     }
 }
+
+/// Steps a daemon answers between two faults of the chaos runs: each fault lands on a daemon
+/// that serves.
+const SERVED_BETWEEN_FAULTS: u64 = 50;
 
 /// The pid in the first `{marker}N)` of `text`.
 fn pid_after(text: &str, marker: &str) -> u32 {
@@ -422,7 +432,8 @@ fn the_bridge_rides_out_kills_and_stops_of_its_daemons() {
             .all(|&(k, s)| k > 0 && s > 0),
         "the seed must give each run both kinds of fault: {faults:?}"
     );
-    let steps = 1000;
+    // Long enough to outlast the schedule's pauses and the steps served between faults.
+    let steps = 3000;
 
     // The daemon the bridge started: restarted by the bridge after each kill.
     let out = out_dir("faults-chaos");
@@ -437,8 +448,10 @@ fn the_bridge_rides_out_kills_and_stops_of_its_daemons() {
     let text = wait_for_text(&log, "hilod answers", Duration::from_secs(120));
     let mut pid = pid_after(&text, "started hilod (pid ");
     let mut kills = 0;
+    let mut served = 0;
     for &(pause, fault) in own {
         std::thread::sleep(pause);
+        served = wait_for_steps(&p, served + SERVED_BETWEEN_FAULTS, Duration::from_secs(120));
         assert!(
             bridge.try_wait().unwrap().is_none(),
             "the run ended before {fault:?}"
@@ -462,6 +475,7 @@ fn the_bridge_rides_out_kills_and_stops_of_its_daemons() {
                 };
                 let (_, last) = text.rsplit_once(marker).expect("a restart was logged");
                 pid = pid_after(&format!("{marker}{last}"), marker);
+                served = 0;
             }
             Fault::Stop(d) => stall(pid, d),
         }
@@ -492,8 +506,10 @@ fn the_bridge_rides_out_kills_and_stops_of_its_daemons() {
         .spawn()
         .unwrap();
     wait_for_text(&log, "session 1 open", Duration::from_secs(120));
+    let mut served = 0;
     for (i, &(pause, fault)) in by_hand.iter().enumerate() {
         std::thread::sleep(pause);
+        served = wait_for_steps(&p, served + SERVED_BETWEEN_FAULTS, Duration::from_secs(120));
         assert!(
             bridge.try_wait().unwrap().is_none(),
             "the run ended before {fault:?}"
@@ -503,6 +519,7 @@ fn the_bridge_rides_out_kills_and_stops_of_its_daemons() {
                 daemon.kill();
                 std::thread::sleep(Duration::from_millis(500));
                 daemon = start(i + 1);
+                served = 0;
             }
             Fault::Stop(d) => stall(daemon.child.id(), d),
         }
