@@ -36,17 +36,7 @@ fn wait_for_text(path: &std::path::Path, what: &str, limit: Duration) -> String 
 
 /// Steps the daemon on `prefix` has answered (`hiloctl status --json`), if it answers.
 fn answered_steps(prefix: &str) -> Option<u64> {
-    let o = run_with_watchdog(
-        std::process::Command::new(bin("hiloctl")).args([
-            "status",
-            "--json",
-            "--timeout-s",
-            "2",
-            "--service-prefix",
-            prefix,
-        ]),
-        Duration::from_secs(60),
-    );
+    let o = hiloctl(prefix, &["status", "--json", "--timeout-s", "2"]);
     serde_json::from_slice::<serde_json::Value>(&o.stdout)
         .ok()
         .and_then(|st| st["steps"].as_u64())

@@ -6,18 +6,8 @@ mod common;
 
 use common::*;
 use std::path::Path;
-use std::process::{Command, Stdio};
+use std::process::Stdio;
 use std::time::{Duration, Instant};
-
-fn hiloctl(prefix: &str, args: &[&str]) -> std::process::Output {
-    run_with_watchdog(
-        Command::new(bin("hiloctl"))
-            .arg("--service-prefix")
-            .arg(prefix)
-            .args(args),
-        Duration::from_secs(60),
-    )
-}
 
 fn text(o: &std::process::Output) -> String {
     format!(

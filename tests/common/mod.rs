@@ -223,6 +223,17 @@ pub fn unsafe_sigterm(pid: u32) {
         .status();
 }
 
+/// `hiloctl ARGS` against the daemon on `prefix`, under a one-minute watchdog.
+pub fn hiloctl(prefix: &str, args: &[&str]) -> Output {
+    run_with_watchdog(
+        Command::new(bin("hiloctl"))
+            .arg("--service-prefix")
+            .arg(prefix)
+            .args(args),
+        Duration::from_secs(60),
+    )
+}
+
 /// Runs a command to completion with a watchdog; panics with its output when it overruns.
 pub fn run_with_watchdog(cmd: &mut Command, limit: Duration) -> Output {
     let mut child = cmd

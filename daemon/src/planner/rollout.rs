@@ -86,7 +86,6 @@ impl Rollout {
             tracks: &self.tracks,
             grid: &self.grid,
             signals,
-            // The expert's own rollout: its judgement, whoever drives.
         };
         self.situations.clear();
         self.next.clear();

@@ -613,18 +613,8 @@ pub mod tests {
     }
 
     fn run(map: &MapIndex, agents: &[Agent], signals: &[u8], i: usize) -> Situation {
-        run_with(map, agents, signals, i, true)
-    }
-
-    fn run_with(
-        map: &MapIndex,
-        agents: &[Agent],
-        signals: &[u8],
-        i: usize,
-        wait_points: bool,
-    ) -> Situation {
         let mut tracks = Tracks::default();
-        tracks.build(map, agents, signals, wait_points);
+        tracks.build(map, agents, signals, true);
         let g = grid(agents);
         let scene = Scene {
             map,
