@@ -192,7 +192,13 @@ impl CarFollowing {
                 } else {
                     self
                 };
-                law.safe_speed(o.gap - o.standstill, o.speed)
+                // Nearer to a vehicle than the standstill gap (one cutting in, or beside us
+                // where our ways merge), no speed but standing is safe.
+                if o.kind == ObstacleKind::Vehicle && o.gap < o.standstill {
+                    0.0
+                } else {
+                    law.safe_speed(o.gap - o.standstill, o.speed)
+                }
             })
             .min_by(f32::total_cmp)?;
         (safe <= v).then(|| ((safe - v) / FOLLOW_TAU).max(hilo_wire::kinematics::MIN_ACCEL))
@@ -243,9 +249,12 @@ impl Obstacles {
 /// The safety shield over a learned controller: the most acceleration allowed for an agent, when
 /// it is faster than it may be to still stop behind every obstacle ahead (leader, red stop line,
 /// give-way point, the end of a lane it must leave) should that obstacle brake at `follow.b`, by
-/// Gipps' safe speed with the shield's short margins, else `None`. The cap brings the agent back to
-/// that speed within one control step. The model's acceleration is capped at this; its steering
-/// is kept. Keeping to a speed (the lane's limit, a curve) is the driver's task, not the shield's.
+/// Gipps' safe speed with the shield's short margins, else `None`. Nearer to a vehicle than the
+/// shield's standstill gap, the safe speed is standing, however fast that vehicle drives on: it
+/// is beside us or cutting across (where two ways merge), not ahead. The cap brings the agent back
+/// to that speed within one control step. The model's acceleration is capped at this; its
+/// steering is kept. Keeping to a speed (the lane's limit, a curve) is the driver's task, not the
+/// shield's.
 pub fn shield(
     map: &MapIndex,
     me: &AgentState,
@@ -570,6 +579,30 @@ mod tests {
         me.speed = 0.0;
         sit.stop = Some(0.9 * LINE_STANDSTILL);
         assert!(shield(&map, &me, &sit, &follow).is_some_and(|a| a <= 0.0));
+    }
+
+    #[test]
+    fn nearer_than_the_standstill_gap_to_a_vehicle_the_shield_lets_nobody_speed_up() {
+        // A vehicle merging in beside us (its rear in our corridor, no gap left) drives on
+        // faster than we do: by the safe speed alone we could follow it, but it is beside us.
+        let follow = CarFollowing::shield();
+        let (map, me, mut sit) = setup(0.0, 0.0, 2.0);
+        sit.leader = Some(Leader {
+            agent: 1,
+            gap: 0.0,
+            speed: 5.0,
+        });
+        let cap = shield(&map, &me, &sit, &follow).expect("must brake");
+        assert!(cap < -4.0, "cap {cap}");
+        // Standing there it may not creep on; once the gap is the standstill gap, it follows.
+        let (map, me, _) = setup(0.0, 0.0, 0.0);
+        assert!(shield(&map, &me, &sit, &follow).is_some_and(|a| a <= 0.0));
+        sit.leader = Some(Leader {
+            agent: 1,
+            gap: follow.s0 + 0.5,
+            speed: 5.0,
+        });
+        assert_eq!(shield(&map, &me, &sit, &follow), None);
     }
 
     /// A lane with one car ahead (gap and speed) or one line, driven by the expert for `steps`

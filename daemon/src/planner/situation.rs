@@ -102,6 +102,9 @@ pub struct Tracks {
     /// Each path's way through its next junction, under this step's signals (maps with junction
     /// logic only).
     pub approaches: Vec<Option<Approach>>,
+    /// Agents refused for a lane the map does not have near them: where they are is known (the
+    /// simulator drives them), so they stand in the way of others like any vehicle.
+    pub unplaced: Vec<u32>,
 }
 
 impl Tracks {
@@ -112,7 +115,11 @@ impl Tracks {
         self.paths.clear();
         self.samples.clear();
         self.approaches.clear();
-        for a in agents {
+        self.unplaced.clear();
+        for (i, a) in agents.iter().enumerate() {
+            if a.error == ErrorCode::UnknownLane {
+                self.unplaced.push(i as u32);
+            }
             let (path, h) = if a.error == ErrorCode::None {
                 let h = (horizon(a.state.speed) + 10.0).max(STOP_HORIZON + 10.0);
                 (Path::of_agent(map, &a.state, h), h)
@@ -210,14 +217,7 @@ pub fn assess(scene: &Scene<'_>, i: usize, scratch: &mut Scratch) -> Situation {
         match me.meets(scene, j as usize, dist) {
             Meeting::Ahead(gap) => {
                 if leader.is_none_or(|l| gap < l.gap) {
-                    let o = &scene.agents[j as usize].state;
-                    let (_, dir, _) = me.path.at(scene.map, gap);
-                    let v = o.speed * (dir.x * o.heading.cos() + dir.y * o.heading.sin());
-                    leader = Some(Leader {
-                        agent: j,
-                        gap,
-                        speed: v.max(0.0),
-                    });
+                    leader = Some(me.leader(scene, j, gap));
                 }
             }
             Meeting::GiveWayAt(at) => {
@@ -226,6 +226,19 @@ pub fn assess(scene: &Scene<'_>, i: usize, scratch: &mut Scratch) -> Situation {
                 }
             }
             Meeting::Nothing => {}
+        }
+    }
+    // Vehicles the map could not place are not in the grid, but they are there: one in our
+    // corridor is a leader.
+    for &j in &scene.tracks.unplaced {
+        let o = &scene.agents[j as usize].state;
+        if (Vector2::new(o.x, o.y) - me.position).norm() > radius {
+            continue;
+        }
+        if let Some(gap) = me.gap_to(o, me.corridor(o))
+            && leader.is_none_or(|l| gap < l.gap)
+        {
+            leader = Some(me.leader(scene, j, gap));
         }
     }
     let (change_blocked, change_leader) = match change {
@@ -297,12 +310,29 @@ impl<'a> Me<'a> {
         }
     }
 
+    /// Agent `j`, `gap` ahead on our path, as a leader: its speed along the path there.
+    fn leader(&self, scene: &Scene<'_>, j: u32, gap: f32) -> Leader {
+        let o = &scene.agents[j as usize].state;
+        let (_, dir, _) = self.path.at(scene.map, gap);
+        let v = o.speed * (dir.x * o.heading.cos() + dir.y * o.heading.sin());
+        Leader {
+            agent: j,
+            gap,
+            speed: v.max(0.0),
+        }
+    }
+
+    /// The half-width around our path within which `o` is in the way.
+    fn corridor(&self, o: &AgentState) -> f32 {
+        0.5 * (self.state.width + o.width) + 0.2
+    }
+
     /// What agent `j`, `dist` away, is to this one.
     fn meets(&self, scene: &Scene<'_>, j: usize, dist: f32) -> Meeting {
         let me = self.state;
         let o = &scene.agents[j].state;
         let front = Vector2::new(o.x, o.y);
-        let corridor = 0.5 * (me.width + o.width) + 0.2;
+        let corridor = self.corridor(o);
         // Two paths closer than this cross.
         let clearance = 0.5 * (me.width + o.width) + 0.3;
         if let Some(gap) = self.gap_to(o, corridor) {
@@ -649,6 +679,43 @@ pub mod tests {
         assert_eq!(l.agent, 1);
         assert!((l.gap - 15.5).abs() < 0.1, "gap {}", l.gap); // 30 − 10 − 4.5 m length
         assert!(s.stop.is_none());
+    }
+
+    #[test]
+    fn a_vehicle_the_map_could_not_place_is_still_a_leader() {
+        // The car ahead was refused (no lane of the map near it: the simulator drives it), so
+        // the server's grid leaves it out; where it is, it is still in the way. A car refused for
+        // a non-finite field is not: where it is is not known.
+        let map = MapIndex::build(&two_lane_road(), 1).unwrap();
+        let mut agents = [agent(10.0, 0, 0.0, 10.0), agent(30.0, 0, 0.0, 5.0)];
+        for (error, leads) in [
+            (ErrorCode::UnknownLane, true),
+            (ErrorCode::NotFinite, false),
+        ] {
+            agents[1].error = error;
+            let mut tracks = Tracks::default();
+            tracks.build(&map, &agents, &[SIGNAL_GREEN], true);
+            let mut g = AgentGrid::default();
+            g.rebuild(
+                agents.iter().map(|a| {
+                    (a.error == ErrorCode::None).then(|| Vector2::new(a.state.x, a.state.y))
+                }),
+            );
+            let scene = Scene {
+                map: &map,
+                agents: &agents,
+                tracks: &tracks,
+                grid: &g,
+                signals: &[SIGNAL_GREEN],
+            };
+            let s = assess(&scene, 0, &mut Scratch::default());
+            assert_eq!(s.leader.is_some(), leads, "{error:?}");
+            if let Some(l) = s.leader {
+                assert_eq!(l.agent, 1);
+                assert!((l.gap - 15.5).abs() < 0.1, "gap {}", l.gap);
+                assert!((l.speed - 5.0).abs() < 0.1, "speed {}", l.speed);
+            }
+        }
     }
 
     #[test]
