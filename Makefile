@@ -138,7 +138,7 @@ cotrain-ci: build $(SCENARIO) $(VENV)/.train
 
 eval: build $(SCENARIO) $(VENV)/.train $(HELDOUT)/manifest.json
 	$(PY) scripts/eval.py --out out/eval --steps $(STEPS) --command-model $(COMMAND_MODEL) \
-	  --passive-model $(PASSIVE_MODEL) --heldout-data $(HELDOUT) --bin-dir $(BIN)
+	  --passive-model $(PASSIVE_MODEL) --heldout-data $(HELDOUT) --bin-dir $(BIN) $(EVAL_ARGS)
 
 # Every network a user is likely to try first (README "Scenarios"), driven by SUMO's drivers, the
 # expert and both shipped models, all vehicles controlled: out/networks/table.{md,json,png}.

@@ -9,20 +9,22 @@ Usage, from the repository root with the project's venv::
         [--heldout-data data/bologna_acosta-s1]
         [--scenarios grid=build/scenarios/grid/grid.sumocfg,
                      bologna_acosta=scenarios/third_party/bologna_acosta/run.sumocfg]
+        [--seeds 42[,43,...]] [--budget-ms MS]
         [--bin-dir target/release] [--skip-closed-loop] [--skip-open-loop]
 
-1. **Closed loop.** Every scenario runs once per controller, one run at a time:
-   ``hilo-sumo run --scenario S --steps N --control all --out OUT/<scenario>/<controller>``
-   with SUMO's own drivers (``sumo``), the rule-based expert (``expert``: hilod without a model),
+1. **Closed loop.** Every scenario runs once per controller and SUMO seed, one run at a time:
+   ``hilo-sumo run --scenario S --steps N --seed K --control all --out OUT/<scenario>/<controller>``
+   (``<controller>-s<K>`` for a seed other than 42) with SUMO's own drivers (``sumo``), the rule-based expert (``expert``: hilod without a model),
    the passive Wayformer (``passive``) and the command-conditioned Wayformer (``command``). Each
    daemon run gets its own hilod on a service prefix of its own. A run that fails stops the
    harness with its folder, ``bridge.log`` and ``hilod.log`` named.
 2. **Open loop.** ``python -m hilo_models.evaluate`` (run in ``models/``) scores both ONNX files
    on the held-out recording: ADE/FDE over 2 s with the command model fed the run-time, the
    hindsight and no commands, next to the constant-velocity baseline.
-3. **One table.** ``OUT/table.md`` (rows = scenario × controller, Table 1's metrics, ADE, the
-   serving columns, the paper's row), ``OUT/table.json`` (format ``hilo.eval.v1``) and
-   ``OUT/table.png``.
+3. **One table.** ``OUT/table.md`` (rows = scenario × controller × seed, Table 1's metrics, ADE,
+   the serving columns, the paper's row; with several seeds, a second table of each metric's mean
+   over the seeds with its 95 % confidence interval, Student's t), ``OUT/table.json`` (format
+   ``hilo.eval.v1``) and ``OUT/table.png`` (the means, with the intervals as error bars).
 
 ``--skip-closed-loop`` runs no simulation and reads the ``summary.json`` each run left under
 ``--out`` earlier (a run without one is left out); ``--skip-open-loop`` reads ``OUT/open_loop.json``
@@ -48,6 +50,11 @@ FORMAT = "hilo.eval.v1"  # `format` of table.json
 REPO = Path(__file__).resolve().parent.parent  # repository root (models/ lives here)
 DASH = "—"  # a value that does not apply or was not measured
 RUN_RECORD = "eval_run.json"  # written into each run's folder: the command line and its wall time
+DEFAULT_SEED = 42  # hilo-sumo's own default; runs at it keep the folders they always had
+
+# Student's t at 97.5 % by degrees of freedom (n − 1 seeds), for 95 % confidence intervals.
+T_975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262,
+         10: 2.228, 15: 2.131, 20: 2.086, 30: 2.042}
 
 # The paper's row ("ours"), quoted from Table 1 of "Beyond Self-Play" (metrics: docs/architecture.md).
 PAPER_REFERENCE = {
@@ -127,15 +134,22 @@ class EvalError(Exception):
 
 @dataclasses.dataclass(frozen=True)
 class RunSpec:
-    """One closed-loop run: a scenario driven by a controller."""
+    """One closed-loop run: a scenario driven by a controller, with one SUMO seed."""
 
     scenario: str  # short name (table row, output folder)
     scenario_path: str  # the .sumocfg, as given
     controller: Controller
     model_path: str | None  # ONNX file of a learned controller
+    seed: int = DEFAULT_SEED  # SUMO's seed (hilo-sumo --seed)
 
     def out_dir(self, out: Path) -> Path:
-        return out / self.scenario / self.controller.key
+        name = self.controller.key
+        return out / self.scenario / (name if self.seed == DEFAULT_SEED else f"{name}-s{self.seed}")
+
+    def where(self) -> str:
+        """The run's name in messages: scenario/controller, and the seed when not the default."""
+        seed = "" if self.seed == DEFAULT_SEED else f" (seed {self.seed})"
+        return f"{self.scenario}/{self.controller.key}{seed}"
 
 
 def parse_scenarios(spec: str) -> list[tuple[str, str]]:
@@ -154,17 +168,31 @@ def parse_scenarios(spec: str) -> list[tuple[str, str]]:
     return pairs
 
 
-def plan_runs(scenarios: list[tuple[str, str]], models: dict[str, str]) -> list[RunSpec]:
-    """Every scenario × controller, scenario-major, in CONTROLLERS order."""
+def parse_seeds(spec: str) -> list[int]:
+    """``"42,43,44"`` → [42, 43, 44]: distinct non-negative integers, at least one."""
+    try:
+        seeds = [int(x) for x in (s.strip() for s in spec.split(",")) if x]
+    except ValueError:
+        raise EvalError(f"--seeds wants SEED[,SEED...] (integers), got {spec!r}") from None
+    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
+        raise EvalError(f"--seeds needs at least one seed, distinct and not negative, got {spec!r}")
+    return seeds
+
+
+def plan_runs(scenarios: list[tuple[str, str]], models: dict[str, str],
+              seeds: list[int] | None = None) -> list[RunSpec]:
+    """Every scenario × seed × controller, scenario-major, in CONTROLLERS order."""
     return [
-        RunSpec(name, path, c, models[c.model] if c.model else None)
+        RunSpec(name, path, c, models[c.model] if c.model else None, seed)
         for name, path in scenarios
+        for seed in (seeds or [DEFAULT_SEED])
         for c in CONTROLLERS
     ]
 
 
-def bridge_argv(spec: RunSpec, bin_dir: Path, steps: int, out: Path, service_prefix: str) -> list[str]:
-    """The ``hilo-sumo run`` command line of one run."""
+def bridge_argv(spec: RunSpec, bin_dir: Path, steps: int, out: Path, service_prefix: str,
+                budget_ms: float | None = None) -> list[str]:
+    """The ``hilo-sumo run`` command line of one run (hilod's own budget unless ``budget_ms``)."""
     argv = [
         str(bin_dir / "hilo-sumo"), "run",
         "--scenario", spec.scenario_path,
@@ -175,9 +203,12 @@ def bridge_argv(spec: RunSpec, bin_dir: Path, steps: int, out: Path, service_pre
         "--controller", "daemon" if spec.controller.uses_daemon else "sumo",
         "--service-prefix", service_prefix,
         "--hilod", str(bin_dir / "hilod"),
+        "--seed", str(spec.seed),
     ]
     if spec.model_path is not None:
         argv += ["--model", spec.model_path]
+    if budget_ms is not None and spec.controller.uses_daemon:
+        argv += ["--budget-ms", f"{budget_ms:g}"]
     return argv
 
 
@@ -191,7 +222,7 @@ def open_loop_argv(python: str, data: Path, models: dict[str, Path], json_out: P
 
 def check_summary(spec: RunSpec, summary: dict[str, Any], steps: int) -> None:
     """Raises EvalError when a summary is not the run asked for (or its model never drove)."""
-    where = f"run {spec.scenario}/{spec.controller.key}"
+    where = f"run {spec.where()}"
     for key in ("avg_speed_mps", "hard_accel_per_km", "sharp_turn_per_km", "safety_flag_per_km",
                 "collision_per_km", "km_driven", "daemon"):
         if key not in summary:
@@ -199,6 +230,8 @@ def check_summary(spec: RunSpec, summary: dict[str, Any], steps: int) -> None:
     if summary.get("steps") != steps:
         raise EvalError(f"{where}: summary.json is of {summary.get('steps')} steps, not {steps} "
                         "(left by an earlier run with other --steps?)")
+    if summary.get("seed", spec.seed) != spec.seed:
+        raise EvalError(f"{where}: summary.json is of seed {summary.get('seed')}, not {spec.seed}")
     if spec.model_path is not None:
         driven = summary["daemon"].get("sources", {}).get("model", 0)
         if not driven:
@@ -221,6 +254,7 @@ def row_from_summary(spec: RunSpec, summary: dict[str, Any], ade: float | None,
         "scenario_path": spec.scenario_path,
         "controller": spec.controller.key,
         "label": spec.controller.label,
+        "seed": spec.seed,
         "model": spec.model_path,
         "motion_model": d.get("motion_model") or None,
         "steps": summary.get("steps"),
@@ -276,19 +310,54 @@ def ade_for(controller: Controller, ade: dict[str, float | None]) -> float | Non
     return ade.get(controller.model) if controller.model else None
 
 
+def mean_ci95(values: list[float]) -> tuple[float, float | None]:
+    """The mean of ``values`` and the half-width of its 95 % confidence interval (Student's t),
+    None for a single value."""
+    n = len(values)
+    mean = sum(values) / n
+    if n < 2:
+        return mean, None
+    sd = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1))
+    dof = n - 1
+    t = T_975.get(dof) or T_975[max(k for k in T_975 if k <= dof)]
+    return mean, t * sd / math.sqrt(n)
+
+
+def over_seeds(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One row per scenario × controller, in the runs' order: every column's mean over the seeds
+    that have it, and ``<column>_ci95``, the half-width of its 95 % confidence interval."""
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for r in rows:
+        groups.setdefault((r["scenario"], r["controller"]), []).append(r)
+    out = []
+    for (scenario, controller), runs in groups.items():
+        row: dict[str, Any] = {"scenario": scenario, "controller": controller, "label": runs[0]["label"],
+                               "seeds": [r["seed"] for r in runs]}
+        for c in COLUMNS:
+            present = [r[c.key] for r in runs if isinstance(r.get(c.key), (int, float))
+                       and math.isfinite(r[c.key])]
+            mean, ci = mean_ci95(present) if present else (None, None)
+            row[c.key], row[f"{c.key}_ci95"] = mean, ci
+        out.append(row)
+    return out
+
+
 def build_table(rows: list[dict[str, Any]], open_loop: dict[str, Any] | None, *, commit: str,
                 dirty: bool, steps: int, models: dict[str, dict[str, Any]],
                 heldout: str | None, notes: list[str]) -> dict[str, Any]:
-    """The table.json document."""
+    """The table.json document; ``over_seeds`` only when the runs are of more than one seed."""
+    seeds = list(dict.fromkeys(r.get("seed", DEFAULT_SEED) for r in rows)) or [DEFAULT_SEED]
     return {
         "format": FORMAT,
         "commit": commit,
         "dirty": dirty,
         "steps": steps,
+        "seeds": seeds,
         "models": models,
         "heldout_data": heldout,
         "reference": {"label": "paper (Beyond Self-Play), ours", **PAPER_REFERENCE},
         "closed_loop": rows,
+        "over_seeds": over_seeds(rows) if len(seeds) > 1 else [],
         "open_loop": {"ade_m": open_loop_ade(open_loop), "report": open_loop},
         "notes": notes,
     }
@@ -312,6 +381,8 @@ def format_markdown(table: dict[str, Any]) -> str:
     ref = table["reference"]
     dirty = " (with uncommitted changes)" if table["dirty"] else ""
     steps = table["steps"]
+    seeds = table.get("seeds", [DEFAULT_SEED])
+    several = len(seeds) > 1
 
     def model_line(name: str) -> str:
         m = table["models"].get(name)
@@ -323,7 +394,7 @@ def format_markdown(table: dict[str, Any]) -> str:
         f"# hilo evaluation (commit `{table['commit']}`{dirty})",
         "",
         f"Closed loop: every scenario for {steps} steps of 0.1 s ({steps / 600:.1f} simulated min), "
-        "`--control all`, seed 42; the metrics of Table 1 (`docs/architecture.md`) over the controlled vehicles "
+        f"`--control all`, SUMO seed{'s' if several else ''} {', '.join(map(str, seeds))}; the metrics of Table 1 (`docs/architecture.md`) over the controlled vehicles "
         "(events per km driven by them). Rows: **SUMO drivers** — SUMO's own car-following and "
         "lane-change models (no daemon); **rule-based expert** — hilod without a motion model "
         "(safe-speed car following + steering along the route, stops at red); **passive Wayformer** — hilod with the "
@@ -346,11 +417,29 @@ def format_markdown(table: dict[str, Any]) -> str:
         _md_row(["---", "---", *["---:" for _ in COLUMNS]]),
     ]
     for r in table["closed_loop"]:
-        lines.append(_md_row([r["scenario"], r["label"], *[format_value(c, r.get(c.key)) for c in COLUMNS]]))
+        label = f"{r['label']}, seed {r.get('seed')}" if several else r["label"]
+        lines.append(_md_row([r["scenario"], label, *[format_value(c, r.get(c.key)) for c in COLUMNS]]))
     lines.append(_md_row(["paper", "ours", *[format_value(c, ref.get(c.key)) for c in COLUMNS]]))
     lines.append("")
     if not table["closed_loop"]:
         lines += ["No closed-loop run in this table.", ""]
+    if table.get("over_seeds"):
+        lines += [
+            f"Over the {len(seeds)} seeds: each metric's mean ± the half-width of its 95 % confidence "
+            "interval (Student's t over the seeds' runs). Two rows whose intervals do not overlap differ "
+            "beyond the seed-to-seed spread; overlapping ones are not shown to differ.",
+            "",
+            _md_row(["scenario", "controller", *[c.header for c in COLUMNS]]),
+            _md_row(["---", "---", *["---:" for _ in COLUMNS]]),
+        ]
+        for r in table["over_seeds"]:
+            cells = []
+            for c in COLUMNS:
+                cell = format_value(c, r.get(c.key))
+                ci = r.get(f"{c.key}_ci95")
+                cells.append(cell if ci is None or cell == DASH else f"{cell} ± {c.fmt(ci)}")
+            lines.append(_md_row([r["scenario"], r["label"], *cells]))
+        lines.append("")
 
     report = table["open_loop"]["report"]
     if report:
@@ -367,8 +456,11 @@ def format_markdown(table: dict[str, Any]) -> str:
         lines.append("")
     timed = [r for r in table["closed_loop"] if r.get("wall_s") is not None]
     if timed:
+        def run_name(r: dict[str, Any]) -> str:
+            return f"{r['scenario']}/{r['controller']}" + (f" s{r.get('seed')}" if several else "")
+
         lines.append("Wall time per run (s): " + ", ".join(
-            f"{r['scenario']}/{r['controller']} {r['wall_s']:.1f}" for r in timed) + ".")
+            f"{run_name(r)} {r['wall_s']:.1f}" for r in timed) + ".")
         lines.append("")
     for note in table["notes"]:
         lines += [f"Note: {note}", ""]
@@ -405,7 +497,7 @@ def plot_table(table: dict[str, Any], path: Path) -> None:
     from matplotlib.patches import Patch
     from matplotlib.ticker import FuncFormatter, NullFormatter
 
-    rows = table["closed_loop"]
+    rows = table.get("over_seeds") or table["closed_loop"]  # the means, when there are several seeds
     scenarios = list(dict.fromkeys(r["scenario"] for r in rows))
     panels = [c for c in COLUMNS if c.in_figure]
     ncols = 3
@@ -429,7 +521,10 @@ def plot_table(table: dict[str, Any], path: Path) -> None:
                     ax.bar(x, floor, width, color=colours[ctrl.key], alpha=0.25)
                     ax.text(x, floor, "0", ha="center", va="bottom", fontsize=8)
                     continue
-                ax.bar(x, v, width, color=colours[ctrl.key])
+                ci = r.get(f"{col.key}_ci95")
+                ax.bar(x, v, width, color=colours[ctrl.key],
+                       yerr=None if ci is None else [[min(ci, v - floor) if col.log else ci], [ci]],
+                       capsize=2, error_kw={"lw": 0.8})
         if ref is not None:
             ax.axhline(ref, color="k", ls="--", lw=1)
         cv = table["open_loop"]["ade_m"].get("constant_velocity")
@@ -470,7 +565,7 @@ def run_closed_loop(spec: RunSpec, argv: list[str], out: Path, timeout_s: float)
     log_path = run_dir / "bridge.log"
     env = {k: v for k, v in os.environ.items() if k not in ("HILO_MODEL", "HILO_SCENARIO",
                                                              "HILO_SERVICE_PREFIX")}
-    where = f"run {spec.scenario}/{spec.controller.key}"
+    where = f"run {spec.where()}"
     logs = f"see {log_path}" + (f" and {run_dir / 'hilod.log'}" if spec.controller.uses_daemon else "")
     start = time.monotonic()
     with log_path.open("w") as log:
@@ -515,7 +610,7 @@ def reuse_run(spec: RunSpec, out: Path) -> tuple[dict, float | None] | None:
         summary = json.loads((run_dir / "summary.json").read_text())
         record = json.loads((run_dir / RUN_RECORD).read_text()) if (run_dir / RUN_RECORD).is_file() else {}
     except json.JSONDecodeError as err:
-        raise EvalError(f"run {spec.scenario}/{spec.controller.key}: unreadable output in {run_dir}: {err}")
+        raise EvalError(f"run {spec.where()}: unreadable output in {run_dir}: {err}")
     return summary, record.get("wall_s")
 
 
@@ -565,6 +660,11 @@ def _parser() -> argparse.ArgumentParser:
                    "bologna_acosta=scenarios/third_party/bologna_acosta/run.sumocfg",
                    help="NAME=SCENARIO[,NAME=SCENARIO...], each as hilo-sumo --scenario takes it "
                         "(a .sumocfg, a folder with one, or resco:NAME)")
+    p.add_argument("--seeds", default=str(DEFAULT_SEED),
+                   help="SUMO seeds, SEED[,SEED...]: every run once per seed; with several, the table "
+                        "adds each metric's mean and 95 %% confidence interval over them")
+    p.add_argument("--budget-ms", type=float, default=None,
+                   help="hilod's per-step budget for the daemon runs (default: hilod's own)")
     p.add_argument("--bin-dir", type=Path, default=Path("target/release"), help="hilo-sumo and hilod")
     p.add_argument("--run-timeout-s", type=float, default=3600.0, help="most seconds one run may take")
     p.add_argument("--skip-closed-loop", action="store_true",
@@ -590,6 +690,7 @@ def main(argv: list[str] | None = None) -> int:
 def _main(args: argparse.Namespace) -> int:
     out: Path = args.out
     scenarios = parse_scenarios(args.scenarios)
+    seeds = parse_seeds(args.seeds)
     model_paths = {"passive": args.passive_model, "command": args.command_model}
     heldout_name = args.heldout_data.name if not args.skip_open_loop else None
     models: dict[str, dict[str, Any]] = {}
@@ -637,8 +738,8 @@ def _main(args: argparse.Namespace) -> int:
     ade = open_loop_ade(report)
 
     rows = []
-    for n, spec in enumerate(plan_runs(scenarios, {k: str(v) for k, v in model_paths.items()})):
-        where = f"{spec.scenario}/{spec.controller.key}"
+    for n, spec in enumerate(plan_runs(scenarios, {k: str(v) for k, v in model_paths.items()}, seeds)):
+        where = spec.where()
         if args.skip_closed_loop:
             reused = reuse_run(spec, out)
             if reused is None:
@@ -646,7 +747,8 @@ def _main(args: argparse.Namespace) -> int:
                 continue
             summary, wall = reused
         else:
-            argv = bridge_argv(spec, args.bin_dir, args.steps, out, f"hilo-eval-{os.getpid()}-{n}")
+            argv = bridge_argv(spec, args.bin_dir, args.steps, out, f"hilo-eval-{os.getpid()}-{n}",
+                               args.budget_ms)
             _log(f"run {where}: {' '.join(argv)}")
             summary, wall = run_closed_loop(spec, argv, out, args.run_timeout_s)
             _log(f"run {where} done in {wall:.0f} s: {summary['km_driven']:.1f} km, "

@@ -276,3 +276,71 @@ def test_the_paper_row_is_the_one_the_architecture_doc_quotes():
     assert quote, "docs/architecture.md no longer quotes the paper's numbers"
     numbers = [float(x) for x in re.findall(r"\d+(?:\.\d+)?(?:e-?\d+)?", quote.group(1))]
     assert sorted(numbers) == sorted(ev.PAPER_REFERENCE.values())
+
+
+def test_seeds_parse_and_every_run_is_planned_once_per_seed_in_a_folder_of_its_own():
+    assert ev.parse_seeds("42, 43,44") == [42, 43, 44]
+    for bad in ("", "a", "42,42", "-1"):
+        with pytest.raises(ev.EvalError):
+            ev.parse_seeds(bad)
+    specs = ev.plan_runs([("grid", "g.sumocfg")], MODELS, [42, 43])
+    assert [(s.seed, s.controller.key) for s in specs] == [
+        (seed, c) for seed in (42, 43) for c in ("sumo", "expert", "passive", "command")]
+    dirs = [s.out_dir(Path("out")) for s in specs]
+    assert len(set(dirs)) == len(dirs)
+    # The default seed keeps the folder a one-seed evaluation always had.
+    assert dirs[0] == Path("out/grid/sumo") and dirs[4] == Path("out/grid/sumo-s43")
+    for s in specs:
+        argv = ev.bridge_argv(s, Path("bin"), STEPS, Path("out"), "p", budget_ms=1000)
+        assert argv[argv.index("--seed") + 1] == str(s.seed)
+        assert argv[argv.index("--out") + 1] == str(s.out_dir(Path("out")))
+        # The budget is hilod's: SUMO's own drivers run without one.
+        assert ("--budget-ms" in argv) == s.controller.uses_daemon
+        if s.controller.uses_daemon:
+            assert argv[argv.index("--budget-ms") + 1] == "1000"
+    assert "--budget-ms" not in ev.bridge_argv(specs[1], Path("bin"), STEPS, Path("out"), "p")
+
+
+def test_a_summary_of_another_seed_is_an_error():
+    spec = ev.plan_runs([("grid", "g.sumocfg")], MODELS, [43])[0]
+    s = summary("sumo")
+    ev.check_summary(spec, {**s, "seed": 43}, STEPS)
+    with pytest.raises(ev.EvalError, match="seed 42, not 43"):
+        ev.check_summary(spec, {**s, "seed": 42}, STEPS)
+
+
+def test_over_several_seeds_each_metric_gets_its_mean_and_a_confidence_interval(tmp_path):
+    rows = []
+    speeds = {42: 6.0, 43: 7.0, 44: 8.0}
+    for spec in ev.plan_runs([("grid", "g.sumocfg")], MODELS, list(speeds)):
+        s = summary(spec.controller.key, speed=speeds[spec.seed], model_steps=100 if spec.model_path else 0)
+        rows.append(ev.row_from_summary(spec, s, None, wall_s=1.0))
+    table = ev.build_table(rows, None, commit="abc1234", dirty=False, steps=STEPS,
+                           models={k: {"path": v, "trained_on_summary": "untrained"} for k, v in MODELS.items()},
+                           heldout=None, notes=[])
+    assert table["seeds"] == [42, 43, 44]
+    means = {r["controller"]: r for r in table["over_seeds"]}
+    assert list(means) == ["sumo", "expert", "passive", "command"]
+    cmd = means["command"]
+    assert cmd["seeds"] == [42, 43, 44]
+    # mean 7, sample sd 1, t(2 dof) = 4.303: half-width 4.303 / sqrt(3)
+    assert cmd["avg_speed_mps"] == pytest.approx(7.0)
+    assert cmd["avg_speed_mps_ci95"] == pytest.approx(4.303 / 3 ** 0.5, rel=1e-6)
+    # Equal values have no spread; a column no run has stays missing.
+    assert cmd["km_driven_ci95"] == pytest.approx(0.0)
+    assert means["sumo"]["daemon_step_p50_ms"] is None and means["sumo"]["daemon_step_p50_ms_ci95"] is None
+    md = ev.format_markdown(table)
+    assert "SUMO seeds 42, 43, 44" in md and "command Wayformer, seed 43" in md
+    assert f"7.00 ± {4.303 / 3 ** 0.5:.2f}" in md
+    ev.plot_table(table, tmp_path / "t.png")
+    assert (tmp_path / "t.png").stat().st_size > 0
+    # One seed: no second table, the rows as they always were.
+    one = make_table()
+    assert one["seeds"] == [42] and one["over_seeds"] == []
+    assert "Over the" not in ev.format_markdown(one) and ", seed 42" not in ev.format_markdown(one)
+
+
+def test_a_single_value_has_a_mean_and_no_interval():
+    assert ev.mean_ci95([3.0]) == (3.0, None)
+    mean, ci = ev.mean_ci95([1.0, 3.0])
+    assert mean == 2.0 and ci == pytest.approx(12.706)  # sd √2, t(1 dof) 12.706, over √2
