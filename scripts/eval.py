@@ -14,10 +14,11 @@ Usage, from the repository root with the project's venv::
 
 1. **Closed loop.** Every scenario runs once per controller and SUMO seed, one run at a time:
    ``hilo-sumo run --scenario S --steps N --seed K --control all --out OUT/<scenario>/<controller>``
-   (``<controller>-s<K>`` for a seed other than 42) with SUMO's own drivers (``sumo``), the rule-based expert (``expert``: hilod without a model),
-   the passive Wayformer (``passive``) and the command-conditioned Wayformer (``command``). Each
-   daemon run gets its own hilod on a service prefix of its own. A run that fails stops the
-   harness with its folder, ``bridge.log`` and ``hilod.log`` named.
+   (``<controller>-s<K>`` for a seed other than 42) with SUMO's own drivers (``sumo``), the
+   rule-based expert (``expert``: hilod without a model), the passive Wayformer (``passive``) and
+   the command-conditioned Wayformer (``command``). Each daemon run gets its own hilod on a service
+   prefix of its own. A run that fails stops the harness with its folder, ``bridge.log`` and
+   ``hilod.log`` named.
 2. **Open loop.** ``python -m hilo_models.evaluate`` (run in ``models/``) scores both ONNX files
    on the held-out recording: ADE/FDE over 2 s with the command model fed the run-time, the
    hindsight and no commands, next to the constant-velocity baseline.
