@@ -375,6 +375,12 @@ def _md_row(cells: list[str]) -> str:
     return "| " + " | ".join(cells) + " |"
 
 
+def _md_header() -> list[str]:
+    """The header and alignment rows of a table of runs: scenario, controller, every column."""
+    return [_md_row(["scenario", "controller", *[c.header for c in COLUMNS]]),
+            _md_row(["---", "---", *["---:" for _ in COLUMNS]])]
+
+
 def format_markdown(table: dict[str, Any]) -> str:
     """table.md: caption, the one table (runs + the paper's row), the open-loop detail."""
     ade = table["open_loop"]["ade_m"]
@@ -414,8 +420,7 @@ def format_markdown(table: dict[str, Any]) -> str:
         "vehicle-steps not driven by the model/expert (fallback), and, of the learned models' "
         "vehicle-steps, those whose acceleration hilod's safety shield capped (shielded).",
         "",
-        _md_row(["scenario", "controller", *[c.header for c in COLUMNS]]),
-        _md_row(["---", "---", *["---:" for _ in COLUMNS]]),
+        *_md_header(),
     ]
     for r in table["closed_loop"]:
         label = f"{r['label']}, seed {r.get('seed')}" if several else r["label"]
@@ -430,8 +435,7 @@ def format_markdown(table: dict[str, Any]) -> str:
             "interval (Student's t over the seeds' runs). Two rows whose intervals do not overlap differ "
             "beyond the seed-to-seed spread; overlapping ones are not shown to differ.",
             "",
-            _md_row(["scenario", "controller", *[c.header for c in COLUMNS]]),
-            _md_row(["---", "---", *["---:" for _ in COLUMNS]]),
+            *_md_header(),
         ]
         for r in table["over_seeds"]:
             cells = []

@@ -656,12 +656,13 @@ pub mod tests {
         assess(&scene, i, &mut Scratch::default())
     }
 
+    /// The neighbour grid as the server builds it: refused agents left out.
     fn grid(agents: &[Agent]) -> AgentGrid {
         let mut g = AgentGrid::default();
         g.rebuild(
             agents
                 .iter()
-                .map(|a| Some(Vector2::new(a.state.x, a.state.y))),
+                .map(|a| (a.error == ErrorCode::None).then(|| Vector2::new(a.state.x, a.state.y))),
         );
         g
     }
@@ -693,22 +694,7 @@ pub mod tests {
             (ErrorCode::NotFinite, false),
         ] {
             agents[1].error = error;
-            let mut tracks = Tracks::default();
-            tracks.build(&map, &agents, &[SIGNAL_GREEN], true);
-            let mut g = AgentGrid::default();
-            g.rebuild(
-                agents.iter().map(|a| {
-                    (a.error == ErrorCode::None).then(|| Vector2::new(a.state.x, a.state.y))
-                }),
-            );
-            let scene = Scene {
-                map: &map,
-                agents: &agents,
-                tracks: &tracks,
-                grid: &g,
-                signals: &[SIGNAL_GREEN],
-            };
-            let s = assess(&scene, 0, &mut Scratch::default());
+            let s = run(&map, &agents, &[SIGNAL_GREEN], 0);
             assert_eq!(s.leader.is_some(), leads, "{error:?}");
             if let Some(l) = s.leader {
                 assert_eq!(l.agent, 1);
