@@ -49,8 +49,24 @@ impl Approach {
     /// The approach of `path` to its first junction, if the path reaches one; with
     /// `wait_points`, a connection that waits inside the junction gives way there.
     pub fn of(map: &MapIndex, path: &Path, signals: &[u8], wait_points: bool) -> Option<Self> {
+        Self::from_lane(map, path, signals, wait_points, 0).map(|(a, _)| a)
+    }
+
+    /// The approach of `path` to the first junction at or after its lane `from`, and the index
+    /// of the last internal lane of its way through.
+    fn from_lane(
+        map: &MapIndex,
+        path: &Path,
+        signals: &[u8],
+        wait_points: bool,
+        from: usize,
+    ) -> Option<(Self, usize)> {
         let lanes = path.lanes();
-        let k = lanes.iter().position(|&l| map.lane(l).internal)?;
+        let k = from
+            + lanes
+                .get(from..)?
+                .iter()
+                .position(|&l| map.lane(l).internal)?;
         let last = lanes[k..]
             .iter()
             .take_while(|&&l| map.lane(l).internal)
@@ -78,7 +94,7 @@ impl Approach {
                 .filter(|l| l.slot != NONE_U32)
                 .map(|l| signals.get(l.slot as usize).copied().unwrap_or(0))
         };
-        Some(Self {
+        let approach = Self {
             lane: lanes[k],
             entry,
             exit: path.end_of(map, last).max(entry),
@@ -86,12 +102,54 @@ impl Approach {
             open: signal != Some(SIGNAL_RED),
             amber: signal == Some(SIGNAL_YELLOW),
             waits_inside,
-        })
+        };
+        Some((approach, last))
     }
 
     /// Whether the agent is past where it gives way (committed to its way through).
     pub fn inside(&self) -> bool {
         self.entry <= 0.0
+    }
+}
+
+/// An agent's ways through the next two junctions on its path. Junctions follow one another
+/// closely in real networks: a vehicle still inside one is already approaching the next, and
+/// the vehicles it meets there must see it coming.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Ways {
+    /// Through the first junction on the path (the one it is inside, if any).
+    pub first: Option<Approach>,
+    /// Through the junction after it, if the path reaches one.
+    pub then: Option<Approach>,
+}
+
+impl Ways {
+    /// The ways of `path` through its next two junctions (see [`Approach::of`]).
+    pub fn of(map: &MapIndex, path: &Path, signals: &[u8], wait_points: bool) -> Self {
+        let Some((first, last)) = Approach::from_lane(map, path, signals, wait_points, 0) else {
+            return Self::default();
+        };
+        let then = Approach::from_lane(map, path, signals, wait_points, last + 1).map(|(a, _)| a);
+        Self {
+            first: Some(first),
+            then,
+        }
+    }
+
+    /// The ways, nearest first.
+    pub fn iter(&self) -> impl Iterator<Item = Approach> {
+        self.first.into_iter().chain(self.then)
+    }
+
+    /// The first of our ways (nearest first) and of theirs whose connections are foes in the
+    /// junction logic: where the two meet.
+    pub fn conflict(map: &MapIndex, mine: &Ways, theirs: &Ways) -> Option<(Approach, Approach)> {
+        mine.iter().find_map(|ma| {
+            theirs
+                .iter()
+                .find(|oa| map.lane(ma.lane).foe(oa.lane).is_some())
+                .map(|oa| (ma, oa))
+        })
     }
 }
 
@@ -261,6 +319,39 @@ pub(crate) mod tests {
         MapIndex::build(&m, slots).unwrap()
     }
 
+    /// Two junctions in quick succession: `a_0` runs east through junction `i` (internal lane 1)
+    /// onto the 10 m link `b_0` and through the crossroads `j` (internal lane 3) onto `e_0`;
+    /// `s_0` (lane 7) runs north into `j` (internal lane 4, onto `n_0`), giving way to the
+    /// eastbound connection.
+    pub(crate) fn two_junctions() -> MapIndex {
+        let lane = |i, name, x0: f32, y0: f32, x1: f32, y1: f32, flags| {
+            let len = ((x1 - x0).powi(2) + (y1 - y0).powi(2)).sqrt();
+            [
+                MapElement::lane(i, name, 13.9, 3.2, len, flags),
+                MapElement::point(x0, y0),
+                MapElement::point(x1, y1),
+            ]
+        };
+        let mut m = Vec::new();
+        m.extend(lane(0, "a_0", 0.0, 0.0, 70.0, 0.0, 0));
+        m.push(MapElement::successor(1, NONE_U32, 1));
+        m.extend(lane(1, ":i_0_0", 70.0, 0.0, 80.0, 0.0, LANE_INTERNAL));
+        m.push(MapElement::successor(2, NONE_U32, 1));
+        m.extend(lane(2, "b_0", 80.0, 0.0, 90.0, 0.0, 0));
+        m.push(MapElement::successor(3, NONE_U32, 1));
+        m.extend(lane(3, ":j_0_0", 90.0, 0.0, 110.0, 0.0, LANE_INTERNAL));
+        m.push(MapElement::successor(5, NONE_U32, 1));
+        m.push(MapElement::foe(4, 0));
+        m.extend(lane(4, ":j_1_0", 100.0, -10.0, 100.0, 10.0, LANE_INTERNAL));
+        m.push(MapElement::successor(6, NONE_U32, 1));
+        m.push(MapElement::foe(3, FOE_YIELD));
+        m.extend(lane(5, "e_0", 110.0, 0.0, 200.0, 0.0, 0));
+        m.extend(lane(6, "n_0", 100.0, 10.0, 100.0, 100.0, 0));
+        m.extend(lane(7, "s_0", 100.0, -100.0, 100.0, -10.0, 0));
+        m.push(MapElement::successor(4, NONE_U32, 0));
+        MapIndex::build(&m, 0).unwrap()
+    }
+
     fn party(
         map: &MapIndex,
         lane: u32,
@@ -288,6 +379,38 @@ pub(crate) mod tests {
         assert!(p.approach.open && !p.approach.major_green);
         let inside = party(&map, 2, 5.0, &[4], 10.0, &[]);
         assert!(inside.approach.inside());
+    }
+
+    #[test]
+    fn a_vehicle_inside_one_junction_is_already_approaching_the_next() {
+        let map = two_junctions();
+        let path = Path::follow(&map, 1, 5.0, &[2, 3, 5], 120.0);
+        let ways = Ways::of(&map, &path, &[], false);
+        let first = ways.first.expect("inside junction i");
+        assert_eq!(first.lane, 1);
+        assert!(first.inside());
+        let then = ways.then.expect("junction j follows");
+        assert_eq!(then.lane, 3);
+        assert!((then.entry - 15.0).abs() < 1e-3, "{}", then.entry);
+        assert!((then.exit - 35.0).abs() < 1e-3, "{}", then.exit);
+        // Where the two meet is the second junction: its connection is a foe of the
+        // northbound one; the first junction's is not.
+        let north = Ways::of(
+            &map,
+            &Path::follow(&map, 7, 85.0, &[4, 6], 120.0),
+            &[],
+            false,
+        );
+        let (mine, theirs) = Ways::conflict(&map, &north, &ways).expect("they meet in j");
+        assert_eq!((mine.lane, theirs.lane), (4, 3));
+        let east_before = Ways::of(
+            &map,
+            &Path::follow(&map, 0, 50.0, &[1, 2], 25.0),
+            &[],
+            false,
+        );
+        assert_eq!(east_before.then, None, "the path ends before j");
+        assert_eq!(Ways::conflict(&map, &north, &east_before), None);
     }
 
     #[test]

@@ -2,7 +2,7 @@
 //! its path, the leader on it, the nearest stop line with a red light, and whether the route needs
 //! a lane change.
 
-use super::junction::{self, Approach, Party, Verdict};
+use super::junction::{self, Approach, Party, Verdict, Ways};
 use crate::scene::map::{Lane, MapIndex};
 use crate::scene::neighbors::AgentGrid;
 use crate::scene::path::{Path, Samples};
@@ -99,9 +99,9 @@ pub struct Tracks {
     pub paths: Vec<Path>,
     /// Samples of each path over the agent's look-ahead.
     pub samples: Vec<Samples>,
-    /// Each path's way through its next junction, under this step's signals (maps with junction
-    /// logic only).
-    pub approaches: Vec<Option<Approach>>,
+    /// Each path's ways through its next two junctions, under this step's signals (maps with
+    /// junction logic only).
+    pub ways: Vec<Ways>,
     /// Agents refused for a lane the map does not have near them: where they are is known (the
     /// simulator drives them), so they stand in the way of others like any vehicle.
     pub unplaced: Vec<u32>,
@@ -114,7 +114,7 @@ impl Tracks {
     pub fn build(&mut self, map: &MapIndex, agents: &[Agent], signals: &[u8], wait_points: bool) {
         self.paths.clear();
         self.samples.clear();
-        self.approaches.clear();
+        self.ways.clear();
         self.unplaced.clear();
         for (i, a) in agents.iter().enumerate() {
             if a.error == ErrorCode::UnknownLane {
@@ -126,11 +126,11 @@ impl Tracks {
             } else {
                 (Path::on(0, 0.0), 0.0)
             };
-            self.approaches
+            self.ways
                 .push(if a.error == ErrorCode::None && map.has_junction_logic() {
-                    Approach::of(map, &path, signals, wait_points)
+                    Ways::of(map, &path, signals, wait_points)
                 } else {
-                    None
+                    Ways::default()
                 });
             self.paths.push(path);
             self.samples.push(Samples::of(map, &path, h));
@@ -200,7 +200,9 @@ pub fn assess(scene: &Scene<'_>, i: usize, scratch: &mut Scratch) -> Situation {
     // traffic: the first point where another path crosses ours, and who goes first there.
     scratch.near.clear();
     // Vehicles arriving at a conflicting connection are looked for further out than leaders.
-    let radius = if me.approach.is_some_and(|a| !a.inside()) {
+    let radius = if me.ways.first.is_some_and(|a| !a.inside())
+        || me.ways.then.is_some_and(|a| a.entry < JUNCTION_RADIUS)
+    {
         me.horizon.max(JUNCTION_RADIUS)
     } else {
         me.horizon
@@ -271,7 +273,7 @@ struct Me<'a> {
     path: Path,
     samples: &'a Samples,
     lane: &'a Lane,
-    approach: Option<Approach>,
+    ways: Ways,
     /// Inside a junction now.
     inside: bool,
     /// Its way into (or through) the next junction has priority.
@@ -303,7 +305,7 @@ impl<'a> Me<'a> {
             path,
             samples: &scene.tracks.samples[i],
             lane: scene.map.lane(state.lane),
-            approach: scene.tracks.approaches[i],
+            ways: scene.tracks.ways[i],
             inside,
             priority,
             near_junction: inside || path.lanes().iter().any(|&l| scene.map.lane(l).internal),
@@ -341,8 +343,10 @@ impl<'a> Me<'a> {
         if self.samples.locate_within(front, corridor).is_some() {
             return Meeting::Nothing; // behind us on our path: a follower
         }
-        let at = match (self.approach, scene.tracks.approaches[j]) {
-            (Some(ma), Some(oa)) => self.junction_wait(scene, j, ma, oa, clearance),
+        let theirs = &scene.tracks.ways[j];
+        let at = match (self.ways.first, theirs.first) {
+            (Some(_), Some(_)) => Ways::conflict(scene.map, &self.ways, theirs)
+                .and_then(|(ma, oa)| self.junction_wait(scene, j, ma, oa, clearance)),
             // No way through a junction: no conflict there.
             (Some(_), None) => None,
             _ if !self.near_junction || dist > CONFLICT_HORIZON => None,
@@ -564,9 +568,15 @@ fn gap_beside(
             continue;
         }
         let (s_o, lat, _) = t.project(Vector2::new(o.x, o.y));
-        if lat.abs() > 0.5 * t.width + 0.5 * o.width {
+        // Beside the lane, a vehicle may still be about to drive onto it from behind its start
+        // (out of a junction): it comes up from that far back.
+        let s_o = if lat.abs() <= 0.5 * t.width + 0.5 * o.width {
+            s_o
+        } else if let Some(d) = to_start_of(scene, j as usize, target) {
+            -d
+        } else {
             continue;
-        }
+        };
         if s_o >= s_me {
             let ahead = (s_o - o.length - s_me).max(0.0);
             blocked |= ahead < change_gap(me.state.speed, o.speed);
@@ -583,6 +593,14 @@ fn gap_beside(
         }
     }
     (blocked, leader)
+}
+
+/// How far agent `j` has to go along its path to the start of `lane`, if its path leads onto it
+/// from another lane, m.
+fn to_start_of(scene: &Scene<'_>, j: usize, lane: u32) -> Option<f32> {
+    let path = &scene.tracks.paths[j];
+    let k = path.lanes().iter().position(|&l| l == lane)?;
+    (k > 0).then(|| path.end_of(scene.map, k - 1))
 }
 
 /// Gap a lane change needs between a follower at `v_back` and a leader at `v_front`, m: a
@@ -788,6 +806,27 @@ pub mod tests {
     }
 
     #[test]
+    fn a_vehicle_still_inside_the_junction_before_is_given_way_to_at_the_next() {
+        // The eastbound car drives through junction `i`, 15 m short of the crossroads `j`, where
+        // the northbound car, 5 m before its stop line, gives way to it.
+        let map = super::junction::tests::two_junctions();
+        let mut east = agent(75.0, 1, 0.0, 10.0);
+        east.state.route = [2, 3, 5, NONE_U32, NONE_U32, NONE_U32];
+        east.state.route_len = 3;
+        let mut north = agent(100.0, 7, -15.0, 5.0);
+        north.state.heading = core::f32::consts::FRAC_PI_2;
+        north.state.route = [4, 6, NONE_U32, NONE_U32, NONE_U32, NONE_U32];
+        north.state.route_len = 2;
+        let s = run(&map, &[north, east], &[], 0);
+        let y = s
+            .yield_at
+            .expect("gives way to the car coming out of junction i");
+        assert!(y <= 5.0 + 1e-3, "waits at its stop line, got {y}");
+        // The eastbound car has priority at j: it goes on.
+        assert_eq!(run(&map, &[north, east], &[], 1).yield_at, None);
+    }
+
+    #[test]
     fn a_vehicle_inside_the_junction_past_the_crossing_point_holds_nobody_up() {
         // The junction logic's crossroads: the northbound connection (lane 1 into internal lane
         // 3) gives way to the eastbound one (lane 0 into internal lane 2); they cross at (100, 0).
@@ -842,6 +881,35 @@ pub mod tests {
         let standing = agent(22.5, 0, 0.0, 0.0);
         let s = run(&map, &[me, standing], &[SIGNAL_GREEN], 0);
         assert!(s.change_blocked);
+    }
+
+    #[test]
+    fn a_lane_change_sees_a_vehicle_coming_onto_the_target_lane_from_behind_its_start() {
+        // Lane 0 starts where a junction's internal lane (3) ends. A car still inside the
+        // junction, 5 m short of lane 0, is not on it yet, but it closes on a slow car changing
+        // onto lane 0 near its start.
+        let mut elements = two_lane_road();
+        elements.extend([
+            MapElement::lane(3, ":k_0_0", 13.9, 3.2, 20.0, LANE_INTERNAL),
+            MapElement::point(-20.0, 0.0),
+            MapElement::point(0.0, 0.0),
+            MapElement::successor(0, NONE_U32, LINK_PRIORITY),
+        ]);
+        let map = MapIndex::build(&elements, 1).unwrap();
+        let me = agent(10.0, 1, 3.2, 2.0);
+        let mut coming = agent(0.0, 3, 0.0, 12.0);
+        coming.state.id = 9;
+        coming.state.x = -5.0;
+        coming.state.route = [0, 2, NONE_U32, NONE_U32, NONE_U32, NONE_U32];
+        coming.state.route_len = 2;
+        let s = run(&map, &[me, coming], &[SIGNAL_GREEN], 0);
+        assert_eq!(s.change, Some((Side::Right, 0)));
+        assert!(s.change_blocked, "12 m/s coming up 10 m behind");
+        // Standing further back, it leaves room.
+        coming.state.x = -15.0;
+        coming.state.speed = 0.0;
+        let s = run(&map, &[me, coming], &[SIGNAL_GREEN], 0);
+        assert!(!s.change_blocked);
     }
 
     #[test]
