@@ -237,8 +237,8 @@ def share_of(value: float | None, reference: float | None) -> float | None:
 def format_markdown(report: dict[str, Any]) -> str:
     """cotraining.md: one table per evaluation scenario, rounds as rows, the references on top."""
     lines = [
-        f"# Co-training (recipe `{report['recipe_name']}`, commit `{report['commit']}`"
-        f"{' with uncommitted changes' if report['dirty'] else ''})",
+        f"# Co-training (recipe `{report['recipe_name']}`, report written at commit "
+        f"`{report['commit']}`{' with uncommitted changes' if report['dirty'] else ''})",
         "",
         f"Closed loop: {report['recipe']['eval_steps']} steps, seed 42, every vehicle controlled. "
         "Speed share: of SUMO's drivers' average speed on the same scenario and seed. Shielded: of "
@@ -270,15 +270,22 @@ def format_markdown(report: dict[str, Any]) -> str:
         lines.append("")
     lines += ["## Rounds", "", harness._md_row(["round", "trained from", "rows recorded (expert labels)",
                                                "rows trained on", "train steps", "val ADE (m)",
-                                               "parity max abs diff", "wall (min)"]),
-              harness._md_row(["---", "---", "---:", "---:", "---:", "---:", "---:", "---:"])]
+                                               "parity max abs diff", "wall (min)", "commit"]),
+              harness._md_row(["---", "---", "---:", "---:", "---:", "---:", "---:", "---:", "---"])]
     for r in report["rounds"]:
         lines.append(harness._md_row([
             str(r["round"]), r["init"] or "scratch", str(r["rows_recorded"]), str(r["rows_trained"]),
             str(r["train_steps"]), _fmt(r.get("val_ade_m"), "{:.3f}"), _fmt(r.get("parity_max_abs"), "{:.1e}"),
-            f"{r['wall_s'] / 60:.1f}"]))
+            f"{r['wall_s'] / 60:.1f}", round_commit(r)]))
     lines.append("")
     return "\n".join(lines)
+
+
+def round_commit(r: dict[str, Any]) -> str:
+    """The commit a round ran at (rounds of older reports do not say)."""
+    if not r.get("commit"):
+        return harness.DASH
+    return r["commit"] + (" (with uncommitted changes)" if r.get("dirty") else "")
 
 
 def _fmt(value: Any, pattern: str) -> str:
@@ -484,6 +491,8 @@ class Cotrain:
         if path.is_file():
             return json.loads(path.read_text())
         start = time.monotonic()
+        # The round's recordings and evaluation are made by the binaries of this commit.
+        commit, dirty = harness.git_commit()
         if k > 0:
             self.record(k, self.round_dir(k - 1) / "command.onnx")
         ckpt = self.train(k)
@@ -495,6 +504,8 @@ class Cotrain:
         val = history["epochs"][-1] if history["epochs"] else {}
         result = {
             "round": k,
+            "commit": commit,
+            "dirty": dirty,
             "init": None if k == 0 else f"round {k - 1}",
             "model": str(onnx),
             "rows_recorded": sum(dataset_rows(d) for d in self.recordings(k)),

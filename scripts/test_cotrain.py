@@ -119,9 +119,9 @@ def test_markdown_has_a_row_per_round_and_the_speed_share_of_sumos_drivers():
             {"round": 0, "init": None, "rows_recorded": 0, "rows_trained": 100, "train_steps": 10,
              "val_ade_m": 0.3, "parity_max_abs": 1e-7, "wall_s": 60.0, "heldout_ade_m": 0.25,
              "closed_loop": {"grid": _row("grid", 2.0)}},
-            {"round": 1, "init": "round 0", "rows_recorded": 50, "rows_trained": 150, "train_steps": 10,
-             "val_ade_m": 0.3, "parity_max_abs": 1e-7, "wall_s": 60.0, "heldout_ade_m": 0.24,
-             "closed_loop": {"grid": _row("grid", 7.2)}},
+            {"round": 1, "commit": "def", "dirty": True, "init": "round 0", "rows_recorded": 50,
+             "rows_trained": 150, "train_steps": 10, "val_ade_m": 0.3, "parity_max_abs": 1e-7,
+             "wall_s": 60.0, "heldout_ade_m": 0.24, "closed_loop": {"grid": _row("grid", 7.2)}},
         ],
     }
     md = ct.format_markdown(report)
@@ -129,6 +129,10 @@ def test_markdown_has_a_row_per_round_and_the_speed_share_of_sumos_drivers():
     assert "| round 1 | 7.20 | 90% |" in md
     assert "| rule-based expert | 6.00 | 75% |" in md
     assert "| 1 | round 0 | 50 | 150 | 10 | 0.300 |" in md
+    # Each round says the commit it ran at; a round of an older report does not know it.
+    assert "| 1.0 | def (with uncommitted changes) |" in md
+    assert f"| 1.0 | {ct.harness.DASH} |" in md
+    assert "report written at commit `abc`" in md
 
 
 @pytest.mark.skipif(not REPORT, reason="needs the report of a real co-training round, which takes SUMO, "
@@ -153,6 +157,7 @@ def test_the_tiny_round_ran_end_to_end():
         grid = r["closed_loop"]["grid"]
         assert grid["sources"]["model"] > 0 and grid["late_responses"] == 0
         assert grid["km_driven"] > 0
+        assert r["commit"] and r["commit"] != "unknown"
     assert set(report["reference"]["grid"]) == {"sumo", "expert"}
     lines = (out / "cotraining.md").read_text().splitlines()
     assert [line.split(" | ")[0] for line in lines if line.startswith("| round ")] == [

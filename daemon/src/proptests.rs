@@ -103,9 +103,7 @@ fn plan(session: &Session) -> Vec<(f32, f32)> {
     let map = &session.map;
     let agents = &session.agents;
     let mut grid = AgentGrid::default();
-    grid.rebuild(agents.iter().map(|a| {
-        (a.error == ErrorCode::None).then(|| nalgebra::Vector2::new(a.state.x, a.state.y))
-    }));
+    grid.rebuild_from(agents);
     let mut tracks = Tracks::default();
     tracks.build(map, agents, &session.signals, true);
     let scene = situation::Scene {

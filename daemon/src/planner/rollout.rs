@@ -73,11 +73,7 @@ impl Rollout {
     /// everyone moved at once.
     fn step(&mut self, from: &Start<'_>, follow: &CarFollowing, dt: f32) {
         let (map, signals, commands) = (from.map, from.signals, from.commands);
-        self.grid.rebuild(
-            self.agents
-                .iter()
-                .map(|a| (a.error == ErrorCode::None).then(|| Vector2::new(a.state.x, a.state.y))),
-        );
+        self.grid.rebuild_from(&self.agents);
         self.tracks
             .build(map, &self.agents, signals, from.wait_points);
         let scene = Scene {

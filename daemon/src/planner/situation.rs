@@ -677,11 +677,7 @@ pub mod tests {
     /// The neighbour grid as the server builds it: refused agents left out.
     fn grid(agents: &[Agent]) -> AgentGrid {
         let mut g = AgentGrid::default();
-        g.rebuild(
-            agents
-                .iter()
-                .map(|a| (a.error == ErrorCode::None).then(|| Vector2::new(a.state.x, a.state.y))),
-        );
+        g.rebuild_from(agents);
         g
     }
 

@@ -1,5 +1,7 @@
 //! A per-step spatial hash of a session's agents, for neighbour and leader search.
 
+use super::session::Agent;
+use hilo_wire::types::ErrorCode;
 use nalgebra::Vector2;
 use std::collections::HashMap;
 
@@ -32,6 +34,15 @@ impl AgentGrid {
                 None => self.pos.push(Vector2::new(f32::NAN, f32::NAN)),
             }
         }
+    }
+
+    /// Rebuilds the grid from a step's agents, leaving the refused ones out.
+    pub fn rebuild_from(&mut self, agents: &[Agent]) {
+        self.rebuild(
+            agents
+                .iter()
+                .map(|a| (a.error == ErrorCode::None).then(|| Vector2::new(a.state.x, a.state.y))),
+        );
     }
 
     /// Appends to `out` (distance, agent) of every agent other than `me` within `radius` of `p`.

@@ -82,9 +82,7 @@ impl Server {
 /// their stop lines, as the driver was taught.
 fn build_paths(slot: &mut Slot, learned: bool) {
     let sess = &slot.session;
-    slot.grid.rebuild(sess.agents.iter().map(|a| {
-        (a.error == ErrorCode::None).then(|| nalgebra::Vector2::new(a.state.x, a.state.y))
-    }));
+    slot.grid.rebuild_from(&sess.agents);
     slot.tracks
         .build(&sess.map, &sess.agents, &sess.signals, !learned);
 }
