@@ -282,36 +282,78 @@ pub(crate) mod tests {
         crossroads_built(slot, true)
     }
 
+    /// A straight lane from (`x0`, `y0`) to (`x1`, `y1`), 3.2 m wide, limited to 13.9 m/s.
+    fn straight_lane(
+        i: u32,
+        name: &str,
+        x0: f32,
+        y0: f32,
+        x1: f32,
+        y1: f32,
+        flags: u32,
+    ) -> [MapElement; 3] {
+        let len = ((x1 - x0).powi(2) + (y1 - y0).powi(2)).sqrt();
+        [
+            MapElement::lane(i, name, 13.9, 3.2, len, flags),
+            MapElement::point(x0, y0),
+            MapElement::point(x1, y1),
+        ]
+    }
+
     fn crossroads_built(slot: u32, wait_point: bool) -> MapIndex {
-        let lane = |i, name, x0: f32, y0: f32, x1: f32, y1: f32, flags| {
-            let len = ((x1 - x0).powi(2) + (y1 - y0).powi(2)).sqrt();
-            [
-                MapElement::lane(i, name, 13.9, 3.2, len, flags),
-                MapElement::point(x0, y0),
-                MapElement::point(x1, y1),
-            ]
-        };
         let mut m = Vec::new();
-        m.extend(lane(0, "w_0", 0.0, 0.0, 90.0, 0.0, 0));
+        m.extend(straight_lane(0, "w_0", 0.0, 0.0, 90.0, 0.0, 0));
         m.push(MapElement::successor(2, slot, 1));
-        m.extend(lane(1, "s_0", 100.0, -100.0, 100.0, -10.0, 0));
+        m.extend(straight_lane(1, "s_0", 100.0, -100.0, 100.0, -10.0, 0));
         m.push(MapElement::successor(3, slot, 0));
-        m.extend(lane(2, ":j_0_0", 90.0, 0.0, 110.0, 0.0, LANE_INTERNAL));
+        m.extend(straight_lane(
+            2,
+            ":j_0_0",
+            90.0,
+            0.0,
+            110.0,
+            0.0,
+            LANE_INTERNAL,
+        ));
         m.push(MapElement::successor(4, NONE_U32, 1));
         m.push(MapElement::foe(3, 0));
         if wait_point {
             m.push(MapElement::foe(6, 0));
-            m.extend(lane(3, ":j_1_0", 100.0, -10.0, 100.0, -2.0, LANE_INTERNAL));
+            m.extend(straight_lane(
+                3,
+                ":j_1_0",
+                100.0,
+                -10.0,
+                100.0,
+                -2.0,
+                LANE_INTERNAL,
+            ));
             m.push(MapElement::successor(6, NONE_U32, 0));
         } else {
-            m.extend(lane(3, ":j_1_0", 100.0, -10.0, 100.0, 10.0, LANE_INTERNAL));
+            m.extend(straight_lane(
+                3,
+                ":j_1_0",
+                100.0,
+                -10.0,
+                100.0,
+                10.0,
+                LANE_INTERNAL,
+            ));
             m.push(MapElement::successor(5, NONE_U32, 1));
         }
         m.push(MapElement::foe(2, FOE_YIELD));
-        m.extend(lane(4, "e_0", 110.0, 0.0, 200.0, 0.0, 0));
-        m.extend(lane(5, "n_0", 100.0, 10.0, 100.0, 100.0, 0));
+        m.extend(straight_lane(4, "e_0", 110.0, 0.0, 200.0, 0.0, 0));
+        m.extend(straight_lane(5, "n_0", 100.0, 10.0, 100.0, 100.0, 0));
         if wait_point {
-            m.extend(lane(6, ":j_1_1", 100.0, -2.0, 100.0, 10.0, LANE_INTERNAL));
+            m.extend(straight_lane(
+                6,
+                ":j_1_1",
+                100.0,
+                -2.0,
+                100.0,
+                10.0,
+                LANE_INTERNAL,
+            ));
             m.push(MapElement::successor(5, NONE_U32, 1));
             m.push(MapElement::foe(2, FOE_YIELD));
         }
@@ -324,30 +366,46 @@ pub(crate) mod tests {
     /// `s_0` (lane 7) runs north into `j` (internal lane 4, onto `n_0`), giving way to the
     /// eastbound connection.
     pub(crate) fn two_junctions() -> MapIndex {
-        let lane = |i, name, x0: f32, y0: f32, x1: f32, y1: f32, flags| {
-            let len = ((x1 - x0).powi(2) + (y1 - y0).powi(2)).sqrt();
-            [
-                MapElement::lane(i, name, 13.9, 3.2, len, flags),
-                MapElement::point(x0, y0),
-                MapElement::point(x1, y1),
-            ]
-        };
         let mut m = Vec::new();
-        m.extend(lane(0, "a_0", 0.0, 0.0, 70.0, 0.0, 0));
+        m.extend(straight_lane(0, "a_0", 0.0, 0.0, 70.0, 0.0, 0));
         m.push(MapElement::successor(1, NONE_U32, 1));
-        m.extend(lane(1, ":i_0_0", 70.0, 0.0, 80.0, 0.0, LANE_INTERNAL));
+        m.extend(straight_lane(
+            1,
+            ":i_0_0",
+            70.0,
+            0.0,
+            80.0,
+            0.0,
+            LANE_INTERNAL,
+        ));
         m.push(MapElement::successor(2, NONE_U32, 1));
-        m.extend(lane(2, "b_0", 80.0, 0.0, 90.0, 0.0, 0));
+        m.extend(straight_lane(2, "b_0", 80.0, 0.0, 90.0, 0.0, 0));
         m.push(MapElement::successor(3, NONE_U32, 1));
-        m.extend(lane(3, ":j_0_0", 90.0, 0.0, 110.0, 0.0, LANE_INTERNAL));
+        m.extend(straight_lane(
+            3,
+            ":j_0_0",
+            90.0,
+            0.0,
+            110.0,
+            0.0,
+            LANE_INTERNAL,
+        ));
         m.push(MapElement::successor(5, NONE_U32, 1));
         m.push(MapElement::foe(4, 0));
-        m.extend(lane(4, ":j_1_0", 100.0, -10.0, 100.0, 10.0, LANE_INTERNAL));
+        m.extend(straight_lane(
+            4,
+            ":j_1_0",
+            100.0,
+            -10.0,
+            100.0,
+            10.0,
+            LANE_INTERNAL,
+        ));
         m.push(MapElement::successor(6, NONE_U32, 1));
         m.push(MapElement::foe(3, FOE_YIELD));
-        m.extend(lane(5, "e_0", 110.0, 0.0, 200.0, 0.0, 0));
-        m.extend(lane(6, "n_0", 100.0, 10.0, 100.0, 100.0, 0));
-        m.extend(lane(7, "s_0", 100.0, -100.0, 100.0, -10.0, 0));
+        m.extend(straight_lane(5, "e_0", 110.0, 0.0, 200.0, 0.0, 0));
+        m.extend(straight_lane(6, "n_0", 100.0, 10.0, 100.0, 100.0, 0));
+        m.extend(straight_lane(7, "s_0", 100.0, -100.0, 100.0, -10.0, 0));
         m.push(MapElement::successor(4, NONE_U32, 0));
         MapIndex::build(&m, 0).unwrap()
     }
