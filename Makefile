@@ -122,7 +122,7 @@ ship: $(VENV)/.train $(HELDOUT)/manifest.json
 # The last round's model is shipped as the command model, with its card.
 cotrain: build $(SCENARIO) $(VENV)/.train $(addsuffix /manifest.json,$(COTRAIN_DATA) $(HELDOUT))
 	$(PY) scripts/cotrain.py --out $(COTRAIN_OUT) --base-data $(COTRAIN_DATA) --heldout-data $(HELDOUT) \
-	  --grid $(SCENARIO) --bin-dir $(BIN) $(COTRAIN_ARGS)
+	  --grid $(SCENARIO) --bin-dir $(BIN) --eval-budget-ms 1000 $(COTRAIN_ARGS)
 	$(MAKE) ship VARIANT=command CHECKPOINT=$(COTRAIN_OUT)/command.pt
 
 # One tiny round end to end for the tests: record (SUMO's drivers, then the round-0 model with

@@ -105,6 +105,8 @@ class Recipe:
     logged_share: float  # least share of rows with SUMO's logged futures in rounds >= 1 (without
     #   it the expert-labelled rows crowd them out and the held-out ADE against SUMO's drivers grows
     #   every round: measured 0.186, 0.204, 0.279, 0.363 m over rounds 0-3)
+    exec_weight: float  # λe of L_exec, the executed first control step, in every round (without
+    #   it the model plans a lane change for later at every step and never begins it)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -122,12 +124,12 @@ RECIPES = {
         rounds=3, base_config="default", round_config="finetune", record_steps=3000,
         train=(Recording(_TRAINING[0], 1), Recording(_TRAINING[0], 2), *(Recording(s, 1) for s in _TRAINING[1:])),
         eval_steps=3000, evaluate=_EVALUATION, parity_scenes=4, startup_weight=4.0,
-        logged_share=0.5),
+        logged_share=0.5, exec_weight=3.0),
     # CI: one round end to end on the grid, a few hundred steps.
     "tiny": Recipe(
         rounds=1, base_config="tiny", round_config="tiny", record_steps=200,
         train=(Recording(_TRAINING[0], 1),), eval_steps=200, evaluate=(_EVALUATION[0],), parity_scenes=2,
-        startup_weight=4.0, logged_share=0.5),
+        startup_weight=4.0, logged_share=0.5, exec_weight=3.0),
 }
 
 
@@ -162,7 +164,7 @@ def record_argv(bin_dir: Path, rec: Recording, k: int, model: Path, steps: int, 
 
 
 def train_argv(python: str, config: str, data: list[Path], out: Path, init: Path | None,
-               startup_weight: float | None, logged_share: float | None) -> list[str]:
+               startup_weight: float | None, logged_share: float | None, exec_weight: float) -> list[str]:
     """``hilo_models.train`` of one round (cwd models/, paths absolute)."""
     argv = [python, "-m", "hilo_models.train", "--variant", "command", "--config", config,
             "--seed", "0", "--threads", "1", "--no-progress",
@@ -173,6 +175,8 @@ def train_argv(python: str, config: str, data: list[Path], out: Path, init: Path
         argv += ["--startup-weight", str(startup_weight)]
     if logged_share is not None:
         argv += ["--logged-share", str(logged_share)]
+    if exec_weight:
+        argv += ["--exec-weight", str(exec_weight)]
     return argv
 
 
@@ -234,13 +238,20 @@ def share_of(value: float | None, reference: float | None) -> float | None:
     return value / reference
 
 
+def loss_terms(history: dict[str, Any]) -> list[str]:
+    """The loss terms a training history logs per step (histories from before L_exec have no list)."""
+    return history.get("loss_terms", ["total", "traj", "smooth", "coll", "ctrl"])
+
+
 def format_markdown(report: dict[str, Any]) -> str:
     """cotraining.md: one table per evaluation scenario, rounds as rows, the references on top."""
     lines = [
         f"# Co-training (recipe `{report['recipe_name']}`, report written at commit "
         f"`{report['commit']}`{' with uncommitted changes' if report['dirty'] else ''})",
         "",
-        f"Closed loop: {report['recipe']['eval_steps']} steps, seed 42, every vehicle controlled. "
+        f"Closed loop: {report['recipe']['eval_steps']} steps, seed 42, every vehicle controlled, "
+        + (f"hilod's budget {report['eval_budget_ms']:g} ms. " if report.get("eval_budget_ms")
+           else "hilod's own budget. ") +
         "Speed share: of SUMO's drivers' average speed on the same scenario and seed. Shielded: of "
         "the model's vehicle-steps, those whose acceleration the safety shield capped. Held-out ADE: "
         f"open loop on `{report['heldout_data']}` (2 s, run-time commands).",
@@ -366,6 +377,7 @@ class Cotrain:
     grid: Path
     bin_dir: Path
     startup_weight: float | None
+    eval_budget_ms: float | None = None  # hilod's budget in the closed-loop runs (None: its own)
     python: str = sys.executable
 
     def round_dir(self, k: int) -> Path:
@@ -430,7 +442,8 @@ class Cotrain:
                   ) if k > 0 else None
         share = self.recipe.logged_share if k > 0 else None
         start = time.monotonic()
-        run_logged(train_argv(self.python, config, data, ckpt.with_suffix(".tmp.pt"), init, weight, share),
+        run_logged(train_argv(self.python, config, data, ckpt.with_suffix(".tmp.pt"), init, weight, share,
+                              self.recipe.exec_weight),
                    self.round_dir(k) / "logs" / "train.log", f"round {k}: training", cwd=REPO / "models")
         tmp = ckpt.with_suffix(".tmp.pt")
         for suffix in (".history.json", "-loss.png", "-metrics.png"):
@@ -472,7 +485,7 @@ class Cotrain:
                 summary = reused[0]
             else:
                 argv = harness.bridge_argv(spec, self.bin_dir, self.recipe.eval_steps, where,
-                                           f"hilo-cotrain-eval-{os.getpid()}-{n}")
+                                           f"hilo-cotrain-eval-{os.getpid()}-{n}", self.eval_budget_ms)
                 try:
                     summary, wall = harness.run_closed_loop(spec, argv, where, 3600.0)
                 except harness.EvalError as err:
@@ -512,8 +525,8 @@ class Cotrain:
             "rows_trained": history["split"]["train_rows"],
             "train_steps": len(history["steps"]),
             "train_seconds": history["train_seconds"],
-            "final_losses": {key: history["steps"][-1][key] for key in ("total", "traj", "smooth", "coll", "ctrl")},
-            "first_losses": {key: history["steps"][0][key] for key in ("total", "traj", "smooth", "coll", "ctrl")},
+            "final_losses": {key: history["steps"][-1][key] for key in loss_terms(history)},
+            "first_losses": {key: history["steps"][0][key] for key in loss_terms(history)},
             "val_ade_m": val.get("ade_runtime"),
             "parity_max_abs": parity,
             "heldout_ade_m": ade,
@@ -536,7 +549,7 @@ class Cotrain:
         commit, dirty = harness.git_commit()
         report = {
             **self.plan(), "format": FORMAT, "commit": commit, "dirty": dirty,
-            "evaluate": [s.name for s in self.recipe.evaluate], "reference": reference, "rounds": results,
+            "eval_budget_ms": self.eval_budget_ms, "evaluate": [s.name for s in self.recipe.evaluate], "reference": reference, "rounds": results,
         }
         (self.out / "report.json").write_text(json.dumps(report, indent=1, allow_nan=False) + "\n")
         (self.out / "cotraining.md").write_text(format_markdown(report))
@@ -572,6 +585,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="extra weight of rows that move off from rest in rounds >= 1 (default: the "
                         "recipe's)")
     p.add_argument("--bin-dir", type=Path, default=Path("target/release"), help="hilo-sumo and hilod")
+    p.add_argument("--eval-budget-ms", type=float,
+                   help="hilod's per-step budget in the closed-loop evaluations (default: hilod's own); "
+                        "a long one keeps the model answering on a machine busy with other work")
     p.add_argument("--fresh", action="store_true", help="delete --out first")
     return p
 
@@ -585,7 +601,7 @@ def main(argv: list[str] | None = None) -> int:
     if not os.environ.get("SUMO_HOME") and harness._sumo_home():
         os.environ["SUMO_HOME"] = harness._sumo_home()
     run = Cotrain(recipe, args.recipe, args.out, args.base_data, args.heldout_data, args.grid,
-                  args.bin_dir, args.startup_weight)
+                  args.bin_dir, args.startup_weight, args.eval_budget_ms)
     try:
         report = run.run(rounds)
     except CotrainError as err:

@@ -311,10 +311,12 @@ def neighbour_futures(
 def make_batch(datasets: Sequence[Dataset], scenes: Sequence[SceneRef]) -> dict[str, np.ndarray]:
     """The rows of `scenes` concatenated: every array of the format (nbr_idx re-based to the
     batch) plus nbr_fut (B, K, T_F, 3), nbr_fut_valid (B, K, T_F), nbr_size (B, K, 2)
-    (length, width of each neighbour) and scene_index (B,) (position of the row's scene in
-    `scenes`)."""
+    (length, width of each neighbour), scene_index (B,) (position of the row's scene in
+    `scenes`) and expert_label (B,) (1.0 where the future is the expert's rollout, whose controls
+    realise it exactly; 0.0 where it is as logged)."""
     parts: dict[str, list[np.ndarray]] = {s.name: [] for s in ROW_SPECS}
     scene_index = []
+    expert = []
     base = 0
     for n, ref in enumerate(scenes):
         shard = datasets[ref.dataset].shards[ref.shard]
@@ -323,6 +325,7 @@ def make_batch(datasets: Sequence[Dataset], scenes: Sequence[SceneRef]) -> dict[
             part = shard.arrays[name][lo:hi]
             parts[name].append(part - lo + base if name == "nbr_idx" else part)
         scene_index.append(np.full(hi - lo, n, np.int64))
+        expert.append(np.full(hi - lo, 0.0 if datasets[ref.dataset].logged else 1.0, np.float32))
         base += hi - lo
     batch = {name: np.concatenate(p) for name, p in parts.items()}
     nbr_valid = batch["nbr_feat"][:, :, schema.NBR_VALID]  # (B, K)
@@ -334,6 +337,7 @@ def make_batch(datasets: Sequence[Dataset], scenes: Sequence[SceneRef]) -> dict[
         [batch["nbr_feat"][:, :, NBR_LENGTH], nbr_attr[:, :, WIDTH_INDEX]], axis=-1
     ).astype(np.float32)  # (B, K, 2)
     batch["scene_index"] = np.concatenate(scene_index)
+    batch["expert_label"] = np.concatenate(expert)
     return batch
 
 

@@ -1,5 +1,5 @@
-"""The low-level training objective L_low = L_traj + λs·L_smooth + λc·L_coll (+ λu·L_ctrl),
-and the open-loop displacement metrics.
+"""The low-level training objective L_low = L_traj + λs·L_smooth + λc·L_coll (+ λu·L_ctrl
++ λe·L_exec), and the open-loop displacement metrics.
 
 Every term takes the predicted controls through the bicycle model (`kinematics.rollout`)
 from each agent's frame origin, so the loss sees what the bridge would execute:
@@ -30,6 +30,15 @@ from each agent's frame origin, so the loss sees what the bridge would execute:
   first-step accel 2x SUMO's, 5x the step-to-step change). The steering target is
   `fut_controls`' (smooth). It keeps a gradient where L_traj has none (braking at
   standstill is clipped to speed 0 by the bicycle model).
+- **L_exec** (dimensionless, an addition, weight λe): the first control step, the only one
+  the daemon executes before it plans again, against the expert's, on the rows whose future is
+  the expert's rollout (`expert_label`): their controls realise it exactly, where the steering
+  that reproduces SUMO's logged positions zig-zags from step to step. Huber of the
+  lateral-acceleration error (v0²·sin(steer)/wheelbase, so that a steering error counts by what
+  it does at the speed driven) plus `exec_accel` times that of the acceleration error, both
+  / `accel_scale`, weighted like L_ctrl's first step. L_traj alone leaves the first step
+  nearly free: a plan that steers later in its 2 s reaches nearly the same positions, and
+  re-planned every step it never steers (a lane change put off step after step).
 """
 
 from __future__ import annotations
@@ -39,7 +48,9 @@ from dataclasses import asdict, dataclass
 import torch
 
 from . import schema
-from .kinematics import MAX_ACCEL, MIN_ACCEL, WIDTH_INDEX, rollout, rollout_inputs, wrap_angle
+from .kinematics import (
+    MAX_ACCEL, MIN_ACCEL, WIDTH_INDEX, clamp_controls, rollout, rollout_inputs, wheelbase, wrap_angle,
+)
 
 ACCEL_INDEX = schema.HIST_FEATURES.index("accel")
 
@@ -66,9 +77,14 @@ class LossConfig:
     changepoint_accel: float = 0.5  # m/s²: a target whose first second departs this far from the
     # acceleration now is a changepoint
     changepoint_horizon: int = 10  # future steps over which the target's acceleration is taken
+    exec_weight: float = 0.0  # λe of L_exec (0 = off)
+    exec_accel: float = 1.0  # weight of the acceleration error in L_exec (the lateral one's is 1)
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+TERMS = ("total", "traj", "smooth", "coll", "ctrl", "exec")  # the fields of LossTerms
 
 
 @dataclass(frozen=True)
@@ -80,9 +96,10 @@ class LossTerms:
     smooth: torch.Tensor
     coll: torch.Tensor
     ctrl: torch.Tensor
+    exec: torch.Tensor
 
     def items(self) -> dict[str, float]:
-        return {k: float(getattr(self, k).detach()) for k in ("total", "traj", "smooth", "coll", "ctrl")}
+        return {k: float(getattr(self, k).detach()) for k in TERMS}
 
 
 def _masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -184,6 +201,20 @@ def control_loss(controls: torch.Tensor, target: torch.Tensor, fut_valid: torch.
     return _masked_mean(err.sum(-1), fut_valid)
 
 
+def executed_step_loss(controls: torch.Tensor, target: torch.Tensor, speed0: torch.Tensor,
+                       length: torch.Tensor, weight: torch.Tensor, cfg: LossConfig) -> torch.Tensor:
+    """controls, target (B, T_F, 2) accel, steer; speed0, length (B,); weight (B,) of each
+    row's first step. Scalar: Huber of the first step's acceleration and lateral-acceleration
+    errors, / accel_scale (see module docstring)."""
+    lateral = speed0.clamp(min=0.0).square() / wheelbase(length)  # (B,) m/s² per unit sin(steer)
+    first = clamp_controls(controls[:, 0])
+    want = clamp_controls(target[:, 0])
+    pred = torch.stack([first[:, 0], lateral * torch.sin(first[:, 1])], dim=-1)  # (B, 2)
+    goal = torch.stack([want[:, 0], lateral * torch.sin(want[:, 1])], dim=-1)
+    err = torch.nn.functional.huber_loss(pred / cfg.accel_scale, goal / cfg.accel_scale, reduction="none")
+    return _masked_mean(cfg.exec_accel * err[:, 0] + err[:, 1], weight)
+
+
 def low_level_loss(controls: torch.Tensor, batch: dict[str, torch.Tensor], cfg: LossConfig) -> LossTerms:
     """L_low of predicted controls (B, T_F, 2) on a batch of `dataset.make_batch` tensors."""
     speed0, length = rollout_inputs(batch["agent_hist"], batch["agent_attr"])
@@ -198,8 +229,10 @@ def low_level_loss(controls: torch.Tensor, batch: dict[str, torch.Tensor], cfg: 
                           batch["nbr_fut_valid"], batch["nbr_size"], cfg)
     target = torch.stack([logged_accel(speed0, batch["fut_pose"]), batch["fut_controls"][..., 1]], dim=-1)
     ctrl = control_loss(controls, target, weight, cfg)
-    total = traj + cfg.smooth_weight * smooth + cfg.coll_weight * coll + cfg.control_weight * ctrl
-    return LossTerms(total, traj, smooth, coll, ctrl)
+    exec_ = executed_step_loss(controls, target, speed0, length, weight[:, 0] * batch["expert_label"], cfg)
+    total = (traj + cfg.smooth_weight * smooth + cfg.coll_weight * coll + cfg.control_weight * ctrl
+             + cfg.exec_weight * exec_)
+    return LossTerms(total, traj, smooth, coll, ctrl, exec_)
 
 
 def displacement_errors(xy: torch.Tensor, fut_pose: torch.Tensor, fut_valid: torch.Tensor

@@ -55,13 +55,13 @@ from .dataset import (
 )
 from .history_dropout import drop_history
 from .kinematics import rollout, rollout_inputs
-from .losses import LossConfig, displacement_errors, low_level_loss
+from .losses import TERMS, LossConfig, displacement_errors, low_level_loss
 from .wayformer import Wayformer, build_model, count_parameters
 
 EPOCH_BOOKKEEPING = ("epoch", "step", "val_seconds", "train_seconds")  # history keys not metrics
 TENSOR_KEYS = (  # batch arrays the model and the loss read
     *schema.input_names("command"), "fut_pose", "fut_valid", "fut_controls", "nbr_fut",
-    "nbr_fut_valid", "nbr_size",
+    "nbr_fut_valid", "nbr_size", "expert_label",
 )
 
 
@@ -248,7 +248,7 @@ def train(variant: str, data: Sequence[Path], cfg: TrainConfig, seed: int = 0,
 
     history: dict = {"variant": variant, "config": cfg.to_dict(), "seed": seed,
                      "init": str(init) if init else None, "logged_repeat": logged_repeat,
-                     "steps": [], "epochs": []}
+                     "loss_terms": list(TERMS), "steps": [], "epochs": []}
     train_rows = sum(scene_rows(datasets, r) for r in train_scenes)
     print(f"{variant}: {count_parameters(model)} parameters; {len(train_scenes)} training scenes "
           f"({train_rows} rows), {len(val_scenes)} validation scenes; {cfg.steps} steps of "
@@ -303,7 +303,7 @@ def train(variant: str, data: Sequence[Path], cfg: TrainConfig, seed: int = 0,
 
 def _final_losses(history: dict, last: int = 50) -> dict[str, float]:
     tail = history["steps"][-last:]
-    return {k: float(np.mean([s[k] for s in tail])) for k in ("total", "traj", "smooth", "coll", "ctrl")}
+    return {k: float(np.mean([s[k] for s in tail])) for k in TERMS}
 
 
 def checkpoint_metrics(history: dict, cfg: TrainConfig) -> dict:
@@ -343,9 +343,9 @@ def save_plots(history: dict, folder: Path, stem: str) -> list[Path]:
 
     folder.mkdir(parents=True, exist_ok=True)
     steps = np.array([s["step"] for s in history["steps"]])
-    fig, axes = plt.subplots(1, 5, figsize=(20, 3.5))
+    fig, axes = plt.subplots(1, len(TERMS), figsize=(4 * len(TERMS), 3.5))
     window = max(1, len(steps) // 50)
-    for ax, key in zip(axes, ("total", "traj", "smooth", "coll", "ctrl")):
+    for ax, key in zip(axes, TERMS):
         y = np.array([s[key] for s in history["steps"]])
         ax.plot(steps, y, alpha=0.3, lw=0.8)
         if window > 1:
@@ -400,6 +400,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--changepoint-weight", type=float,
                    help="extra weight of rows whose target departs from the present acceleration "
                         "(default: the recipe's, 0)")
+    p.add_argument("--exec-weight", type=float,
+                   help="weight of L_exec, the first (executed) control step against the target's "
+                        "(default: the recipe's)")
+    p.add_argument("--exec-accel", type=float,
+                   help="weight of the acceleration error within L_exec, the lateral one's being 1 "
+                        "(default: the recipe's, 1)")
     p.add_argument("--logged-share", type=float,
                    help="least share of training rows with logged futures (SUMO's drivers); their "
                         "scenes are repeated to reach it")
@@ -440,6 +446,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.changepoint_weight is not None:
         cfg = dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss,
                                                                 changepoint_weight=args.changepoint_weight))
+    if args.exec_weight is not None:
+        cfg = dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss, exec_weight=args.exec_weight))
+    if args.exec_accel is not None:
+        cfg = dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss, exec_accel=args.exec_accel))
     try:
         model, history, metrics = train(args.variant, args.data, cfg, args.seed, not args.no_progress,
                                         args.init)

@@ -8,8 +8,8 @@ import torch
 from hilo_models import schema
 from hilo_models.kinematics import rollout
 from hilo_models.losses import (
-    LossConfig, changepoint_rows, collision_loss, control_loss, displacement_errors, footprint_discs,
-    logged_accel, row_weights, smoothness_loss, startup_rows, trajectory_loss,
+    LossConfig, changepoint_rows, collision_loss, control_loss, displacement_errors, executed_step_loss,
+    footprint_discs, logged_accel, low_level_loss, row_weights, smoothness_loss, startup_rows, trajectory_loss,
 )
 
 CFG = LossConfig()
@@ -159,3 +159,49 @@ def test_changepoint_weight_does_not_add_to_a_start_up_row():
     cfg = LossConfig(startup_weight=4.0, changepoint_weight=2.0)
     w = row_weights(torch.zeros(2), torch.zeros(2), target, torch.ones(2, T), cfg)
     assert w.tolist() == [1.0, 5.0]
+
+
+def test_executed_step_loss_sees_a_steer_put_off_to_later_steps():
+    target = torch.zeros(1, T, 2)
+    target[0, :, 1] = 0.02  # steers now and on: a lane change begun at once
+    later = target.clone()
+    later[0, 0, 1] = 0.0  # the same plan, its first (executed) step straight ahead
+    speed0, length, weight = torch.tensor([14.0]), torch.tensor([4.5]), torch.ones(1)
+    assert float(executed_step_loss(target, target, speed0, length, weight, CFG)) == 0.0
+    put_off = float(executed_step_loss(later, target, speed0, length, weight, CFG))
+    # 0.02 rad at 14 m/s on a 2.7 m wheelbase is 1.45 m/s² of lateral acceleration left out
+    assert put_off == pytest.approx(1.45 - 0.5, abs=0.01)
+    # the steps after the first do not count
+    assert float(executed_step_loss(target + torch.tensor([0.0, 0.1]) * (torch.arange(T) > 0)[None, :, None],
+                                    target, speed0, length, weight, CFG)) == 0.0
+
+
+def test_executed_step_loss_counts_steering_by_the_speed_driven():
+    target = torch.zeros(2, T, 2)
+    pred = target.clone()
+    pred[:, 0, 1] = 0.05
+    length, weight = torch.full((2,), 4.5), torch.ones(2)
+    at_rest = float(executed_step_loss(pred[:1], target[:1], torch.zeros(1), length[:1], weight[:1], CFG))
+    moving = float(executed_step_loss(pred[1:], target[1:], torch.full((1,), 10.0), length[1:], weight[1:], CFG))
+    assert at_rest == 0.0 and moving > 0.5
+    pred[:, 0, 0] = 1.0  # 1 m/s² too much: Huber 0.5 whatever the speed
+    assert float(executed_step_loss(pred[:1], target[:1], torch.zeros(1), length[:1], weight[:1], CFG)) == (
+        pytest.approx(0.5))
+
+
+def test_executed_step_loss_counts_only_rows_with_the_experts_future():
+    b = 2
+    hist = torch.zeros(b, schema.T_H, len(schema.HIST_FEATURES))
+    hist[:, :, schema.HIST_FEATURES.index("speed")] = 14.0
+    attr = torch.zeros(b, len(schema.ATTR_FEATURES))
+    attr[:, schema.ATTR_FEATURES.index("length")] = 4.5
+    attr[:, schema.ATTR_FEATURES.index("width")] = 1.8
+    fut_controls = torch.zeros(b, T, 2)
+    fut_controls[..., 1] = 0.02
+    batch = {"agent_hist": hist, "agent_attr": attr, "fut_pose": straight(b, 14.0), "fut_valid": torch.ones(b, T),
+             "fut_controls": fut_controls, "nbr_fut": torch.zeros(b, 1, T, 3),
+             "nbr_fut_valid": torch.zeros(b, 1, T), "nbr_size": torch.ones(b, 1, 2)}
+    straight_on = torch.zeros(b, T, 2)  # both put the steering off; only row 0's target is the expert's
+    expert = float(low_level_loss(straight_on, {**batch, "expert_label": torch.tensor([1.0, 0.0])}, CFG).exec)
+    neither = float(low_level_loss(straight_on, {**batch, "expert_label": torch.zeros(b)}, CFG).exec)
+    assert expert == pytest.approx(1.45 - 0.5, abs=0.01) and neither == 0.0
