@@ -163,9 +163,11 @@ def render_card(path: Path, meta: dict[str, str], prov: dict, latency: list[dict
                     f"more than {loss.get('changepoint_accel')} m/s² count 1 + "
                     f"{loss.get('changepoint_weight')} times in L_traj and L_ctrl."]
         if loss.get("exec_weight"):
+            accel = (f" plus {loss.get('exec_accel')} × that of the acceleration error"
+                     if loss.get("exec_accel") else "")
             out += ["", f"L_exec with λe = {loss.get('exec_weight')}: the first control step, the one the "
-                    "daemon executes, against the target's (Huber of the acceleration and lateral-"
-                    "acceleration errors, m/s²)."]
+                    "daemon executes, against the expert's on the expert-labelled rows (Huber of the "
+                    f"lateral-acceleration error{accel}, m/s²)."]
         if train.get("logged_share"):
             out += ["", f"Rows with SUMO's logged futures kept at no less than "
                     f"{train['logged_share']:.0%} of the training rows (their scenes repeated "

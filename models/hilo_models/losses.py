@@ -35,8 +35,10 @@ from each agent's frame origin, so the loss sees what the bridge would execute:
   the expert's rollout (`expert_label`): their controls realise it exactly, where the steering
   that reproduces SUMO's logged positions zig-zags from step to step. Huber of the
   lateral-acceleration error (v0²·sin(steer)/wheelbase, so that a steering error counts by what
-  it does at the speed driven) plus `exec_accel` times that of the acceleration error, both
-  / `accel_scale`, weighted like L_ctrl's first step. L_traj alone leaves the first step
+  it does at the speed driven), plus `exec_accel` (0 by default) times that of the acceleration
+  error, both / `accel_scale`, weighted like L_ctrl's first step. (The expert reaches its safe
+  speed within one step: a model held to its first acceleration brakes and speeds up as hard,
+  and more often.) L_traj alone leaves the first step
   nearly free: a plan that steers later in its 2 s reaches nearly the same positions, and
   re-planned every step it never steers (a lane change put off step after step).
 """
@@ -78,7 +80,7 @@ class LossConfig:
     # acceleration now is a changepoint
     changepoint_horizon: int = 10  # future steps over which the target's acceleration is taken
     exec_weight: float = 0.0  # λe of L_exec (0 = off)
-    exec_accel: float = 1.0  # weight of the acceleration error in L_exec (the lateral one's is 1)
+    exec_accel: float = 0.0  # weight of the acceleration error in L_exec (the lateral one's is 1)
 
     def to_dict(self) -> dict:
         return asdict(self)

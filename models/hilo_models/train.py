@@ -405,7 +405,7 @@ def _parser() -> argparse.ArgumentParser:
                         "(default: the recipe's)")
     p.add_argument("--exec-accel", type=float,
                    help="weight of the acceleration error within L_exec, the lateral one's being 1 "
-                        "(default: the recipe's, 1)")
+                        "(default: the recipe's, 0)")
     p.add_argument("--logged-share", type=float,
                    help="least share of training rows with logged futures (SUMO's drivers); their "
                         "scenes are repeated to reach it")

@@ -159,3 +159,17 @@ def test_several_datasets_split_each_on_its_own(tmp_path):
     train, val = dataset.split_scenes([a, b], 0.1)
     assert [r.dataset for r in val] == [0, 1]
     assert {r.dataset for r in train} == {0, 1}
+
+
+def test_a_batch_flags_the_rows_whose_future_is_the_experts_rollout(tmp_path):
+    logged = write_dataset(tmp_path / "logged", shards=1, scenes_per_shard=2, seed=1)
+    expert = write_dataset(tmp_path / "expert", shards=1, scenes_per_shard=2, seed=2)
+    manifest = json.loads((expert / "manifest.json").read_text())
+    (expert / "manifest.json").write_text(json.dumps({**manifest, "label": "expert"}))
+    data = [dataset.load_dataset(logged), dataset.load_dataset(expert)]
+    a, b = (dataset.all_scenes([d])[0] for d in data)
+    b = dataset.SceneRef(1, b.shard, b.scene)
+    batch = dataset.make_batch(data, [b, a])
+    flag = batch["expert_label"]
+    assert flag.dtype == np.float32 and flag.shape == batch["step"].shape
+    assert flag.tolist() == [1.0 if i == 0 else 0.0 for i in batch["scene_index"]]

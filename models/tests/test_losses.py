@@ -176,7 +176,7 @@ def test_executed_step_loss_sees_a_steer_put_off_to_later_steps():
                                     target, speed0, length, weight, CFG)) == 0.0
 
 
-def test_executed_step_loss_counts_steering_by_the_speed_driven():
+def test_executed_step_loss_counts_steering_by_the_speed_driven_and_acceleration_when_asked():
     target = torch.zeros(2, T, 2)
     pred = target.clone()
     pred[:, 0, 1] = 0.05
@@ -184,9 +184,11 @@ def test_executed_step_loss_counts_steering_by_the_speed_driven():
     at_rest = float(executed_step_loss(pred[:1], target[:1], torch.zeros(1), length[:1], weight[:1], CFG))
     moving = float(executed_step_loss(pred[1:], target[1:], torch.full((1,), 10.0), length[1:], weight[1:], CFG))
     assert at_rest == 0.0 and moving > 0.5
-    pred[:, 0, 0] = 1.0  # 1 m/s² too much: Huber 0.5 whatever the speed
-    assert float(executed_step_loss(pred[:1], target[:1], torch.zeros(1), length[:1], weight[:1], CFG)) == (
-        pytest.approx(0.5))
+    pred[:, 0, 0] = 1.0  # 1 m/s² too much: not counted by default, Huber 0.5 × exec_accel when asked
+    assert float(executed_step_loss(pred[:1], target[:1], torch.zeros(1), length[:1], weight[:1], CFG)) == 0.0
+    with_accel = LossConfig(exec_accel=0.5)
+    assert float(executed_step_loss(pred[:1], target[:1], torch.zeros(1), length[:1], weight[:1], with_accel)) == (
+        pytest.approx(0.25))
 
 
 def test_executed_step_loss_counts_only_rows_with_the_experts_future():
