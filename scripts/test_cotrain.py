@@ -150,6 +150,8 @@ def test_the_tiny_round_ran_end_to_end():
         manifest = json.loads((folder / "manifest.json").read_text())
         assert manifest["label"] == "expert"
         assert manifest["driver"] == str((out / "round0" / "command.onnx").resolve())
+    # The executed step is held to the expert's on the expert-labelled rows, which round 0 has none of.
+    assert rounds[0]["first_losses"]["exec"] == 0.0 and rounds[1]["first_losses"]["exec"] > 0.0
     for r in rounds:
         assert r["final_losses"]["total"] < r["first_losses"]["total"]
         assert r["parity_max_abs"] <= 1e-4
