@@ -549,7 +549,8 @@ class Cotrain:
         commit, dirty = harness.git_commit()
         report = {
             **self.plan(), "format": FORMAT, "commit": commit, "dirty": dirty,
-            "eval_budget_ms": self.eval_budget_ms, "evaluate": [s.name for s in self.recipe.evaluate], "reference": reference, "rounds": results,
+            "eval_budget_ms": self.eval_budget_ms, "evaluate": [s.name for s in self.recipe.evaluate],
+            "reference": reference, "rounds": results,
         }
         (self.out / "report.json").write_text(json.dumps(report, indent=1, allow_nan=False) + "\n")
         (self.out / "cotraining.md").write_text(format_markdown(report))

@@ -38,9 +38,9 @@ from each agent's frame origin, so the loss sees what the bridge would execute:
   it does at the speed driven), plus `exec_accel` (0 by default) times that of the acceleration
   error, both / `accel_scale`, weighted like L_ctrl's first step. (The expert reaches its safe
   speed within one step: a model held to its first acceleration brakes and speeds up as hard,
-  and more often.) L_traj alone leaves the first step
-  nearly free: a plan that steers later in its 2 s reaches nearly the same positions, and
-  re-planned every step it never steers (a lane change put off step after step).
+  and more often.) L_traj alone leaves the first step nearly free: a plan that steers later in
+  its 2 s reaches nearly the same positions, and re-planned every step it never steers (a lane
+  change put off step after step).
 """
 
 from __future__ import annotations
@@ -206,8 +206,8 @@ def control_loss(controls: torch.Tensor, target: torch.Tensor, fut_valid: torch.
 def executed_step_loss(controls: torch.Tensor, target: torch.Tensor, speed0: torch.Tensor,
                        length: torch.Tensor, weight: torch.Tensor, cfg: LossConfig) -> torch.Tensor:
     """controls, target (B, T_F, 2) accel, steer; speed0, length (B,); weight (B,) of each
-    row's first step. Scalar: Huber of the first step's acceleration and lateral-acceleration
-    errors, / accel_scale (see module docstring)."""
+    row's first step. Scalar: Huber of the first step's lateral-acceleration error plus
+    `exec_accel` times that of its acceleration error, / accel_scale (see module docstring)."""
     lateral = speed0.clamp(min=0.0).square() / wheelbase(length)  # (B,) m/s² per unit sin(steer)
     first = clamp_controls(controls[:, 0])
     want = clamp_controls(target[:, 0])
