@@ -17,6 +17,9 @@ pub const STANDING: f32 = 0.3;
 const CROSSING_ACCEL: f32 = 2.6;
 /// Braking with which a vehicle stops for amber, m/s².
 const AMBER_DECEL: f32 = 3.0;
+/// How much wider than drawn a U-turn is driven: SUMO draws it from one inner lane to the other,
+/// tighter than a vehicle's turning circle, so it is driven across the lane beside its way out, m.
+pub const TURNAROUND_SWEEP: f32 = 3.2;
 
 /// Whether a vehicle at `speed`, `dist` metres before an amber light, stops for it: it has room
 /// to stop comfortably.
@@ -43,6 +46,8 @@ pub struct Approach {
     pub amber: bool,
     /// It gives way at a wait point inside the junction, not at the stop line.
     pub waits_inside: bool,
+    /// It turns back (a U-turn): driven wider than drawn, by [`TURNAROUND_SWEEP`].
+    pub turnaround: bool,
 }
 
 impl Approach {
@@ -94,6 +99,7 @@ impl Approach {
                 .filter(|l| l.slot != NONE_U32)
                 .map(|l| signals.get(l.slot as usize).copied().unwrap_or(0))
         };
+        let turnaround = lanes[k..=last].iter().any(|&l| map.lane(l).turnaround);
         let approach = Self {
             lane: lanes[k],
             entry,
@@ -102,6 +108,7 @@ impl Approach {
             open: signal != Some(SIGNAL_RED),
             amber: signal == Some(SIGNAL_YELLOW),
             waits_inside,
+            turnaround,
         };
         Some((approach, last))
     }
@@ -359,6 +366,60 @@ pub(crate) mod tests {
         }
         let slots = if slot == NONE_U32 { 0 } else { slot + 1 };
         MapIndex::build(&m, slots).unwrap()
+    }
+
+    /// A U-turn at the end of a divided road: `e_0` (lane 0) runs east along y = -1.6 and turns
+    /// back through internal lane 2 (`:j_0_0`, drawn 3.2 m across) onto the inner westbound lane
+    /// `w_1` (lane 4, y = 1.6). Westbound traffic on the outer lane `f_0` (lane 1, y = 4.8) goes
+    /// straight through internal lane 3 (`:j_1_0`) onto `w_0` (lane 5); the U-turn gives way to
+    /// it.
+    pub(crate) fn u_turn() -> MapIndex {
+        let mut m = Vec::new();
+        m.extend(straight_lane(0, "e_0", 0.0, -1.6, 90.0, -1.6, 0));
+        m.push(MapElement::successor(2, NONE_U32, 0));
+        m.extend(straight_lane(1, "f_0", 200.0, 4.8, 110.0, 4.8, 0));
+        m.push(MapElement::successor(3, NONE_U32, 1));
+        m.push(MapElement::lane(2, ":j_0_0", 13.9, 3.2, 7.0, LANE_INTERNAL));
+        for (x, y) in [
+            (90.0, -1.6),
+            (92.0, -1.1),
+            (93.0, 0.0),
+            (92.0, 1.1),
+            (90.0, 1.6),
+        ] {
+            m.push(MapElement::point(x, y));
+        }
+        m.push(MapElement::successor(4, NONE_U32, 0));
+        m.push(MapElement::foe(3, FOE_YIELD));
+        m.extend(straight_lane(
+            3,
+            ":j_1_0",
+            110.0,
+            4.8,
+            90.0,
+            4.8,
+            LANE_INTERNAL,
+        ));
+        m.push(MapElement::successor(5, NONE_U32, 1));
+        m.push(MapElement::foe(2, 0));
+        m.extend(straight_lane(4, "w_1", 90.0, 1.6, 0.0, 1.6, 0));
+        m.extend(straight_lane(5, "w_0", 90.0, 4.8, 0.0, 4.8, 0));
+        MapIndex::build(&m, 0).unwrap()
+    }
+
+    #[test]
+    fn a_way_that_turns_back_is_a_u_turn_and_a_straight_way_is_not() {
+        let map = u_turn();
+        assert!(map.lane(2).turnaround);
+        assert!(!map.lane(3).turnaround);
+        let back = Path::follow(&map, 0, 80.0, &[2, 4], 40.0);
+        assert!(Approach::of(&map, &back, &[], false).unwrap().turnaround);
+        let straight = Path::follow(&map, 1, 50.0, &[3, 5], 80.0);
+        assert!(
+            !Approach::of(&map, &straight, &[], false)
+                .unwrap()
+                .turnaround
+        );
     }
 
     /// Two junctions in quick succession: `a_0` runs east through junction `i` (internal lane 1)

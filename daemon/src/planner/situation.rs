@@ -410,6 +410,13 @@ impl<'a> Me<'a> {
         let me = self.state;
         let o = &scene.agents[j].state;
         let theirs = &scene.tracks.samples[j];
+        // A U-turn sweeps the lane beside its way out: a way that runs beside it there comes
+        // near it.
+        let clearance = if ma.turnaround || oa.turnaround {
+            clearance + junction::TURNAROUND_SWEEP
+        } else {
+            clearance
+        };
         let me_party = Party {
             approach: ma,
             speed: me.speed,
@@ -843,6 +850,28 @@ pub mod tests {
         // Past it, the way north is free.
         let s = run(&map, &[north, inside_at(108.0)], &[], 0);
         assert_eq!(s.yield_at, None);
+    }
+
+    #[test]
+    fn a_u_turn_gives_way_to_a_vehicle_inside_whose_way_runs_beside_its_way_out() {
+        // The U-turn is drawn onto the inner westbound lane, 3.2 m from the outer one the car
+        // inside the junction drives on: driven wider than drawn, it would sweep that lane.
+        let map = super::junction::tests::u_turn();
+        let mut turner = agent(80.0, 0, -1.6, 5.0);
+        turner.state.route = [2, 4, NONE_U32, NONE_U32, NONE_U32, NONE_U32];
+        turner.state.route_len = 2;
+        let mut west = agent(100.0, 3, 4.8, 8.0);
+        west.state.id = 7;
+        west.state.heading = core::f32::consts::PI;
+        west.state.route = [5, NONE_U32, NONE_U32, NONE_U32, NONE_U32, NONE_U32];
+        let s = run(&map, &[turner, west], &[], 0);
+        let y = s.yield_at.expect("waits for the westbound car");
+        assert!(y <= 10.0 + 1e-3, "waits at its stop line, got {y}");
+        // Once that car has left the junction, the U-turn goes.
+        west.state.x = 80.0;
+        west.state.lane = 5;
+        west.state.route_len = 0;
+        assert_eq!(run(&map, &[turner, west], &[], 0).yield_at, None);
     }
 
     #[test]

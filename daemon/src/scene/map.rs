@@ -68,6 +68,9 @@ pub struct Lane {
     /// end of the lane, or short of it where the lane already comes within a vehicle's width of a
     /// way the wait point gives way to (SUMO places wait points for vehicles without a body), m.
     pub wait_at: f32,
+    /// An internal lane of a way through its junction that turns back (a U-turn): the way leaves
+    /// in the direction opposite to the one it came in.
+    pub turnaround: bool,
 }
 
 /// How far along a lane from a vehicle's projection its direction is compared with the
@@ -362,6 +365,7 @@ fn lane_of_record(r: usize, e: &MapElement) -> Result<Lane, MapError> {
         right: None,
         wait_into: None,
         wait_at: 0.0,
+        turnaround: false,
     })
 }
 
@@ -419,6 +423,41 @@ fn attach(
         MapElementKind::Lane => unreachable!("lane records start a lane, they are not attached"),
     }
     Ok(())
+}
+
+/// Below this cosine of the angle between the directions into and out of a way through a
+/// junction, the way turns back.
+const TURNAROUND_COS: f32 = -0.8;
+
+/// The internal lanes of every way through a junction that turns back (see [`Lane::turnaround`]):
+/// from a normal lane along internal lanes to the next normal lane, the direction at the end
+/// opposite to the direction the normal lane ends in.
+fn turnarounds(lanes: &[Lane]) -> Vec<u32> {
+    let mut out = Vec::new();
+    for lane in lanes.iter().filter(|l| !l.internal) {
+        let (_, into) = lane.at(lane.length());
+        for link in &lane.succ {
+            let mut way: Vec<u32> = Vec::new();
+            let mut next = Some(link.lane);
+            while let Some(i) = next.filter(|&i| lanes[i as usize].internal && !way.contains(&i)) {
+                way.push(i);
+                next = lanes[i as usize].succ.first().map(|l| l.lane);
+            }
+            let Some(&last) = way.last() else {
+                continue;
+            };
+            let last = &lanes[last as usize];
+            let (_, out_of) = last.at(last.length());
+            if into.dot(&out_of) < TURNAROUND_COS {
+                for i in way {
+                    if !out.contains(&i) {
+                        out.push(i);
+                    }
+                }
+            }
+        }
+    }
+    out
 }
 
 /// Refuses a successor, foe or neighbour that names no lane of the map.
@@ -490,6 +529,9 @@ impl MapIndex {
         let wait_at: Vec<f32> = lanes.iter().map(|l| wait_at(l, &lanes)).collect();
         for (lane, w) in lanes.iter_mut().zip(wait_at) {
             lane.wait_at = w;
+        }
+        for i in turnarounds(&lanes) {
+            lanes[i as usize].turnaround = true;
         }
         Ok(Self {
             junction_logic: lanes.iter().any(|l| !l.foes.is_empty()),
