@@ -208,7 +208,7 @@ impl CarFollowing {
 /// The obstacles ahead: the leader, and the lines — a stop line at red, a give-way point
 /// (traffic with right of way first), the end of a lane whose needed lane change has no gap yet.
 fn obstacles(map: &MapIndex, sit: &Situation, follow: &CarFollowing) -> Obstacles {
-    let lane_end = (sit.change.is_some() && sit.change_blocked).then(|| sit.path.end_of(map, 0));
+    let lane_end = sit.change_wait(map);
     let mut out = Obstacles::default();
     for d in [sit.stop, sit.yield_at, lane_end].into_iter().flatten() {
         out.push(Obstacle::line(d));
@@ -438,6 +438,7 @@ mod tests {
             change_blocked: false,
             change_leader: None,
             yield_at: None,
+            swap: None,
         };
         (map, me, sit)
     }

@@ -15,6 +15,9 @@ const RAMP_UP: f32 = 1.5;
 /// Comfortable deceleration used to ramp waypoint spacing, m/s².
 const RAMP_DOWN: f32 = 3.0;
 
+/// How much slower than its swap partner a vehicle that lets it go first drives, m/s.
+const SWAP_SLOWER: f32 = 1.5;
+
 /// Rule-based command policy.
 #[derive(Debug, Default)]
 pub struct RulePolicy;
@@ -123,11 +126,17 @@ pub fn decide(
             target.min((2.0 * RAMP_DOWN * d).sqrt())
         };
         stop_at = Some(d + 1.0);
-    } else if sit.change.is_some() && sit.change_blocked && sit.path.end_of(map, 0) < 40.0 {
-        // The lane change the route needs has no gap yet: wait near the end of the lane.
+    } else if let Some(wait) = sit.change_wait(map)
+        && sit.path.end_of(map, 0) < 40.0
+    {
+        // The lane change the route needs has no gap yet: wait near the end of the lane, or,
+        // swapping lanes with the vehicle beside, drop back behind it and let it change first.
         maneuver = Maneuver::Yield;
-        let d = (sit.path.end_of(map, 0) - 2.0).max(0.0);
+        let d = (wait - 2.0).max(0.0);
         target = target.min((2.0 * RAMP_DOWN * d).sqrt()).min(5.0);
+        if let Some(p) = sit.swap {
+            target = target.min((p.speed - SWAP_SLOWER).max(0.0));
+        }
         stop_at = Some(d + 1.0);
     } else if v < 0.85 * target {
         maneuver = Maneuver::Accelerate;
@@ -210,6 +219,7 @@ mod tests {
             change_blocked: false,
             change_leader: None,
             yield_at: None,
+            swap: None,
         }
     }
 
@@ -250,6 +260,31 @@ mod tests {
         // No gap: it stays in its lane and stops.
         s.change_blocked = true;
         assert_eq!(decide(&map, &me(10.0), &s, None).maneuver, Maneuver::Stop);
+    }
+
+    #[test]
+    fn of_two_vehicles_swapping_lanes_the_one_behind_drops_back_and_the_other_waits_at_the_end() {
+        use crate::planner::situation::tests::{fork_road, run, swapping};
+        use hilo_wire::types::SIGNAL_GREEN;
+        let map = fork_road();
+        let agents = swapping(73.0, 76.0);
+        let commands: Vec<Command> = (0..2)
+            .map(|i| {
+                let s = run(&map, &agents, &[SIGNAL_GREEN], i);
+                decide(&map, &agents[i].state, &s, None)
+            })
+            .collect();
+        let (behind, ahead) = (&commands[0], &commands[1]);
+        assert_eq!(behind.maneuver, Maneuver::Yield);
+        assert_eq!(ahead.maneuver, Maneuver::Yield);
+        assert!(
+            behind.target_speed <= 5.0 - SWAP_SLOWER + 1e-3,
+            "{}",
+            behind.target_speed
+        );
+        // The one behind plans to stop short of where the other one stops.
+        let furthest = |c: &Command| c.waypoints.iter().map(|w| w[0]).fold(0.0, f32::max);
+        assert!(furthest(behind) < furthest(ahead) - 4.0);
     }
 
     #[test]

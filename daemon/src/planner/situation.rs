@@ -49,7 +49,27 @@ pub struct Situation {
     pub change_leader: Option<Leader>,
     /// Distance to a point where the agent must wait to give way to crossing traffic, m.
     pub yield_at: Option<f32>,
+    /// A vehicle beside that blocks the needed lane change, needs this agent's lane in turn, and
+    /// goes first: the agent drops back behind it (see [`Situation::change_wait`]).
+    pub swap: Option<SwapPartner>,
 }
+
+/// The vehicle an agent swaps lanes with and lets go first.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SwapPartner {
+    /// Index of the partner in the session's agents.
+    pub agent: u32,
+    /// Its speed, m/s.
+    pub speed: f32,
+    /// Its length, m.
+    pub length: f32,
+}
+
+/// Room left in front of a vehicle that lets its swap partner go first, beyond the partner's
+/// length: more than the standstill gap a lane change needs, m.
+pub const SWAP_ROOM: f32 = 4.0;
+/// Fronts closer than this along the lane are side by side: the higher id lets the other go, m.
+const SWAP_TIE: f32 = 1.0;
 
 impl Situation {
     /// The situation of a context agent: its path and nothing assessed along it.
@@ -72,7 +92,22 @@ impl Situation {
             change_blocked: false,
             change_leader: None,
             yield_at: None,
+            swap: None,
         }
+    }
+
+    /// Where along the path the agent waits for the needed lane change while it has no gap, m:
+    /// the end of its lane; behind a swap partner, that partner's length and [`SWAP_ROOM`] short
+    /// of it, so that the partner has a gap to change into in front of it.
+    pub fn change_wait(&self, map: &MapIndex) -> Option<f32> {
+        if self.change.is_none() || !self.change_blocked {
+            return None;
+        }
+        let end = self.path.end_of(map, 0);
+        Some(match self.swap {
+            Some(p) => (end - p.length - SWAP_ROOM).max(0.0),
+            None => end,
+        })
     }
 }
 
@@ -243,9 +278,9 @@ pub fn assess(scene: &Scene<'_>, i: usize, scratch: &mut Scratch) -> Situation {
             leader = Some(me.leader(scene, j, gap));
         }
     }
-    let (change_blocked, change_leader) = match change {
+    let (change_blocked, change_leader, swap) = match change {
         Some((_, target)) => gap_beside(scene, &me, target, &scratch.near),
-        None => (false, None),
+        None => (false, None, None),
     };
     Situation {
         path: me.path,
@@ -260,6 +295,7 @@ pub fn assess(scene: &Scene<'_>, i: usize, scratch: &mut Scratch) -> Situation {
         change_blocked,
         change_leader,
         yield_at,
+        swap,
     }
 }
 
@@ -564,11 +600,12 @@ fn gap_beside(
     me: &Me<'_>,
     target: u32,
     near: &[(f32, u32)],
-) -> (bool, Option<Leader>) {
+) -> (bool, Option<Leader>, Option<SwapPartner>) {
     let t = scene.map.lane(target);
     let (s_me, _, _) = t.project(me.position);
     let mut blocked = false;
     let mut leader: Option<Leader> = None;
+    let mut swap: Option<SwapPartner> = None;
     for &(_, j) in near {
         let o = &scene.agents[j as usize].state;
         if scene.agents[j as usize].error != ErrorCode::None {
@@ -584,9 +621,8 @@ fn gap_beside(
         } else {
             continue;
         };
-        if s_o >= s_me {
+        let blocks = if s_o >= s_me {
             let ahead = (s_o - o.length - s_me).max(0.0);
-            blocked |= ahead < change_gap(me.state.speed, o.speed);
             if leader.is_none_or(|l| ahead < l.gap) {
                 leader = Some(Leader {
                     agent: j,
@@ -594,12 +630,30 @@ fn gap_beside(
                     speed: o.speed,
                 });
             }
+            ahead < change_gap(me.state.speed, o.speed)
         } else {
             let behind = s_me - me.state.length - s_o;
-            blocked |= behind < change_gap(o.speed, me.state.speed);
+            behind < change_gap(o.speed, me.state.speed)
+        };
+        blocked |= blocks;
+        // Two vehicles that each need the other's lane block each other for good unless one
+        // lets the other go first: the one further back, or, side by side, the higher id.
+        let goes_first = s_o > s_me + SWAP_TIE || ((s_o - s_me).abs() <= SWAP_TIE && o.id < me.id);
+        if blocks && goes_first && needs_lane(scene, o, me.state.lane) {
+            swap = Some(SwapPartner {
+                agent: j,
+                speed: o.speed,
+                length: o.length,
+            });
         }
     }
-    (blocked, leader)
+    (blocked, leader, swap)
+}
+
+/// Whether the route of `o` needs a lane change onto `lane`.
+fn needs_lane(scene: &Scene<'_>, o: &AgentState, lane: u32) -> bool {
+    let route = &o.route[..(o.route_len as usize).min(o.route.len())];
+    lane_change_for(scene.map, scene.map.lane(o.lane), route).is_some_and(|(_, l)| l == lane)
 }
 
 /// How far agent `j` has to go along its path to the start of `lane`, if its path leads onto it
@@ -667,7 +721,8 @@ pub mod tests {
         }
     }
 
-    fn run(map: &MapIndex, agents: &[Agent], signals: &[u8], i: usize) -> Situation {
+    /// The situation of agent `i` among `agents` under `signals`, with the expert's wait points.
+    pub fn run(map: &MapIndex, agents: &[Agent], signals: &[u8], i: usize) -> Situation {
         let mut tracks = Tracks::default();
         tracks.build(map, agents, signals, true);
         let g = grid(agents);
@@ -935,6 +990,58 @@ pub mod tests {
         coming.state.speed = 0.0;
         let s = run(&map, &[me, coming], &[SIGNAL_GREEN], 0);
         assert!(!s.change_blocked);
+    }
+
+    /// [`two_lane_road`] with a way on from the left lane too: `e_1` (lane 1) continues onto
+    /// `g_0` (lane 3), which only the left lane reaches, as `f_0` (lane 2) only the right one.
+    pub fn fork_road() -> MapIndex {
+        let mut m = two_lane_road();
+        m.insert(9, MapElement::successor(3, 0, LINK_PRIORITY));
+        m.extend([
+            MapElement::lane(3, "g_0", 13.9, 3.2, 50.0, 0),
+            MapElement::point(100.0, 3.2),
+            MapElement::point(150.0, 6.0),
+        ]);
+        MapIndex::build(&m, 1).unwrap()
+    }
+
+    /// On [`fork_road`], 25 m before the fork: a car on the right lane whose route takes the
+    /// left one, with id 1 and its front at `x_right`, and one beside it on the left lane whose
+    /// route takes the right one, with id 2 and its front at `x_left`; both at 5 m/s.
+    pub fn swapping(x_right: f32, x_left: f32) -> [Agent; 2] {
+        let mut right = agent(x_right, 0, 0.0, 5.0);
+        right.state.id = 1;
+        right.state.route = [3, NONE_U32, NONE_U32, NONE_U32, NONE_U32, NONE_U32];
+        let mut left = agent(x_left, 1, 3.2, 5.0);
+        left.state.id = 2;
+        [right, left]
+    }
+
+    #[test]
+    fn of_two_vehicles_that_need_each_others_lane_the_one_behind_lets_the_other_go() {
+        let map = fork_road();
+        let agents = swapping(73.0, 76.0);
+        let behind = run(&map, &agents, &[SIGNAL_GREEN], 0);
+        let ahead = run(&map, &agents, &[SIGNAL_GREEN], 1);
+        assert!(behind.change_blocked && ahead.change_blocked);
+        assert_eq!(behind.swap.map(|p| p.agent), Some(1));
+        assert_eq!(ahead.swap, None);
+        // The one that lets the other go waits a car's length and some room short of the lane
+        // end; the other waits at the end.
+        let end = behind.path.end_of(&map, 0);
+        let wait = behind.change_wait(&map).unwrap();
+        assert!(
+            (wait - (end - 4.5 - SWAP_ROOM)).abs() < 1e-3,
+            "{wait} of {end}"
+        );
+        assert_eq!(ahead.change_wait(&map), Some(ahead.path.end_of(&map, 0)));
+        // Side by side, the higher id lets the other go.
+        let agents = swapping(75.0, 75.0);
+        assert_eq!(run(&map, &agents, &[SIGNAL_GREEN], 0).swap, None);
+        assert_eq!(
+            run(&map, &agents, &[SIGNAL_GREEN], 1).swap.map(|p| p.agent),
+            Some(0)
+        );
     }
 
     #[test]
