@@ -68,6 +68,8 @@ pub struct SwapPartner {
 /// Room left in front of a vehicle that lets its swap partner go first, beyond the partner's
 /// length: more than the standstill gap a lane change needs, m.
 pub const SWAP_ROOM: f32 = 4.0;
+/// A leader slower than this just past a U-turn's way out keeps the U-turn from being begun, m/s.
+const TURNAROUND_CLEAR_SPEED: f32 = 2.0;
 /// Fronts closer than this along the lane are side by side: the higher id lets the other go, m.
 const SWAP_TIE: f32 = 1.0;
 
@@ -277,6 +279,16 @@ pub fn assess(scene: &Scene<'_>, i: usize, scratch: &mut Scratch) -> Situation {
         {
             leader = Some(me.leader(scene, j, gap));
         }
+    }
+    // A U-turn is driven wide and slowly, off the path it is drawn as: it is not begun while a
+    // slow vehicle stands within a car's length past its way out.
+    if let (Some(a), Some(l)) = (me.ways.first, leader)
+        && a.turnaround
+        && !a.inside()
+        && l.speed < TURNAROUND_CLEAR_SPEED
+        && l.gap < a.exit + me.state.length
+    {
+        yield_at = Some(yield_at.map_or(a.entry, |y| y.min(a.entry)));
     }
     let (change_blocked, change_leader, swap) = match change {
         Some((_, target)) => gap_beside(scene, &me, target, &scratch.near),
@@ -927,6 +939,30 @@ pub mod tests {
         west.state.lane = 5;
         west.state.route_len = 0;
         assert_eq!(run(&map, &[turner, west], &[], 0).yield_at, None);
+    }
+
+    #[test]
+    fn a_u_turn_is_not_begun_while_a_vehicle_stands_just_past_its_way_out() {
+        let map = super::junction::tests::u_turn();
+        let mut turner = agent(80.0, 0, -1.6, 5.0);
+        turner.state.route = [2, 4, NONE_U32, NONE_U32, NONE_U32, NONE_U32];
+        turner.state.route_len = 2;
+        let standing_at = |x: f32| {
+            let mut o = agent(x, 4, 1.6, 0.0);
+            o.state.id = 7;
+            o.state.heading = core::f32::consts::PI;
+            o.state.route_len = 0;
+            o
+        };
+        // Its rear a metre past the way out (x = 90): the U-turner waits at its line.
+        let s = run(&map, &[turner, standing_at(84.5)], &[], 0);
+        assert!(s.leader.is_some_and(|l| l.agent == 1), "{:?}", s.leader);
+        let y = s.yield_at.expect("waits for room past the U-turn");
+        assert!(y <= 10.0 + 1e-3, "waits at its stop line, got {y}");
+        // With room for a car past the way out, it goes and follows.
+        let s = run(&map, &[turner, standing_at(70.0)], &[], 0);
+        assert!(s.leader.is_some_and(|l| l.agent == 1), "{:?}", s.leader);
+        assert_eq!(s.yield_at, None);
     }
 
     #[test]
