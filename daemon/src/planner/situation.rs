@@ -68,10 +68,10 @@ pub struct SwapPartner {
 /// Room left in front of a vehicle that lets its swap partner go first, beyond the partner's
 /// length: more than the standstill gap a lane change needs, m.
 pub const SWAP_ROOM: f32 = 4.0;
-/// A leader slower than this just past a U-turn's way out keeps the U-turn from being begun, m/s.
-const TURNAROUND_CLEAR_SPEED: f32 = 2.0;
 /// Fronts closer than this along the lane are side by side: the higher id lets the other go, m.
 const SWAP_TIE: f32 = 1.0;
+/// A leader slower than this just past a U-turn's way out keeps the U-turn from being begun, m/s.
+const TURNAROUND_CLEAR_SPEED: f32 = 2.0;
 
 impl Situation {
     /// The situation of a context agent: its path and nothing assessed along it.
