@@ -919,14 +919,21 @@ pub mod tests {
         assert_eq!(s.yield_at, None);
     }
 
+    /// On [`super::junction::tests::u_turn`]: a car eastbound on `e_0` at x = 80, 5 m/s, 10 m
+    /// before its U-turn onto `w_1`.
+    fn u_turner() -> Agent {
+        let mut turner = agent(80.0, 0, -1.6, 5.0);
+        turner.state.route = [2, 4, NONE_U32, NONE_U32, NONE_U32, NONE_U32];
+        turner.state.route_len = 2;
+        turner
+    }
+
     #[test]
     fn a_u_turn_gives_way_to_a_vehicle_inside_whose_way_runs_beside_its_way_out() {
         // The U-turn is drawn onto the inner westbound lane, 3.2 m from the outer one the car
         // inside the junction drives on: driven wider than drawn, it would sweep that lane.
         let map = super::junction::tests::u_turn();
-        let mut turner = agent(80.0, 0, -1.6, 5.0);
-        turner.state.route = [2, 4, NONE_U32, NONE_U32, NONE_U32, NONE_U32];
-        turner.state.route_len = 2;
+        let turner = u_turner();
         let mut west = agent(100.0, 3, 4.8, 8.0);
         west.state.id = 7;
         west.state.heading = core::f32::consts::PI;
@@ -944,9 +951,7 @@ pub mod tests {
     #[test]
     fn a_u_turn_is_not_begun_while_a_vehicle_stands_just_past_its_way_out() {
         let map = super::junction::tests::u_turn();
-        let mut turner = agent(80.0, 0, -1.6, 5.0);
-        turner.state.route = [2, 4, NONE_U32, NONE_U32, NONE_U32, NONE_U32];
-        turner.state.route_len = 2;
+        let turner = u_turner();
         let standing_at = |x: f32| {
             let mut o = agent(x, 4, 1.6, 0.0);
             o.state.id = 7;

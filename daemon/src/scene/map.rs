@@ -431,7 +431,7 @@ const TURNAROUND_COS: f32 = -0.8;
 
 /// The internal lanes of every way through a junction that turns back (see [`Lane::turnaround`]):
 /// from a normal lane along internal lanes to the next normal lane, the direction at the end
-/// opposite to the direction the normal lane ends in.
+/// opposite to the direction the normal lane ends in. A lane on two such ways is listed twice.
 fn turnarounds(lanes: &[Lane]) -> Vec<u32> {
     let mut out = Vec::new();
     for lane in lanes.iter().filter(|l| !l.internal) {
@@ -449,11 +449,7 @@ fn turnarounds(lanes: &[Lane]) -> Vec<u32> {
             let last = &lanes[last as usize];
             let (_, out_of) = last.at(last.length());
             if into.dot(&out_of) < TURNAROUND_COS {
-                for i in way {
-                    if !out.contains(&i) {
-                        out.push(i);
-                    }
-                }
+                out.extend(way);
             }
         }
     }
