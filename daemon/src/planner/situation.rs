@@ -70,8 +70,6 @@ pub struct SwapPartner {
 pub const SWAP_ROOM: f32 = 4.0;
 /// Fronts closer than this along the lane are side by side: the higher id lets the other go, m.
 const SWAP_TIE: f32 = 1.0;
-/// A leader slower than this just past a U-turn's way out keeps the U-turn from being begun, m/s.
-const TURNAROUND_CLEAR_SPEED: f32 = 2.0;
 
 impl Situation {
     /// The situation of a context agent: its path and nothing assessed along it.
@@ -280,15 +278,15 @@ pub fn assess(scene: &Scene<'_>, i: usize, scratch: &mut Scratch) -> Situation {
             leader = Some(me.leader(scene, j, gap));
         }
     }
-    // A U-turn is driven wide and slowly, off the path it is drawn as: it is not begun while a
-    // slow vehicle stands within a car's length past its way out.
+    // A U-turn is driven wide, off the path it is drawn as, across the lane beside its way out:
+    // it is not begun, nor driven on, while a vehicle is within a car's length past its way out,
+    // standing or moving off.
     if let (Some(a), Some(l)) = (me.ways.first, leader)
         && a.turnaround
-        && !a.inside()
-        && l.speed < TURNAROUND_CLEAR_SPEED
         && l.gap < a.exit + me.state.length
     {
-        yield_at = Some(yield_at.map_or(a.entry, |y| y.min(a.entry)));
+        let at = a.entry.max(0.0);
+        yield_at = Some(yield_at.map_or(at, |y| y.min(at)));
     }
     let (change_blocked, change_leader, swap) = match change {
         Some((_, target)) => gap_beside(scene, &me, target, &scratch.near),
@@ -964,10 +962,37 @@ pub mod tests {
         assert!(s.leader.is_some_and(|l| l.agent == 1), "{:?}", s.leader);
         let y = s.yield_at.expect("waits for room past the U-turn");
         assert!(y <= 10.0 + 1e-3, "waits at its stop line, got {y}");
+        // Nor while that vehicle moves off.
+        let mut moving_off = standing_at(84.5);
+        moving_off.state.speed = 4.0;
+        let s = run(&map, &[turner, moving_off], &[], 0);
+        assert!(
+            s.yield_at.is_some_and(|y| y <= 10.0 + 1e-3),
+            "{:?}",
+            s.yield_at
+        );
         // With room for a car past the way out, it goes and follows.
         let s = run(&map, &[turner, standing_at(70.0)], &[], 0);
         assert!(s.leader.is_some_and(|l| l.agent == 1), "{:?}", s.leader);
         assert_eq!(s.yield_at, None);
+    }
+
+    #[test]
+    fn a_u_turn_begun_is_not_driven_on_while_a_vehicle_stands_just_past_its_way_out() {
+        let map = super::junction::tests::u_turn();
+        // Just inside the U-turn, creeping.
+        let mut turner = agent(91.0, 2, -1.45, 0.5);
+        turner.state.route = [4, NONE_U32, NONE_U32, NONE_U32, NONE_U32, NONE_U32];
+        let mut standing = agent(85.0, 4, 1.6, 0.0);
+        standing.state.id = 7;
+        standing.state.heading = core::f32::consts::PI;
+        standing.state.route_len = 0;
+        let s = run(&map, &[turner, standing], &[], 0);
+        assert!(s.leader.is_some_and(|l| l.agent == 1), "{:?}", s.leader);
+        assert_eq!(s.yield_at, Some(0.0), "holds where it is");
+        // Once the vehicle ahead has moved on, the U-turn goes on.
+        standing.state.x = 70.0;
+        assert_eq!(run(&map, &[turner, standing], &[], 0).yield_at, None);
     }
 
     #[test]
