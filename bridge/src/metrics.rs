@@ -101,6 +101,10 @@ pub struct Totals {
     pub collisions: u64,
     /// Collision events SUMO reported (a subset of `collisions`).
     pub sumo_collisions: u64,
+    /// Collision events SUMO alone reported, whose footprints never touched (a subset of
+    /// `sumo_collisions`): SUMO builds the body of a vehicle the bridge placed along the lane it
+    /// maps it onto, which on a curve is not where the bridge placed it.
+    pub sumo_only_collisions: u64,
     /// Hard-acceleration events per km.
     pub hard_accel_per_km: f64,
     /// Sharp-turn events per km.
@@ -323,6 +327,11 @@ impl Metrics {
             safety_flag: self.safety_flag,
             collisions,
             sumo_collisions: self.collisions.iter().filter(|c| c.sumo).count() as u64,
+            sumo_only_collisions: self
+                .collisions
+                .iter()
+                .filter(|c| c.sumo && !c.footprints)
+                .count() as u64,
             hard_accel_per_km: per_km(self.hard_accel, km),
             sharp_turn_per_km: per_km(self.sharp_turn, km),
             safety_flag_per_km: per_km(self.safety_flag, km),
@@ -442,6 +451,23 @@ mod tests {
         let c = m.collisions()[0];
         assert_eq!((c.pair, c.footprints, c.sumo), ((1, 2), true, true));
         assert_eq!(m.totals().sumo_collisions, 1);
+        assert_eq!(m.totals().sumo_only_collisions, 0);
+    }
+
+    #[test]
+    fn a_sumo_report_of_footprints_apart_is_a_contact_seen_by_sumo_alone() {
+        let mut m = Metrics::new(0.1);
+        let a = car(1, true, 10.0, 0.0, 0.0);
+        // Beside it, a metre clear.
+        let b = car(2, true, 10.0, 3.0, 0.0);
+        assert_eq!(m.observe(0, &[a, b], &[(2, 1)]).collisions, 1);
+        let c = m.collisions()[0];
+        assert_eq!((c.footprints, c.sumo), (false, true));
+        let t = m.totals();
+        assert_eq!(
+            (t.collisions, t.sumo_collisions, t.sumo_only_collisions),
+            (1, 1, 1)
+        );
     }
 
     #[test]

@@ -174,6 +174,9 @@ pub struct Summary {
     pub bridge_split_ms: BridgeSplit,
     /// Collision events SUMO reported (a subset of `collisions`).
     pub sumo_collisions: u64,
+    /// Collision events SUMO alone reported, for footprints that never touched (a subset of
+    /// `sumo_collisions`).
+    pub sumo_only_collisions: u64,
     /// Event counts behind the rates.
     pub events: Totals,
     /// Vehicles on the road.
@@ -258,8 +261,11 @@ impl Summary {
             (
                 "collision / km",
                 format!(
-                    "{:.4}  ({} events, {} reported by SUMO)",
-                    self.collision_per_km, self.collisions, self.sumo_collisions
+                    "{:.4}  ({} events, {} reported by SUMO, {} by SUMO alone)",
+                    self.collision_per_km,
+                    self.collisions,
+                    self.sumo_collisions,
+                    self.sumo_only_collisions
                 ),
             ),
             (
