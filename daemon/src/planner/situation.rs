@@ -326,7 +326,14 @@ struct Me<'a> {
     priority: bool,
     /// Inside a junction, or its path goes through one.
     near_junction: bool,
+    /// Its own offset from its path (+ = left), m: off its lane's centre, changing lanes or
+    /// swinging wide.
+    offset: f32,
 }
+
+/// How far ahead the line a vehicle drives on beside its path, at its own offset, is searched
+/// for leaders as well as its path, m.
+const OFFSET_AHEAD: f32 = 20.0;
 
 /// What another agent is to the one assessed.
 enum Meeting {
@@ -355,7 +362,22 @@ impl<'a> Me<'a> {
             inside,
             priority,
             near_junction: inside || path.lanes().iter().any(|&l| scene.map.lane(l).internal),
+            offset: scene.tracks.samples[i]
+                .locate(Vector2::new(state.x, state.y))
+                .map_or(0.0, |(_, lat)| lat),
         }
+    }
+
+    /// Where `p` lies along our path when it is within `corridor` of the path, or, up to
+    /// [`OFFSET_AHEAD`], of the line we drive on beside it at our own offset: a vehicle off its
+    /// lane's centre drives into what is ahead of it there.
+    fn in_corridor(&self, p: Vector2<f32>, corridor: f32) -> Option<f32> {
+        let (s, lat) = self
+            .samples
+            .locate_within(p, corridor + self.offset.abs())?;
+        let on_path = lat.abs() <= corridor;
+        let beside = s <= OFFSET_AHEAD && (lat - self.offset).abs() <= corridor;
+        (on_path || beside).then_some(s)
     }
 
     /// Agent `j`, `gap` ahead on our path, as a leader: its speed along the path there.
@@ -409,18 +431,14 @@ impl<'a> Me<'a> {
         // Its footprint's front and rear: either inside our corridor makes it a leader.
         let front = Vector2::new(o.x, o.y);
         let rear = front - Vector2::new(o.heading.cos(), o.heading.sin()) * o.length;
-        let on_front = mine
-            .locate_within(front, corridor)
-            .filter(|&(s, _)| s >= 0.5);
-        let on_rear = mine
-            .locate_within(rear, corridor)
-            .filter(|&(s, _)| s >= 0.0);
+        let on_front = self.in_corridor(front, corridor).filter(|&s| s >= 0.5);
+        let on_rear = self.in_corridor(rear, corridor).filter(|&s| s >= 0.0);
         let gap = match (on_front, on_rear) {
             // Whichever end is nearer: the rear of a vehicle going our way, the front of one
             // coming towards us.
-            (Some((sf, _)), Some((sr, _))) => Some(sf.min(sr)),
-            (None, Some((sr, _))) => Some(sr),
-            (Some((sf, _)), None) => Some((sf - o.length).max(0.0)),
+            (Some(sf), Some(sr)) => Some(sf.min(sr)),
+            (None, Some(sr)) => Some(sr),
+            (Some(sf), None) => Some((sf - o.length).max(0.0)),
             (None, None) => None,
         };
         // Across the path (at a junction), its middle or a corner may stand in the way while its
@@ -766,6 +784,28 @@ pub mod tests {
         assert_eq!(l.agent, 1);
         assert!((l.gap - 15.5).abs() < 0.1, "gap {}", l.gap); // 30 − 10 − 4.5 m length
         assert!(s.stop.is_none());
+    }
+
+    #[test]
+    fn a_vehicle_off_its_lane_s_centre_follows_what_is_ahead_where_it_drives() {
+        let map = MapIndex::build(&two_lane_road(), 1).unwrap();
+        let ahead_beside = agent(20.0, 1, 3.2, 2.0);
+        // Centred on lane 0: the car on lane 1 is beside its path, not on it.
+        let centred = agent(10.0, 0, 0.0, 10.0);
+        assert_eq!(
+            run(&map, &[centred, ahead_beside], &[SIGNAL_GREEN], 0).leader,
+            None
+        );
+        // 1.8 m to the left of lane 0's centre, it drives into that car's rear.
+        let drifted = agent(10.0, 0, 1.8, 10.0);
+        let l = run(&map, &[drifted, ahead_beside], &[SIGNAL_GREEN], 0)
+            .leader
+            .expect("the car ahead where it drives");
+        assert_eq!(l.agent, 1);
+        assert!((l.gap - 5.5).abs() < 0.1, "gap {}", l.gap);
+        // Far ahead, the line beside the path is not searched.
+        let far = agent(60.0, 1, 3.2, 2.0);
+        assert_eq!(run(&map, &[drifted, far], &[SIGNAL_GREEN], 0).leader, None);
     }
 
     #[test]
