@@ -728,7 +728,6 @@ impl<'a, 'py> Run<'a, 'py> {
             bridge_step_ms: Percentiles::of(&mut self.series.step),
             bridge_split_ms: self.series.split(),
             sumo_collisions: events.sumo_collisions,
-            sumo_only_collisions: events.sumo_only_collisions,
             events,
             vehicles: VehicleCounts {
                 mean: t.vehicles_sum as f64 / n,

@@ -174,9 +174,6 @@ pub struct Summary {
     pub bridge_split_ms: BridgeSplit,
     /// Collision events SUMO reported (a subset of `collisions`).
     pub sumo_collisions: u64,
-    /// Collision events SUMO alone reported, for footprints that never touched (a subset of
-    /// `sumo_collisions`).
-    pub sumo_only_collisions: u64,
     /// Event counts behind the rates.
     pub events: Totals,
     /// Vehicles on the road.
@@ -265,7 +262,7 @@ impl Summary {
                     self.collision_per_km,
                     self.collisions,
                     self.sumo_collisions,
-                    self.sumo_only_collisions
+                    self.events.sumo_only_collisions
                 ),
             ),
             (

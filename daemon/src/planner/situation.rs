@@ -363,8 +363,8 @@ impl<'a> Me<'a> {
             priority,
             near_junction: inside || path.lanes().iter().any(|&l| scene.map.lane(l).internal),
             offset: scene.tracks.samples[i]
-                .locate(Vector2::new(state.x, state.y))
-                .map_or(0.0, |(_, lat)| lat),
+                .offset_of(Vector2::new(state.x, state.y))
+                .1,
         }
     }
 

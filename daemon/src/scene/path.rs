@@ -133,9 +133,7 @@ impl Path {
     /// never refused as behind the start (rounding puts it there every other step); (0, 0) when
     /// the path has a single sample.
     pub fn offset_of(&self, map: &MapIndex, p: Vector2<f32>, horizon: f32) -> (f32, f32) {
-        Samples::of(map, self, horizon)
-            .nearest(p, f32::INFINITY)
-            .map_or((0.0, 0.0), |(along, lat, _)| (along, lat))
+        Samples::of(map, self, horizon).offset_of(p)
     }
 }
 
@@ -180,6 +178,13 @@ impl Samples {
     /// when `p` is nearest to the start and behind it, or the path has a single sample.
     pub fn locate(&self, p: Vector2<f32>) -> Option<(f32, f32)> {
         self.locate_within(p, f32::INFINITY)
+    }
+
+    /// [`Path::offset_of`] on these samples: the agent whose path this is, at `p`, is never
+    /// refused as behind the start; (0, 0) when the path has a single sample.
+    pub fn offset_of(&self, p: Vector2<f32>) -> (f32, f32) {
+        self.nearest(p, f32::INFINITY)
+            .map_or((0.0, 0.0), |(along, lat, _)| (along, lat))
     }
 
     /// [`Samples::locate`] for a point at most `max_lat` from the path: `None` when it is
